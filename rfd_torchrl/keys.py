@@ -1,0 +1,59 @@
+"""Tensordict keys shared by the library, declared once.
+
+Chunk keys reuse TorchRL's VLA schema (:mod:`torchrl.data.vla.schema`): a chunk lives
+at ``("vla_action", "chunk")`` and its validity mask at ``"action_is_pad"``. Handoff
+keys keep ``o-``, ``P`` and ``o+`` apart so that every module's ``in_keys`` state
+exactly what it may see (no generator ever lists :data:`OBS_PLUS`).
+
+Every component takes its keys as constructor arguments or through ``set_keys``;
+these constants are only the defaults.
+"""
+from __future__ import annotations
+
+from torchrl.data.vla.schema import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, ACTION_KEY, OBSERVATION_KEY
+
+__all__ = [
+    "OBSERVATION",
+    "ACTION",
+    "ACTION_CHUNK",
+    "ACTION_IS_PAD",
+    "FLOW_NOISE",
+    "FLOW_TIME",
+    "PROPOSALS",
+    "HANDOFF",
+    "OBS_MINUS",
+    "OBS_PLUS",
+    "PREFIX",
+    "DELAY",
+    "PREV_CHUNK",
+]
+
+#: Control-rate observation (a tensor for low-dimensional envs, a sub-tensordict otherwise).
+OBSERVATION = OBSERVATION_KEY
+#: One control-rate action ``[*B, A]``.
+ACTION = ACTION_KEY
+#: A chunk ``[*B, H, A]`` (or ``[*B, K, H, A]`` when a sampler draws ``K`` per observation).
+ACTION_CHUNK = ACTION_CHUNK_KEY
+#: ``True`` where a demonstrated chunk runs past its episode's end ``[*B, H]``.
+ACTION_IS_PAD = ACTION_IS_PAD_KEY
+
+#: Optional fixed flow noise ``eps`` for a loss (``[*B, H, A]``); drawn when absent.
+FLOW_NOISE = "flow_noise"
+#: Optional fixed flow time ``tau`` for a loss (``[*B]``); drawn when absent.
+FLOW_TIME = "flow_time"
+
+#: ``K`` proposed chunks per handoff ``[*B, K, H, A]``.
+PROPOSALS = ("proposals", "chunks")
+
+#: Root of the handoff entries written by the delay transform.
+HANDOFF = "handoff"
+#: ``o- = o_{t-d}``: the observation when inference starts.
+OBS_MINUS = (HANDOFF, "obs_minus")
+#: ``o+ = o_t``: the observation at handoff (read only by resolvers and references).
+OBS_PLUS = (HANDOFF, "obs_plus")
+#: The committed prefix ``P`` aligned to chunk positions ``[*B, d_max, A]``.
+PREFIX = (HANDOFF, "prefix")
+#: The delay ``d`` of this handoff ``[*B]`` (long).
+DELAY = (HANDOFF, "delay")
+#: The previous plan aligned to the new chunk's positions ``[*B, H, A]`` (RTC's ``Y``).
+PREV_CHUNK = (HANDOFF, "prev_chunk")

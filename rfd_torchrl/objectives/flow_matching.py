@@ -1,0 +1,134 @@
+"""Conditional flow matching for the base chunk policy (the "VLA").
+
+For a demonstrated chunk ``B`` at observation ``o``, noise ``eps`` and a flow time
+``tau``, the loss regresses the policy's velocity at ``z = tau eps + (1 - tau) B``
+onto ``eps - B`` (method.md, conventions; SmolVLA's objective):
+
+    L = E[ || v(z, tau | o) - (eps - B) ||^2 ]   (mean over valid positions and actions)
+
+Positions flagged in ``action_is_pad`` (a chunk running past its episode's end) are
+excluded from the mean.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives import LossModule
+
+from .. import keys
+from ..flow import TimeSampler, interpolate, make_time_sampler, velocity_target
+from ..models.interface import FlowPolicy
+
+__all__ = ["FlowMatchingLoss", "masked_mean"]
+
+
+def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
+    """Mean of ``values`` ``[*B, H]`` over positions where ``valid`` is ``True``.
+
+    Without a mask it is the plain mean. Fully masked batches give 0 (no NaN).
+
+    Example:
+        >>> masked_mean(torch.tensor([[1.0, 3.0]]), torch.tensor([[True, False]]))
+        tensor(1.)
+    """
+    if valid is None:
+        return values.mean()
+    valid = valid.to(values.dtype)
+    return (values * valid).sum() / valid.sum().clamp_min(1.0)
+
+
+class FlowMatchingLoss(LossModule):
+    """Flow-matching loss of a :class:`~rfd_torchrl.models.FlowPolicy` on demonstrated chunks.
+
+    Reads the observation, the chunk ``[*B, H, A]`` in physical units (normalised with
+    the policy's action statistics) and, when present, ``action_is_pad`` ``[*B, H]``.
+    Fixed ``flow_noise`` ``[*B, H, A]`` and ``flow_time`` ``[*B]`` entries are used when
+    the input holds them (reproducible evaluation, tests); otherwise they are drawn,
+    the times from ``time_sampler`` (SmolVLA's ``Beta(1.5, 1) * 0.999 + 0.001`` by
+    default, or ``"uniform"``).
+
+    Returns a tensordict with no batch dimension holding ``loss_flow``.
+
+    Keys (rename with :meth:`set_keys`): ``observation``, ``action_chunk``,
+    ``action_is_pad``, ``noise``, ``flow_time``.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=4, width=16, depth=1)
+        >>> loss_fn = FlowMatchingLoss(policy)
+        >>> td = TensorDict({"observation": torch.randn(8, 3),
+        ...                  ("vla_action", "chunk"): torch.randn(8, 4, 2)}, batch_size=[8])
+        >>> loss_fn(td)["loss_flow"].shape
+        torch.Size([])
+        >>> loss_fn.set_keys(observation="state")
+        >>> loss_fn.tensor_keys.observation
+        'state'
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by the loss.
+
+        Attributes:
+            observation: observation passed to ``policy.encode``.
+            action_chunk: demonstrated chunk ``[*B, H, A]`` (physical units).
+            action_is_pad: padding mask ``[*B, H]`` (optional in the input).
+            noise: fixed flow noise (optional in the input).
+            flow_time: fixed flow time per chunk (optional in the input).
+        """
+
+        observation: NestedKey = keys.OBSERVATION
+        action_chunk: NestedKey = keys.ACTION_CHUNK
+        action_is_pad: NestedKey = keys.ACTION_IS_PAD
+        noise: NestedKey = keys.FLOW_NOISE
+        flow_time: NestedKey = keys.FLOW_TIME
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, policy: FlowPolicy, *, time_sampler: str | TimeSampler = "beta"):
+        super().__init__()
+        if not isinstance(policy, FlowPolicy):
+            raise TypeError(f"policy must implement rfd_torchrl.models.FlowPolicy, got {type(policy).__name__}")
+        self.policy = policy
+        self.time_sampler = make_time_sampler(time_sampler)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [k.observation, k.action_chunk, k.action_is_pad, k.noise, k.flow_time]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def draw_noise_and_time(self, tensordict: TensorDictBase, chunk: Tensor) -> tuple[Tensor, Tensor]:
+        """Returns ``(eps, tau)``: the input's fixed entries when present, fresh draws otherwise."""
+        noise = tensordict.get(self.tensor_keys.noise, None)
+        if noise is None:
+            noise = torch.randn_like(chunk)
+        tau = tensordict.get(self.tensor_keys.flow_time, None)
+        if tau is None:
+            tau = self.time_sampler(chunk.shape[:-2], device=chunk.device)
+        return noise, tau.to(chunk.dtype)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        policy = self.policy
+        chunk = policy.normalize_action(tensordict.get(self.tensor_keys.action_chunk))
+        if chunk.shape[-2:] != (policy.horizon, policy.action_dim):
+            raise ValueError(
+                f"chunk at {self.tensor_keys.action_chunk!r} has shape {tuple(chunk.shape)}, "
+                f"expected [..., H={policy.horizon}, A={policy.action_dim}]"
+            )
+        noise, tau = self.draw_noise_and_time(tensordict, chunk)
+        z = interpolate(chunk, noise, tau)
+        tau_per_position = tau.unsqueeze(-1).expand(chunk.shape[:-1])
+        context = policy.encode(tensordict.get(self.tensor_keys.observation))
+        v = policy.velocity(z, tau_per_position, context)
+        error = (v - velocity_target(chunk, noise)).pow(2).mean(-1)
+        pad = tensordict.get(self.tensor_keys.action_is_pad, None)
+        loss = masked_mean(error, None if pad is None else ~pad)
+        return TensorDict({"loss_flow": loss}, batch_size=[])
