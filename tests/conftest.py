@@ -1,0 +1,46 @@
+"""Shared test fixtures: analytic flow policies with known answers."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rfd_torchrl.models import FlowPolicy
+
+
+class PointMassPolicy(FlowPolicy):
+    """The exact flow field of a point mass: data is the chunk ``target(obs)`` with certainty.
+
+    On the path ``z = tau eps + (1 - tau) B`` the velocity is ``(z - B) / tau``, so
+    Euler integration from any noise reaches ``B`` exactly (the standard check of
+    flow-matching solvers). ``target(obs)`` is a fixed linear map of the observation
+    in normalised action space. Counts ``encode`` and ``velocity`` calls.
+    """
+
+    def __init__(self, obs_dim: int = 3, action_dim: int = 2, horizon: int = 6):
+        super().__init__(horizon=horizon, action_dim=action_dim)
+        g = torch.Generator().manual_seed(123)
+        self.register_buffer("weight", torch.randn(obs_dim, horizon * action_dim, generator=g))
+        self.encode_calls = 0
+        self.velocity_calls = 0
+
+    @property
+    def feature_dim(self) -> int:
+        return self.horizon * self.action_dim
+
+    def encode(self, observation):
+        self.encode_calls += 1
+        target = (observation @ self.weight).reshape(*observation.shape[:-1], self.horizon, self.action_dim)
+        return TensorDict({"target": target}, batch_size=observation.shape[:-1])
+
+    def velocity(self, z, tau, context):
+        self.velocity_calls += 1
+        return (z - context["target"]) / tau.unsqueeze(-1).clamp_min(1e-12)
+
+    def features(self, context):
+        return context["target"].flatten(-2)
+
+
+@pytest.fixture
+def point_mass_policy():
+    return PointMassPolicy()
