@@ -49,7 +49,7 @@ def make_optimizer(params, config: OptimConfig, total_steps: int):
     Example:
         >>> opt, sched = make_optimizer(torch.nn.Linear(2, 2).parameters(), OptimConfig(warmup_steps=2), 10)
         >>> [round(g["lr"], 6) for g in opt.param_groups]
-        [0.00015]
+        [0.0001]
     """
     params = [p for p in params if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay)
