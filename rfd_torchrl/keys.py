@@ -26,6 +26,13 @@ __all__ = [
     "PREFIX",
     "DELAY",
     "PREV_CHUNK",
+    "TEACHER_CHUNK",
+    "RESOLVER_LOC",
+    "RESOLVER_LOG_SCALE",
+    "RESOLVER_SCORES",
+    "RESOLVER_INDEX",
+    "RESOLVER_TARGET_LOC",
+    "RESOLVER_TARGET_SCALE",
 ]
 
 #: Control-rate observation (a tensor for low-dimensional envs, a sub-tensordict otherwise).
@@ -57,3 +64,18 @@ PREFIX = (HANDOFF, "prefix")
 DELAY = (HANDOFF, "delay")
 #: The previous plan aligned to the new chunk's positions ``[*B, H, A]`` (RTC's ``Y``).
 PREV_CHUNK = (HANDOFF, "prev_chunk")
+
+#: A teacher (VLA) chunk ``B_V ~ pi_VLA(. | o+)`` for RFD / TSS ``[*B, H, A]``.
+TEACHER_CHUNK = ("teacher", "chunk")
+
+#: Resolver output: mean of the executed segment ``[*B, s, A]`` (VLA-normalised units).
+RESOLVER_LOC = ("resolver", "loc")
+#: Resolver output: log-std of the executed segment ``[*B, s, A]``.
+RESOLVER_LOG_SCALE = ("resolver", "log_scale")
+#: Gaussian log density of each proposal's executed segment ``[*B, K]``.
+RESOLVER_SCORES = ("resolver", "scores")
+#: Index of the executed proposal ``[*B]`` (long).
+RESOLVER_INDEX = ("resolver", "index")
+#: Resolver targets: empirical mean / std of ``M`` VLA segments at ``o+`` ``[*B, s, A]``.
+RESOLVER_TARGET_LOC = ("resolver_target", "loc")
+RESOLVER_TARGET_SCALE = ("resolver_target", "scale")

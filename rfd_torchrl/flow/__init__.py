@@ -3,6 +3,7 @@
 Flow time runs from ``1`` (noise) to ``0`` (data): ``z = tau * eps + (1 - tau) * B``.
 """
 from .path import expand_time, interpolate, predicted_endpoint, velocity_target
+from .prefix import behind_prefix, segment_at, shift_right
 from .solver import VelocityFn, align_prefix, euler_integrate, euler_invert, time_grid
 from .times import (
     BetaTime,
@@ -19,6 +20,9 @@ __all__ = [
     "interpolate",
     "predicted_endpoint",
     "velocity_target",
+    "behind_prefix",
+    "shift_right",
+    "segment_at",
     "VelocityFn",
     "align_prefix",
     "euler_integrate",

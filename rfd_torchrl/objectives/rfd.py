@@ -1,0 +1,207 @@
+"""Recursive Flow-Field Distillation (paper Sec. 4.1, Proposition 2).
+
+For a handoff example ``(o-, P, o+)`` with delay ``d``, a teacher chunk
+``B_V ~ pi_VLA(. | o+)``, noise ``eps`` and a flow time ``tau``:
+
+    z      = tau eps + (1 - tau) B_V                       (all H positions)
+    z_bar  = [P; z[0:H-d]],  times [0]*d + [tau]*(H-d)     (the student's input)
+    T      = v_VLA(z, tau | o+)[0:H-d]                     (frozen teacher, no gradient)
+    L_RFD  = MSE(v_student(z_bar | o-)[d:H], T)
+
+Population optimum: ``pi_RFD*(. | o-, P) = E_{O+ | o-, P}[pi_VLA(. | O+)]``.
+The student and the teacher may be any :class:`~rfd_torchrl.models.FlowPolicy`
+(for example a SmolVLA adapter); they must share horizon, action size and action
+normalisation, since the student regresses the teacher's velocities.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives import LossModule
+
+from .. import keys
+from ..flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
+from ..models.interface import FlowPolicy
+from ..modules.sampler import sample_chunks
+from .flow_matching import masked_mean
+
+__all__ = ["RFDLoss", "freeze", "check_compatible"]
+
+
+def freeze(policy: FlowPolicy) -> FlowPolicy:
+    """Freezes a teacher in place: no gradients, eval mode. Returns it.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> t = freeze(MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=2, width=8, depth=1))
+        >>> any(p.requires_grad for p in t.parameters()), t.training
+        (False, False)
+    """
+    policy.requires_grad_(False)
+    return policy.eval()
+
+
+def check_compatible(student: FlowPolicy, teacher: FlowPolicy) -> None:
+    """Raises unless student and teacher share ``H``, ``A`` and action normalisation.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> a = MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=2, width=8, depth=1)
+        >>> check_compatible(a, a)
+    """
+    for name, obj in (("student", student), ("teacher", teacher)):
+        if not isinstance(obj, FlowPolicy):
+            raise TypeError(f"{name} must implement rfd_torchrl.models.FlowPolicy, got {type(obj).__name__}")
+    if (student.horizon, student.action_dim) != (teacher.horizon, teacher.action_dim):
+        raise ValueError(
+            f"student (H={student.horizon}, A={student.action_dim}) and teacher "
+            f"(H={teacher.horizon}, A={teacher.action_dim}) must share horizon and action size"
+        )
+    if not (
+        torch.equal(student.action_loc.cpu(), teacher.action_loc.cpu())
+        and torch.equal(student.action_scale.cpu(), teacher.action_scale.cpu())
+    ):
+        raise ValueError(
+            "student and teacher must share action normalisation (velocities live in the normalised space): "
+            f"student loc={student.action_loc.tolist()} scale={student.action_scale.tolist()}, "
+            f"teacher loc={teacher.action_loc.tolist()} scale={teacher.action_scale.tolist()}"
+        )
+
+
+class RFDLoss(LossModule):
+    """The RFD objective: a prefix-conditioned student regresses the frozen VLA's field at ``o+``.
+
+    Input tensordict (keys renamable with :meth:`set_keys`):
+
+    * ``obs_minus`` (``o-``), ``obs_plus`` (``o+``);
+    * ``prefix`` ``[*B, D, A]`` and ``delay`` ``[*B]`` — delays are drawn per example
+      by the data sampler (``o-`` depends on ``d``), from any
+      :class:`~rfd_torchrl.delays.DelayDistribution` on ``{0..d_max}``;
+    * ``teacher_chunk`` ``[*B, H, A]``: ``B_V`` drawn from a teacher bank at ``o+``. If
+      absent, it is sampled online from the teacher (``teacher_num_steps`` Euler steps);
+    * optional ``action_is_pad`` ``[*B, H]`` on the student's positions, ``noise`` and
+      ``flow_time`` (fixed draws, as in :class:`FlowMatchingLoss`).
+
+    The teacher is frozen at construction (no gradients, eval mode, kept in eval mode by
+    :meth:`train`) and runs under ``no_grad``. Returns ``loss_rfd`` (mean over all
+    supervised positions ``d:H`` of the batch, as the other losses of the library).
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> teacher = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=6, width=16, depth=1)
+        >>> student = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=6, width=16, depth=1)
+        >>> loss_fn = RFDLoss(student, teacher)
+        >>> td = TensorDict({keys.OBS_MINUS: torch.randn(4, 3), keys.OBS_PLUS: torch.randn(4, 3),
+        ...                  keys.PREFIX: torch.randn(4, 2, 2), keys.DELAY: torch.tensor([0, 1, 2, 2]),
+        ...                  keys.TEACHER_CHUNK: torch.randn(4, 6, 2)}, batch_size=[4])
+        >>> out = loss_fn(td)
+        >>> out["loss_rfd"].requires_grad, sorted(out.keys())
+        (True, ['loss_rfd', 'teacher_target_norm'])
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by the loss.
+
+        Attributes:
+            obs_minus: ``o-``, read by the student.
+            obs_plus: ``o+``, read by the teacher.
+            prefix: committed prefix ``P`` ``[*B, D, A]`` (physical units).
+            delay: delay per example ``[*B]``.
+            teacher_chunk: ``B_V`` ``[*B, H, A]`` (physical units; optional).
+            action_is_pad: padding of the student's positions (optional).
+            noise: fixed flow noise (optional). flow_time: fixed flow time (optional).
+        """
+
+        obs_minus: NestedKey = keys.OBS_MINUS
+        obs_plus: NestedKey = keys.OBS_PLUS
+        prefix: NestedKey = keys.PREFIX
+        delay: NestedKey = keys.DELAY
+        teacher_chunk: NestedKey = keys.TEACHER_CHUNK
+        action_is_pad: NestedKey = keys.ACTION_IS_PAD
+        noise: NestedKey = keys.FLOW_NOISE
+        flow_time: NestedKey = keys.FLOW_TIME
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        student: FlowPolicy,
+        teacher: FlowPolicy,
+        *,
+        time_sampler: str | TimeSampler = "beta",
+        teacher_num_steps: int = 10,
+    ):
+        super().__init__()
+        check_compatible(student, teacher)
+        if student is teacher:
+            raise ValueError("student and teacher must be distinct modules (copy the VLA to initialise a student)")
+        self.student = student
+        self.teacher = freeze(teacher)
+        self.time_sampler = make_time_sampler(time_sampler)
+        self.teacher_num_steps = int(teacher_num_steps)
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.teacher.eval()
+        return self
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        k = self.tensor_keys
+        return [k.obs_minus, k.obs_plus, k.prefix, k.delay, k.teacher_chunk, k.action_is_pad, k.noise, k.flow_time]
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _draw(self, tensordict: TensorDictBase, like: Tensor) -> tuple[Tensor, Tensor]:
+        noise = tensordict.get(self.tensor_keys.noise, None)
+        if noise is None:
+            noise = torch.randn_like(like)
+        tau = tensordict.get(self.tensor_keys.flow_time, None)
+        if tau is None:
+            tau = self.time_sampler(like.shape[:-2], device=like.device)
+        return noise, tau.to(like.dtype)
+
+    def teacher_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        """Returns ``(z, tau, T)``: the noised teacher chunk, its time, and ``v_VLA(z, tau | o+)``.
+
+        All ``H`` positions, normalised units, without gradient.
+        """
+        teacher = self.teacher
+        with torch.no_grad():
+            context = teacher.encode(tensordict.get(self.tensor_keys.obs_plus))
+            chunk = tensordict.get(self.tensor_keys.teacher_chunk, None)
+            if chunk is None:
+                chunk_n = sample_chunks(teacher, context, num_steps=self.teacher_num_steps)
+            else:
+                chunk_n = teacher.normalize_action(chunk)
+            noise, tau = self._draw(tensordict, chunk_n)
+            z = interpolate(chunk_n, noise, tau)
+            T = teacher.velocity(z, tau.unsqueeze(-1).expand(z.shape[:-1]), context)
+        return z, tau, T
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        k = self.tensor_keys
+        student = self.student
+        z, tau, T = self.teacher_target(tensordict)
+        d = tensordict.get(k.delay)
+        prefix = student.normalize_action(tensordict.get(k.prefix))
+        z_bar, mask = behind_prefix(z, prefix, d)
+        v = student.velocity(z_bar, per_position_time(tau, mask), student.encode(tensordict.get(k.obs_minus)))
+        target = shift_right(T, d)
+        error = (v - target).pow(2).mean(-1)
+        valid = ~mask
+        pad = tensordict.get(k.action_is_pad, None)
+        if pad is not None:
+            valid = valid & ~pad
+        loss = masked_mean(error, valid)
+        return TensorDict(
+            {"loss_rfd": loss, "teacher_target_norm": masked_mean(target.pow(2).mean(-1), valid).detach()},
+            batch_size=[],
+        )
