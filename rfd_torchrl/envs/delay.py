@@ -1,0 +1,478 @@
+"""The delay transform: a control-rate env seen at handoff level (method.md, "Execution timeline"; paper Sec. 2).
+
+One macro-step of the transformed env is one handoff. The actor writes a full chunk
+``B~`` at :data:`keys.ACTION_CHUNK` ``[*B, H, A]``; with ``d`` the delay of the current
+handoff (announced by the previous macro-step, kept in the transform's own state) the
+transform
+
+1. draws the delay ``d'`` of the next handoff from its :class:`DelayStrategy`;
+2. runs the first ``s - d'`` actions of the continuation ``U = B~[d : d + s]``;
+3. records ``o- = o_{t+s-d'}`` and the committed prefix ``P' = U[s-d' : s]``
+   (:meth:`DelayTransform.form_prefix`);
+4. runs the remaining ``d'`` actions and returns ``o+``, the observation at handoff.
+
+Outputs (observation entries of the handoff-level env), all per env:
+
+* :data:`keys.OBS_MINUS`, :data:`keys.OBS_PLUS`: copies of the base observation key(s)
+  at ``t - d'`` and at ``t`` (a tensor for one key, a sub-tensordict mirroring the key
+  paths for several); the base keys themselves stay at root and equal ``o+``;
+* :data:`keys.PREFIX` ``[*B, max(d_max, 1), A]``: ``P'`` at positions ``0:d'``, padded
+  with the last action of the continuation ``U[s-1]`` (never zeros);
+* :data:`keys.DELAY` ``[*B]`` long: ``d'``;
+* :data:`keys.PREV_CHUNK` ``[*B, H, A]``: the previous plan aligned to the next chunk's
+  positions, ``Y[i] = B~[d + s - d' + i]`` (``= B~[s + i]`` when ``d = d'``), padded with
+  ``B~[H-1]`` past the end; ``Y[0:d'] = P'``;
+* :data:`EXECUTED_STEPS` ``[*B]`` long: control steps executed in this macro-step.
+
+Rewards are summed over the executed inner steps; done flags come from the step where
+the episode ended; the rest of the chunk is not executed for that env (the others go
+on). Other per-step entries are aggregated (:func:`default_aggregation`).
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from rfd_torchrl import keys
+from rfd_torchrl.envs.latency import DelayStrategy, FixedDelay
+
+__all__ = ["DelayTransform", "default_aggregation", "EXECUTED_STEPS", "AGGREGATIONS"]
+
+#: Number of control steps executed in the macro-step ``[*B]`` (long).
+EXECUTED_STEPS = (keys.HANDOFF, "executed_steps")
+#: Reductions over the executed inner steps of a macro-step.
+AGGREGATIONS = ("last", "sum", "mean", "any", "all", "max")
+
+
+def default_aggregation(key: NestedKey, dtype: torch.dtype) -> str:
+    """Default reduction of a per-step observation entry over a macro-step.
+
+    ``"success"`` -> ``"any"``; entries under ``"info"``: bool -> ``"any"``, numbers ->
+    ``"sum"``; everything else (the observations themselves) -> ``"last"``. Rewards are
+    always summed and done flags taken from the last executed step unless overridden.
+
+    Example:
+        >>> default_aggregation("success", torch.bool), default_aggregation(("info", "seam"), torch.float32)
+        ('any', 'sum')
+        >>> default_aggregation("observation", torch.float32)
+        'last'
+    """
+    key = unravel_key(key)
+    if key == "success":
+        return "any"
+    if isinstance(key, tuple) and key[0] == "info":
+        return "any" if dtype == torch.bool else "sum"
+    return "last"
+
+
+def _bcast(mask: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
+    return mask.reshape(*mask.shape, *([1] * (value.ndim - mask.ndim)))
+
+
+class DelayTransform(Transform):
+    """Turns a control-rate env into the handoff-level env of method.md's execution timeline.
+
+    Args:
+        delay: a :class:`~rfd_torchrl.envs.latency.DelayStrategy`, or an int for
+            :class:`~rfd_torchrl.envs.latency.FixedDelay` (``0`` = synchronous).
+
+    Keyword Args:
+        s: control steps per handoff (execution horizon), ``>= 1``.
+        H: chunk length; needs ``0 <= d_max <= s`` and ``s + d_max <= H``.
+        chunk_key: where the actor writes ``B~`` (default :data:`keys.ACTION_CHUNK`).
+        action_key: the base env's one-step action key (default: its only action key).
+        obs_keys: base observation keys copied to ``o-``/``o+`` (default
+            ``"observation"`` when present, otherwise every ``"last"``-aggregated entry).
+        aggregation: ``{key: mode}`` overriding :func:`default_aggregation` for
+            observation, reward or done entries; modes in :data:`AGGREGATIONS`.
+        neutral_action: ``[A]`` action used for ``PREFIX``/``PREV_CHUNK`` at reset
+            (default zeros; only ever seen at the first handoff, where ``d = 0``).
+        seed: seed of the transform's delay generator (see :meth:`set_seed`).
+
+    Subclasses may override :meth:`form_prefix` (how ``P'`` is formed) and
+    :meth:`form_prev_chunk` (how ``Y`` is formed).
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from rfd_torchrl.envs.testing import IntegratorEnv
+        >>> env = TransformedEnv(IntegratorEnv(2, 1, init_scale=0.0, max_steps=50),
+        ...                      DelayTransform(1, s=2, H=4))
+        >>> td = env.reset()
+        >>> td[keys.DELAY].tolist()
+        [0, 0]
+        >>> td[keys.ACTION_CHUNK] = torch.arange(1.0, 5.0).expand(2, 4).unsqueeze(-1)
+        >>> out = env.step(td)["next"]
+        >>> out["observation"].squeeze(-1).tolist()  # executed B~[0:2] = 1, 2
+        [3.0, 3.0]
+        >>> out[keys.OBS_MINUS].squeeze(-1).tolist(), out[keys.PREFIX].squeeze(-1).tolist()
+        ([1.0, 1.0], [[2.0], [2.0]])
+        >>> out[keys.PREV_CHUNK][0].squeeze(-1).tolist()  # Y[i] = B~[0 + 2 - 1 + i]
+        [2.0, 3.0, 4.0, 4.0]
+    """
+
+    def __init__(
+        self,
+        delay: DelayStrategy | int,
+        *,
+        s: int,
+        H: int,
+        chunk_key: NestedKey = keys.ACTION_CHUNK,
+        action_key: NestedKey | None = None,
+        obs_keys: list[NestedKey] | None = None,
+        aggregation: Mapping[NestedKey, str] | None = None,
+        neutral_action: torch.Tensor | None = None,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if isinstance(delay, int) and not isinstance(delay, bool):
+            delay = FixedDelay(delay)
+        if not isinstance(delay, DelayStrategy):
+            raise TypeError(f"delay must be a DelayStrategy or an int, got {delay!r}")
+        for name, value in (("s", s), ("H", H)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        d_max = int(delay.max_delay)
+        if not 0 <= d_max <= s:
+            raise ValueError(f"need 0 <= d <= s, got d_max={d_max} with s={s} (strategy {delay!r})")
+        if s + d_max > H:
+            raise ValueError(f"need s + d_max <= H, got s={s}, d_max={d_max}, H={H}")
+        aggregation = {unravel_key(k): v for k, v in dict(aggregation or {}).items()}
+        for k, mode in aggregation.items():
+            if mode not in AGGREGATIONS:
+                raise ValueError(f"aggregation mode for {k!r} must be one of {AGGREGATIONS}, got {mode!r}")
+        if neutral_action is not None:
+            neutral_action = torch.as_tensor(neutral_action, dtype=torch.float32)
+            if neutral_action.ndim != 1:
+                raise ValueError(f"neutral_action must be a vector [A], got shape {tuple(neutral_action.shape)}")
+        self.strategy = delay
+        self.s, self.H, self.d_max = s, H, d_max
+        self.prefix_width = max(d_max, 1)
+        self.chunk_key = unravel_key(chunk_key)
+        self._action_key = None if action_key is None else unravel_key(action_key)
+        self._obs_keys = None if obs_keys is None else [unravel_key(k) for k in obs_keys]
+        self._aggregation_override = aggregation
+        self.neutral_action = neutral_action
+        self._generator = torch.Generator()
+        self.set_seed(seed)
+        self.register_buffer("_delay", None)
+        self._plan_cache = None
+        self._pending = None
+
+    # ------------------------------------------------------------------ hooks
+    def form_prefix(self, continuation: torch.Tensor, delay: torch.Tensor) -> torch.Tensor:
+        """The committed prefix ``P' = U[s-d' : s]`` aligned to chunk positions ``0:d'``.
+
+        ``continuation`` is ``U [*B, s, A]``, ``delay`` is ``d' [*B]``. Returns
+        ``[*B, max(d_max, 1), A]``: position ``j < d'`` holds ``U[s - d' + j]``, positions
+        ``j >= d'`` repeat ``U[s-1]`` (the last action of the continuation).
+
+        Example:
+            >>> t = DelayTransform(2, s=3, H=6)
+            >>> U = torch.tensor([[[1.0], [2.0], [3.0]]])
+            >>> t.form_prefix(U, torch.tensor([1])).squeeze(-1).tolist()
+            [[3.0, 3.0]]
+        """
+        j = torch.arange(self.prefix_width, device=continuation.device)
+        index = (self.s - delay.unsqueeze(-1) + j).clamp(max=self.s - 1)  # [*B, W]
+        index = index.unsqueeze(-1).expand(*index.shape, continuation.shape[-1])
+        return continuation.gather(-2, index)
+
+    def form_prev_chunk(self, chunk: torch.Tensor, delay: torch.Tensor, next_delay: torch.Tensor) -> torch.Tensor:
+        """RTC's ``Y``: ``Y[i] = B~[d + s - d' + i]``, padded with ``B~[H-1]`` past the end.
+
+        Position ``i`` of the next chunk starts at time ``t + s - d' + i``, which the
+        current chunk (started at ``t - d``) covers at position ``d + s - d' + i``.
+
+        Example:
+            >>> t = DelayTransform(1, s=2, H=4)
+            >>> B = torch.arange(4.0).reshape(1, 4, 1)
+            >>> t.form_prev_chunk(B, torch.tensor([1]), torch.tensor([1])).squeeze(-1).tolist()
+            [[2.0, 3.0, 3.0, 3.0]]
+        """
+        i = torch.arange(self.H, device=chunk.device)
+        index = (delay.unsqueeze(-1) + self.s - next_delay.unsqueeze(-1) + i).clamp(max=self.H - 1)
+        index = index.unsqueeze(-1).expand(*index.shape, chunk.shape[-1])
+        return chunk.gather(-2, index)
+
+    def set_seed(self, seed: int) -> None:
+        """Reseeds the generator the delay strategy draws from.
+
+        Example:
+            >>> DelayTransform(0, s=1, H=1).set_seed(3)
+        """
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ValueError(f"seed must be an int, got {seed!r}")
+        self._generator.manual_seed(seed)
+
+    # ------------------------------------------------------------------ plan
+    def _plan(self) -> dict:
+        """Keys and reductions, derived once from the parent env's specs."""
+        if self._plan_cache is not None:
+            return self._plan_cache
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError("DelayTransform must be attached to an env")
+        action_keys = list(parent.full_action_spec.keys(True, True))
+        action_key = self._action_key
+        if action_key is None:
+            if len(action_keys) != 1:
+                raise ValueError(f"the base env has several action keys {action_keys}; pass action_key")
+            action_key = action_keys[0]
+        elif action_key not in action_keys:
+            raise KeyError(f"action_key {action_key!r} is not an action of the base env ({action_keys})")
+        obs_spec = parent.full_observation_spec
+        leaves = {k: obs_spec[k] for k in obs_spec.keys(True, True)
+                  if not (isinstance(k, tuple) and k[0] == keys.HANDOFF)}
+        modes = {k: default_aggregation(k, spec.dtype) for k, spec in leaves.items()}
+        modes.update({k: "sum" for k in parent.reward_keys})
+        modes.update({k: "last" for k in parent.done_keys})
+        for k, mode in self._aggregation_override.items():
+            if k not in modes:
+                raise KeyError(f"aggregation key {k!r} is not an entry of the base env; known: {sorted(map(str, modes))}")
+            modes[k] = mode
+        obs_keys = self._obs_keys
+        if obs_keys is None:
+            obs_keys = [keys.OBSERVATION] if keys.OBSERVATION in leaves else [k for k in leaves if modes[k] == "last"]
+        for k in obs_keys:
+            if k not in leaves:
+                raise KeyError(f"obs key {k!r} is not an observation of the base env ({sorted(map(str, leaves))})")
+        self._plan_cache = dict(
+            action_key=action_key,
+            action_dim=parent.full_action_spec[action_key].shape[-1],
+            modes=modes,
+            obs_keys=list(obs_keys),
+            done_keys=list(parent.done_keys),
+            specs={**leaves, **{k: parent.full_reward_spec[k] for k in parent.reward_keys},
+                   **{k: parent.full_done_spec[k] for k in parent.done_keys}},
+        )
+        return self._plan_cache
+
+    def _pack_obs(self, values: Mapping[NestedKey, torch.Tensor], batch_size):
+        obs_keys = self._plan()["obs_keys"]
+        if len(obs_keys) == 1:
+            return values[obs_keys[0]].clone()
+        out = TensorDict({}, batch_size=batch_size)
+        for k in obs_keys:
+            out.set(k, values[k].clone())
+        return out
+
+    # ------------------------------------------------------------------ specs
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        action_spec = input_spec["full_action_spec"]
+        action_keys = list(action_spec.keys(True, True))
+        action_key = self._action_key or (action_keys[0] if len(action_keys) == 1 else None)
+        if action_key is None or action_key not in action_keys:
+            raise KeyError(f"cannot find the one-step action key among {action_keys}; pass action_key")
+        leaf = action_spec[action_key]
+        ndim = input_spec.ndim
+        chunk_spec = leaf.unsqueeze(ndim).expand(*leaf.shape[:ndim], self.H, *leaf.shape[ndim:])
+        del action_spec[action_key]
+        action_spec[self.chunk_key] = chunk_spec
+        input_spec["full_action_spec"] = action_spec
+        return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        plan = self._plan()
+        batch = observation_spec.shape
+        a = plan["action_dim"]
+        obs_keys = plan["obs_keys"]
+        if len(obs_keys) == 1:
+            obs = observation_spec[obs_keys[0]].clone()
+            obs_plus = obs.clone()
+        else:
+            obs = Composite(shape=batch)
+            for k in obs_keys:
+                obs[k] = observation_spec[k].clone()
+            obs_plus = obs.clone()
+        observation_spec[keys.HANDOFF] = Composite(
+            obs_minus=obs,
+            obs_plus=obs_plus,
+            prefix=Unbounded((*batch, self.prefix_width, a)),
+            delay=Unbounded(batch, dtype=torch.long),
+            prev_chunk=Unbounded((*batch, self.H, a)),
+            executed_steps=Unbounded(batch, dtype=torch.long),
+            shape=batch,
+        )
+        return observation_spec
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        plan = self._plan()
+        batch = tensordict_reset.batch_size
+        device = tensordict_reset.device
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        mask = torch.ones(batch, dtype=torch.bool, device=device) if reset is None else (
+            reset.reshape(*batch, -1).any(-1))
+        zeros = torch.zeros(batch, dtype=torch.long, device=device)
+        if self._delay is None or self._delay.shape != batch:
+            self._delay = zeros.clone()
+        self._delay = torch.where(mask, zeros, self._delay.to(device))
+        neutral = (torch.zeros(plan["action_dim"]) if self.neutral_action is None else self.neutral_action).to(device)
+        if neutral.shape[-1] != plan["action_dim"]:
+            raise ValueError(f"neutral_action has {neutral.shape[-1]} entries, the env's actions have {plan['action_dim']}")
+        values = {k: tensordict_reset.get(k) for k in plan["obs_keys"]}
+        tensordict_reset.set(keys.OBS_MINUS, self._pack_obs(values, batch))
+        tensordict_reset.set(keys.OBS_PLUS, self._pack_obs(values, batch))
+        tensordict_reset.set(keys.PREFIX, neutral.expand(*batch, self.prefix_width, -1).clone())
+        tensordict_reset.set(keys.PREV_CHUNK, neutral.expand(*batch, self.H, -1).clone())
+        tensordict_reset.set(keys.DELAY, zeros.clone())
+        tensordict_reset.set(EXECUTED_STEPS, zeros.clone())
+        return tensordict_reset
+
+    # ------------------------------------------------------------------ step
+    def _accumulate(self, state: dict, nxt: TensorDictBase, live: torch.Tensor) -> None:
+        acc = state["acc"]
+        for k, mode in self._plan()["modes"].items():
+            value = nxt.get(k, None)
+            if value is None:
+                continue
+            old = acc[k]
+            m = _bcast(live, value)
+            if mode == "last":
+                acc[k] = torch.where(m, value, old)
+            elif mode in ("sum", "mean"):
+                acc[k] = old + torch.where(m, value, torch.zeros_like(value))
+            elif mode == "any":
+                acc[k] = old | (value.bool() & m)
+            elif mode == "all":
+                acc[k] = old & (value.bool() | ~m)
+            else:  # max
+                acc[k] = torch.where(m, torch.maximum(old, value), old)
+        obs = {k: nxt.get(k) for k in self._plan()["obs_keys"]}
+        state["last_obs"] = {k: torch.where(_bcast(live, v), v, state["last_obs"][k]) for k, v in obs.items()}
+        state["count"] = state["count"] + live.long()
+        reach = live & (state["count"] == self.s - state["next_delay"])
+        state["obs_minus"] = {k: torch.where(_bcast(reach, v), v, state["obs_minus"][k]) for k, v in obs.items()}
+        state["captured"] = state["captured"] | reach
+
+    def _done(self, nxt: TensorDictBase, batch) -> torch.Tensor:
+        done = torch.zeros(batch, dtype=torch.bool, device=nxt.device)
+        for k in self._plan()["done_keys"]:
+            done = done | nxt.get(k).reshape(*batch, -1).any(-1)
+        return done
+
+    def _init_state(self, td: TensorDictBase) -> dict:
+        plan = self._plan()
+        batch, device = td.batch_size, td.device
+        if self._delay is None or self._delay.shape != batch:
+            raise RuntimeError("DelayTransform: call env.reset() before the first step")
+        chunk = td.get(self.chunk_key)
+        if chunk.shape[-2] != self.H:
+            raise ValueError(f"expected a chunk with H={self.H} positions at {self.chunk_key!r}, got {tuple(chunk.shape)}")
+        delay = self._delay.to(device)
+        next_delay = self.strategy.sample(tuple(batch), self._generator).to(device=device, dtype=torch.long)
+        if next_delay.shape != batch or bool((next_delay < 0).any() or (next_delay > self.d_max).any()):
+            raise ValueError(f"the delay strategy returned {next_delay.tolist()}, expected shape {tuple(batch)} in 0..{self.d_max}")
+        index = delay.unsqueeze(-1) + torch.arange(self.s, device=device)
+        continuation = chunk.gather(-2, index.unsqueeze(-1).expand(*index.shape, chunk.shape[-1]))
+        live = td.get("_step", None)
+        live = torch.ones(batch, dtype=torch.bool, device=device) if live is None else live.reshape(batch).bool()
+        acc = {}
+        for k, mode in plan["modes"].items():
+            spec = plan["specs"][k]
+            if mode == "last":
+                current = td.get(k, None)
+                acc[k] = spec.zero().to(device) if current is None else current.clone()
+            elif mode in ("any",):
+                acc[k] = torch.zeros(spec.shape, dtype=torch.bool, device=device)
+            elif mode == "all":
+                acc[k] = torch.ones(spec.shape, dtype=torch.bool, device=device)
+            elif mode == "max":
+                low = torch.finfo(spec.dtype).min if spec.dtype.is_floating_point else torch.iinfo(spec.dtype).min
+                acc[k] = torch.full(spec.shape, low, dtype=spec.dtype, device=device)
+            else:
+                acc[k] = spec.zero().to(device)
+        obs = {k: td.get(k) for k in plan["obs_keys"]}
+        reach = live & (next_delay == self.s)
+        return dict(
+            chunk=chunk, delay=delay, next_delay=next_delay, continuation=continuation, live=live, acc=acc,
+            count=torch.zeros(batch, dtype=torch.long, device=device), last_obs=obs, obs_minus=dict(obs),
+            captured=reach, batch=batch,
+        )
+
+    def _finalize(self, state: dict) -> TensorDictBase:
+        plan = self._plan()
+        batch = state["batch"]
+        out = TensorDict({}, batch_size=batch, device=state["chunk"].device)
+        count = state["count"]
+        for k, mode in plan["modes"].items():
+            value = state["acc"][k]
+            if mode == "mean":
+                value = value / _bcast(count.clamp_min(1), value).to(value.dtype)
+            elif mode == "max":
+                value = torch.where(_bcast(count > 0, value), value, torch.zeros_like(value))
+            out.set(k, value)
+        last = state["last_obs"]
+        captured = state["captured"]
+        minus = {k: torch.where(_bcast(captured, v), v, last[k]) for k, v in state["obs_minus"].items()}
+        for k in plan["obs_keys"]:
+            out.set(k, last[k])
+        out.set(keys.OBS_MINUS, self._pack_obs(minus, batch))
+        out.set(keys.OBS_PLUS, self._pack_obs(last, batch))
+        out.set(keys.PREFIX, self.form_prefix(state["continuation"], state["next_delay"]))
+        out.set(keys.DELAY, state["next_delay"].clone())
+        out.set(keys.PREV_CHUNK, self.form_prev_chunk(state["chunk"], state["delay"], state["next_delay"]))
+        out.set(EXECUTED_STEPS, count.clone())
+        self._delay = state["next_delay"].clone()
+        return out
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        parent = self.parent
+        plan = self._plan()
+        state = self._init_state(tensordict)
+        batch = state["batch"]
+        action_key = plan["action_key"]
+        td = tensordict.exclude("next")
+        live = state["live"]
+        # steps 0 .. s-2 run here; the last one is run by the TransformedEnv itself so that
+        # transforms after this one see a regular step (as in TorchRL's MultiAction)
+        for k in range(self.s - 1):
+            if not bool(live.any()):
+                break
+            td.set(action_key, state["continuation"][..., k, :])
+            td.set("_step", live.clone())
+            td = parent.step(td)
+            nxt = td.get("next")
+            self._accumulate(state, nxt, live)
+            live = live & ~self._done(nxt, batch)
+            td = parent.step_mdp(td)
+        td.set(action_key, state["continuation"][..., self.s - 1, :])
+        state["live"] = live
+        if bool(live.any()):
+            self._pending = state
+            td.set("_step", live.clone())
+            return td
+        # every env ended inside the chunk: the env skips the last step and copies the
+        # outputs from the root of this tensordict
+        self._pending = None
+        out = self._finalize(state)
+        roots = {k if isinstance(k, str) else k[0] for k in out.keys(True, True)}
+        td = td.exclude(*roots)
+        td.update(out)
+        td.set("_step", live.clone())
+        return td
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        state = self._pending
+        if state is None:
+            raise RuntimeError("DelayTransform._step called without a pending macro-step")
+        self._pending = None
+        if next_tensordict.batch_size != state["batch"]:
+            raise RuntimeError(
+                f"DelayTransform needs the full batch at the last inner step (a batch-locked env); got "
+                f"{tuple(next_tensordict.batch_size)} for a batch of {tuple(state['batch'])}"
+            )
+        self._accumulate(state, next_tensordict, state["live"])
+        out = self._finalize(state)
+        roots = {k if isinstance(k, str) else k[0] for k in out.keys(True, True)}
+        next_tensordict = next_tensordict.exclude(*roots)
+        next_tensordict.update(out)
+        return next_tensordict
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(strategy={self.strategy!r}, s={self.s}, H={self.H})"

@@ -1,0 +1,187 @@
+"""A small deterministic batched env for tests: the integrator ``o_{t+1} = o_t + a_t``.
+
+:class:`IntegratorEnv` is a batch-locked TorchRL env with ``batch_size [N]`` that
+supports per-env partial resets and the ``"_step"`` partial-step mask (envs with
+``_step = False`` are left untouched). Per step it writes the entries the embedded
+robot env writes (so the delay transform's aggregation can be tested):
+
+* ``"observation"`` ``[N, A]``: ``o_{t+1} = o_t + a_t`` (plus a kick at the event step);
+* ``"reward"`` ``[N, 1]``: ``-sum_j |o_{t+1, j}|``;
+* ``"success"`` ``[N, 1]`` bool: ``max_j |o_{t+1, j}| <= success_tol``; terminates the
+  episode when ``terminate_on_success``;
+* ``"terminated"`` also fires when ``max_j |o_{t+1, j}| >= fail_bound`` (a failure);
+  ``"truncated"`` after ``max_steps`` steps;
+* ``("info", "seam")`` ``[N, 1]`` float: ``max_j |a_t - a_{t-1}|`` (0 on the first step);
+  ``("info", "seam_violation")`` bool: ``seam > seam_tol``;
+  ``("info", "event")`` bool: the per-episode event fired at this step (its step is
+  drawn at reset); ``("info", "failure")`` bool: the failure bound was crossed;
+* ``"step_count"`` ``[N, 1]`` long.
+
+Initial states, event steps and event kicks are drawn at reset from the env's own
+seeded generator for all ``N`` envs (masked by the reset mask), so a fixed seed fixes
+the initial states and event sequences whatever the actor does.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded, Categorical
+from torchrl.envs import EnvBase
+
+__all__ = ["IntegratorEnv"]
+
+
+class IntegratorEnv(EnvBase):
+    """Batched integrator ``o_{t+1} = o_t + a_t`` with episode ends and events (test env).
+
+    Args:
+        num_envs: batch size ``N``.
+        action_dim: ``A`` (observation and action dimension).
+
+    Keyword Args:
+        max_steps: truncation after this many steps.
+        init_scale: initial states are uniform in ``[-init_scale, init_scale]^A``.
+        success_tol: success when ``max |o| <= success_tol``.
+        terminate_on_success: end the episode at success.
+        fail_bound: terminate (failure) when ``max |o| >= fail_bound``.
+        event_kick: magnitude of the state kick at the event step (0 disables kicks;
+            the event still fires).
+        seam_tol: threshold of ``("info", "seam_violation")``.
+        action_bound: actions are bounded in ``[-action_bound, action_bound]``.
+        seed: seed of the env's generator.
+
+    Example:
+        >>> env = IntegratorEnv(2, 1, max_steps=3, init_scale=0.0, seed=0)
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([[0.5], [-1.0]])
+        >>> out = env.step(td)["next"]
+        >>> out["observation"].squeeze(-1).tolist(), out["reward"].squeeze(-1).tolist()
+        ([0.5, -1.0], [-0.5, -1.0])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 4,
+        action_dim: int = 2,
+        *,
+        max_steps: int = 20,
+        init_scale: float = 1.0,
+        success_tol: float = 0.05,
+        terminate_on_success: bool = True,
+        fail_bound: float = 10.0,
+        event_kick: float = 0.0,
+        seam_tol: float = 0.5,
+        action_bound: float = 2.0,
+        seed: int = 0,
+        device=None,
+    ):
+        for name, value in (("num_envs", num_envs), ("action_dim", action_dim), ("max_steps", max_steps)):
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name, value in (("init_scale", init_scale), ("success_tol", success_tol), ("event_kick", event_kick),
+                            ("seam_tol", seam_tol)):
+            if not value >= 0:
+                raise ValueError(f"{name} must be >= 0, got {value!r}")
+        if not fail_bound > 0 or not action_bound > 0:
+            raise ValueError(f"fail_bound and action_bound must be > 0, got {fail_bound!r}, {action_bound!r}")
+        super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
+        self.num_envs, self.action_dim, self.max_steps = int(num_envs), int(action_dim), int(max_steps)
+        self.init_scale, self.success_tol, self.fail_bound = float(init_scale), float(success_tol), float(fail_bound)
+        self.terminate_on_success, self.event_kick, self.seam_tol = bool(terminate_on_success), float(event_kick), float(seam_tol)
+        n, a = self.num_envs, self.action_dim
+        flag = lambda: Categorical(2, shape=(n, 1), dtype=torch.bool)  # noqa: E731
+        self.observation_spec = Composite(
+            observation=Unbounded((n, a)),
+            success=flag(),
+            step_count=Unbounded((n, 1), dtype=torch.long),
+            info=Composite(
+                seam=Unbounded((n, 1)),
+                seam_violation=flag(),
+                event=flag(),
+                failure=flag(),
+                shape=(n,),
+            ),
+            shape=(n,),
+        )
+        self.action_spec = Bounded(-action_bound, action_bound, shape=(n, a))
+        self.reward_spec = Unbounded((n, 1))
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,))
+        self.state = torch.zeros(n, a)
+        self.last_action = torch.zeros(n, a)
+        self.steps = torch.zeros(n, 1, dtype=torch.long)
+        self.event_step = torch.zeros(n, 1, dtype=torch.long)
+        self.kick = torch.zeros(n, a)
+        self.done_state = torch.zeros(n, 1, dtype=torch.bool)
+        self._generator = torch.Generator()
+        self._set_seed(seed)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(0 if seed is None else int(seed))
+
+    def _flags(self) -> dict:
+        n = self.num_envs
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        return {"success": false.clone(), "info": {"seam": torch.zeros(n, 1), "seam_violation": false.clone(),
+                                                   "event": false.clone(), "failure": false.clone()}}
+
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        n, a = self.num_envs, self.action_dim
+        mask = torch.ones(n, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n)
+        # draw for every env so the stream does not depend on which envs reset
+        init = (torch.rand(n, a, generator=self._generator) * 2 - 1) * self.init_scale
+        event_step = torch.randint(1, self.max_steps + 1, (n, 1), generator=self._generator)
+        kick = (torch.rand(n, a, generator=self._generator) * 2 - 1) * self.event_kick
+        m = mask[:, None]
+        self.state = torch.where(m, init, self.state)
+        self.last_action = torch.where(m, torch.zeros(n, a), self.last_action)
+        self.steps = torch.where(m, torch.zeros_like(self.steps), self.steps)
+        self.event_step = torch.where(m, event_step, self.event_step)
+        self.kick = torch.where(m, kick, self.kick)
+        self.done_state = self.done_state & ~m
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        return TensorDict(
+            {"observation": self.state.clone(), "step_count": self.steps.clone(), **self._flags(),
+             "done": self.done_state.clone(), "terminated": self.done_state.clone(), "truncated": false},
+            batch_size=self.batch_size,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = self.num_envs
+        live = tensordict.get("_step", None)
+        live = torch.ones(n, dtype=torch.bool) if live is None else live.reshape(n)
+        m = live[:, None]
+        action = tensordict.get("action").to(self.state.dtype)
+        steps = self.steps + 1
+        event = steps == self.event_step
+        state = self.state + action + torch.where(event, self.kick, torch.zeros_like(self.kick))
+        seam = torch.where(steps > 1, (action - self.last_action).abs().amax(-1, keepdim=True), torch.zeros(n, 1))
+        size = state.abs().amax(-1, keepdim=True)
+        success = size <= self.success_tol
+        failure = size >= self.fail_bound
+        terminated = failure | (success & self.terminate_on_success)
+        truncated = (steps >= self.max_steps) & ~terminated
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        # envs outside the partial-step mask keep their state and report nothing new
+        self.state = torch.where(m, state, self.state)
+        self.last_action = torch.where(m, action, self.last_action)
+        self.steps = torch.where(m, steps, self.steps)
+        done = terminated | truncated
+        self.done_state = torch.where(m, done, self.done_state)
+        return TensorDict(
+            {
+                "observation": self.state.clone(),
+                "reward": torch.where(m, -state.abs().sum(-1, keepdim=True), torch.zeros(n, 1)),
+                "step_count": self.steps.clone(),
+                "success": success & m,
+                "info": {"seam": torch.where(m, seam, torch.zeros(n, 1)), "seam_violation": (seam > self.seam_tol) & m,
+                         "event": event & m, "failure": failure & m},
+                "done": torch.where(m, done, self.done_state),
+                "terminated": torch.where(m, terminated, self.done_state),
+                "truncated": torch.where(m, truncated, false),
+            },
+            batch_size=self.batch_size,
+        )

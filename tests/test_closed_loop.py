@@ -1,0 +1,131 @@
+"""Closed-loop evaluation against a hand-written per-episode tally (paper Sec. 4.2)."""
+import math
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+
+from rfd_torchrl import keys
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
+from rfd_torchrl.envs.latency import RandomDelay
+from rfd_torchrl.envs.testing import IntegratorEnv
+from rfd_torchrl.eval.closed_loop import evaluate
+from rfd_torchrl.eval.stats import mean_sem, wilson_interval
+
+E, A, H, S = 12, 2, 6, 3
+ENV_KW = dict(max_steps=12, init_scale=1.0, success_tol=0.08, fail_bound=1.3, event_kick=0.5, seam_tol=0.05)
+
+
+def factory(n):
+    return IntegratorEnv(n, A, **ENV_KW)
+
+
+class Gain:
+    """A generator: a constant chunk ``-g * o- / s`` (reads only o-)."""
+
+    def __init__(self, g, key=keys.OBS_MINUS):
+        self.g, self.key, self.first = g, key, None
+
+    def __call__(self, td):
+        obs = td[self.key]
+        if self.first is None:
+            self.first = obs.clone()
+        return td.set(keys.ACTION_CHUNK, (-self.g * obs / S).unsqueeze(-2).expand(*obs.shape[:-1], H, A).clone())
+
+
+def reference(actor, delay, seed, n_macro=40):
+    base = factory(E)
+    base.set_seed(seed)
+    env = TransformedEnv(base, DelayTransform(delay, s=S, H=H, seed=seed))
+    nxt = env.rollout(n_macro, actor, break_when_any_done=False)["next"]
+    out = {"success": [], "ret": [], "length": [], "seam": [], "seam_max": [], "viol": [], "event": 0.0, "failure": 0.0,
+           "handoffs": 0}
+    for i in range(E):
+        ret = length = viol = 0.0
+        succ = False
+        seams = []
+        for m in range(n_macro):
+            ret += float(nxt["reward"][i, m, 0])
+            length += int(nxt[EXECUTED_STEPS][i, m])
+            succ = succ or bool(nxt["success"][i, m, 0])
+            seams.append(float(nxt["info", "seam"][i, m, 0]))
+            viol += float(nxt["info", "seam_violation"][i, m, 0])
+            out["event"] += float(nxt["info", "event"][i, m, 0])
+            out["failure"] += float(nxt["info", "failure"][i, m, 0])
+            if nxt["done"][i, m, 0]:
+                break
+        else:
+            raise AssertionError("episode did not end in the reference horizon")
+        out["handoffs"] += len(seams)
+        for k, v in (("success", succ), ("ret", ret), ("length", length), ("seam", sum(seams)),
+                     ("seam_max", max(seams)), ("viol", viol)):
+            out[k].append(v)
+    return out
+
+
+@pytest.mark.parametrize("delay", [0, 2, RandomDelay(DelayDistribution.uniform(3))])
+def test_evaluate_matches_reference(delay):
+    ref = reference(Gain(1.0), delay, seed=7)
+    res = evaluate(factory, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False)
+    k = sum(ref["success"])
+    assert res.success_rate == k / E
+    assert res.success_ci == wilson_interval(k, E)
+    assert math.isclose(res.mean_return, sum(ref["ret"]) / E, rel_tol=1e-5)
+    assert math.isclose(res.mean_length, sum(ref["length"]) / E, rel_tol=1e-6)
+    assert math.isclose(res.seam_mean, sum(ref["seam"]) / ref["handoffs"], rel_tol=1e-5)
+    assert math.isclose(res.seam_max, max(ref["seam_max"]), rel_tol=1e-5)
+    assert math.isclose(res.seam_violation_rate, sum(ref["viol"]) / ref["handoffs"], rel_tol=1e-6)
+    assert res.event_counts["info/event"] == ref["event"]
+    assert res.event_counts["info/failure"] == ref["failure"]
+    assert res.unfinished == 0
+    # the scenario is not degenerate: episodes end inside a chunk, and with a delay the
+    # stale o- makes some episodes fail (synchronous execution solves all of them)
+    assert k == E if delay == 0 else 0 < k < E
+    assert any(length % S for length in ref["length"])
+
+
+def test_shared_initial_states_and_events_across_methods_and_delays():
+    """Same seed => same o_0 for every method/delay, and the same event sequence when episodes run equally long."""
+    firsts, events = [], []
+    for actor, delay in ((Gain(1.0), 0), (Gain(0.5), 2), (Gain(1.0, key=keys.OBS_PLUS), 0)):
+        evaluate(factory, actor, episodes=E, delay=delay, s=S, H=H, seed=3, progress=False)
+        firsts.append(actor.first)
+    for f in firsts[1:]:
+        torch.testing.assert_close(f, firsts[0])
+    for delay in (0, 1, 3):
+        still = Gain(0.0)
+        kw = dict(ENV_KW, success_tol=0.0, fail_bound=100.0)
+        res = evaluate(lambda n: IntegratorEnv(n, A, **kw), still, episodes=E, delay=delay, s=S, H=H, seed=3,
+                       progress=False)
+        events.append(res.event_counts["info/event"])
+        assert res.mean_length == ENV_KW["max_steps"]
+    assert events == [E] * 3  # each episode's single event fires exactly once
+    other = evaluate(factory, Gain(1.0), episodes=E, delay=0, s=S, H=H, seed=4, progress=False)
+    assert other.per_episode["ret"].tolist() != evaluate(
+        factory, Gain(1.0), episodes=E, delay=0, s=S, H=H, seed=3, progress=False).per_episode["ret"].tolist()
+
+
+def test_determinism_and_validation():
+    a = evaluate(factory, Gain(1.0), episodes=E, delay=RandomDelay(DelayDistribution.uniform(3)), s=S, H=H, seed=1,
+                 progress=False)
+    b = evaluate(factory, Gain(1.0), episodes=E, delay=RandomDelay(DelayDistribution.uniform(3)), s=S, H=H, seed=1,
+                 progress=False)
+    assert a.as_dict() == b.as_dict()
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate(factory, Gain(1.0), episodes=0, delay=0, s=S, H=H)
+    with pytest.raises(ValueError, match=r"\[5\]"):
+        evaluate(factory(4), Gain(1.0), episodes=5, delay=0, s=S, H=H)
+
+
+def test_wilson_and_mean_sem():
+    # closed form checked by hand: n = 4, k = 2, z = 1.96
+    z, n, p = 1.96, 4, 0.5
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    assert wilson_interval(2, 4) == pytest.approx((c - h, c + h))
+    lo, hi = wilson_interval(10, 10)
+    assert hi == 1.0 and 0.69 < lo < 0.73  # 0.7225 for 10/10
+    with pytest.raises(ValueError, match="11"):
+        wilson_interval(11, 10)
+    assert mean_sem([2.0, 4.0]) == pytest.approx((3.0, 1.0))

@@ -1,0 +1,262 @@
+"""DelayTransform against a hand-written control-rate loop (method.md, Execution timeline)."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rfd_torchrl import keys
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
+from rfd_torchrl.envs.latency import FixedDelay, RandomDelay, TraceDelay
+from rfd_torchrl.envs.testing import IntegratorEnv
+
+N, A = 4, 2
+ENV_KW = dict(max_steps=11, init_scale=1.0, fail_bound=2.5, success_tol=0.02, event_kick=0.3, seed=3)
+
+
+class LoggedEnv(IntegratorEnv):
+    """Records the actions the base env actually executes, per env."""
+
+    def __init__(self, *args, perturb_at=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.log = [[] for _ in range(self.num_envs)]
+        self.perturb_at = perturb_at  # global inner-step index at which the state is kicked
+
+    def _step(self, td):
+        live = td.get("_step", torch.ones(self.num_envs, dtype=torch.bool)).reshape(-1)
+        for i in range(self.num_envs):
+            if live[i]:
+                self.log[i].append(td["action"][i].clone())
+        out = super()._step(td)
+        if self.perturb_at is not None and self.steps[0, 0] == self.perturb_at:
+            self.state = self.state + 5.0
+            out["observation"] = self.state.clone()
+        return out
+
+
+def actor_fn(o_minus, prefix, delay, prev):
+    """A deterministic generator reading only the generator keys."""
+    h = torch.arange(H_DEFAULT, dtype=torch.float32)[:, None]
+    base = 0.25 * o_minus.unsqueeze(-2) + 0.15 * torch.cos(h + o_minus.sum(-1, keepdim=True).unsqueeze(-1))
+    return base + 0.1 * prefix.mean(-2, keepdim=True) + 0.05 * prev.mean(-2, keepdim=True) + 0.01 * delay[:, None, None]
+
+
+H_DEFAULT = 8
+
+
+def policy(td):
+    td.set(keys.ACTION_CHUNK, actor_fn(td[keys.OBS_MINUS], td[keys.PREFIX], td[keys.DELAY].float(), td[keys.PREV_CHUNK]))
+    return td
+
+
+def reference(strategy, s, H, seed, n_macro, perturb_at=None):
+    """Hand-written loop: per env, run s-d' actions, record o-, run d' more, record o+."""
+    env = LoggedEnv(N, A, perturb_at=perturb_at, **ENV_KW)
+    td = env.reset()
+    gen = torch.Generator().manual_seed(seed)
+    W = max(strategy.max_delay, 1)
+    obs = td["observation"].clone()
+    d = [0] * N
+    o_minus, prefix, prev, delay = obs.clone(), torch.zeros(N, W, A), torch.zeros(N, H, A), torch.zeros(N, dtype=torch.long)
+    recs = []
+    for _ in range(n_macro):
+        chunk = actor_fn(o_minus, prefix, delay.float(), prev)
+        dn = strategy.sample((N,), gen)
+        ended = [False] * N
+        count = [0] * N
+        rew = torch.zeros(N)
+        om = obs.clone()
+        captured = [int(dn[i]) == s for i in range(N)]
+        seam, event, success = torch.zeros(N), [False] * N, [False] * N
+        done_flags = torch.zeros(N, 3, dtype=torch.bool)
+        for k in range(s):
+            live = torch.tensor([not e for e in ended])
+            if not live.any():
+                break
+            act = torch.stack([chunk[i, d[i] + k] for i in range(N)])
+            nxt = env.step(TensorDict({"action": act, "_step": live}, [N]))["next"]
+            for i in range(N):
+                if not live[i]:
+                    continue
+                count[i] += 1
+                rew[i] += nxt["reward"][i, 0]
+                seam[i] += nxt["info", "seam"][i, 0]
+                event[i] |= bool(nxt["info", "event"][i, 0])
+                success[i] |= bool(nxt["success"][i, 0])
+                obs[i] = nxt["observation"][i]
+                if count[i] == s - int(dn[i]):
+                    om[i], captured[i] = obs[i], True
+                if nxt["done"][i, 0]:
+                    ended[i] = True
+                    done_flags[i] = torch.stack([nxt["done"][i, 0], nxt["terminated"][i, 0], nxt["truncated"][i, 0]])
+        P = torch.zeros(N, W, A)
+        Y = torch.zeros(N, H, A)
+        for i in range(N):
+            if not captured[i]:
+                om[i] = obs[i]
+            U = chunk[i, d[i]:d[i] + s]
+            for j in range(W):
+                P[i, j] = U[s - int(dn[i]) + j] if j < dn[i] else U[s - 1]
+            for j in range(H):
+                Y[i, j] = chunk[i, min(d[i] + s - int(dn[i]) + j, H - 1)]
+        recs.append(dict(o_minus=om.clone(), o_plus=obs.clone(), prefix=P, prev=Y, delay=dn.clone(), reward=rew,
+                         done=done_flags, count=torch.tensor(count), seam=seam, event=torch.tensor(event),
+                         success=torch.tensor(success)))
+        mask = torch.tensor(ended)
+        o_minus, prefix, prev, delay = om.clone(), P.clone(), Y.clone(), dn.clone()
+        d = [int(x) for x in dn]
+        if mask.any():
+            obs = torch.where(mask[:, None], env.reset(TensorDict({"_reset": mask[:, None]}, [N]))["observation"], obs)
+            for i in range(N):
+                if mask[i]:
+                    d[i] = 0
+                    o_minus[i], prefix[i], prev[i], delay[i] = obs[i], 0.0, 0.0, 0
+    return recs, env.log
+
+
+def transformed(strategy, s, H, seed, n_macro, perturb_at=None):
+    base = LoggedEnv(N, A, perturb_at=perturb_at, **ENV_KW)
+    env = TransformedEnv(base, DelayTransform(strategy, s=s, H=H, seed=seed))
+    return env.rollout(n_macro, policy, break_when_any_done=False), base.log
+
+
+CASES = [(3, 0, "fixed"), (3, 2, "fixed"), (4, 4, "fixed"), (1, 1, "fixed"), (4, 3, "random"), (3, 2, "trace")]
+
+
+def make_strategy(kind, d):
+    if kind == "fixed":
+        return FixedDelay(d)
+    if kind == "random":
+        return RandomDelay(DelayDistribution.uniform(d))
+    return TraceDelay([d, 0, 1, d, 2][: 5])
+
+
+@pytest.mark.parametrize("s,d,kind", CASES)
+def test_matches_reference_loop(s, d, kind):
+    n_macro = 14
+    recs, ref_log = reference(make_strategy(kind, d), s, H_DEFAULT, 5, n_macro)
+    roll, log = transformed(make_strategy(kind, d), s, H_DEFAULT, 5, n_macro)
+    nxt = roll["next"]
+    for m, r in enumerate(recs):
+        torch.testing.assert_close(nxt[keys.OBS_MINUS][:, m], r["o_minus"])
+        torch.testing.assert_close(nxt[keys.OBS_PLUS][:, m], r["o_plus"])
+        torch.testing.assert_close(nxt["observation"][:, m], r["o_plus"])
+        torch.testing.assert_close(nxt[keys.PREFIX][:, m], r["prefix"])
+        torch.testing.assert_close(nxt[keys.PREV_CHUNK][:, m], r["prev"])
+        assert nxt[keys.DELAY][:, m].tolist() == r["delay"].tolist()
+        assert nxt[EXECUTED_STEPS][:, m].tolist() == r["count"].tolist()
+        torch.testing.assert_close(nxt["reward"][:, m, 0], r["reward"])
+        torch.testing.assert_close(nxt["info", "seam"][:, m, 0], r["seam"])
+        assert nxt["info", "event"][:, m, 0].tolist() == r["event"].tolist()
+        assert nxt["success"][:, m, 0].tolist() == r["success"].tolist()
+        got = torch.stack([nxt["done"][:, m, 0], nxt["terminated"][:, m, 0], nxt["truncated"][:, m, 0]], -1)
+        assert got.tolist() == r["done"].tolist()
+    for i in range(N):
+        assert len(log[i]) == len(ref_log[i])
+        torch.testing.assert_close(torch.stack(log[i]), torch.stack(ref_log[i]))
+    # the scenario really has episodes ending inside a chunk, at different times per env
+    short = (nxt[EXECUTED_STEPS] < s) & nxt["done"].squeeze(-1)
+    assert short.any() or s == 1
+    assert (nxt["done"].squeeze(-1) != nxt["done"].squeeze(-1)[:1]).any()
+
+
+def test_first_chunk_after_reset_is_synchronous():
+    env = TransformedEnv(IntegratorEnv(N, A, **dict(ENV_KW, event_kick=0.0)), DelayTransform(2, s=3, H=6, neutral_action=torch.ones(A)))
+    td = env.reset()
+    assert td[keys.DELAY].tolist() == [0] * N
+    torch.testing.assert_close(td[keys.OBS_MINUS], td["observation"])
+    torch.testing.assert_close(td[keys.OBS_PLUS], td["observation"])
+    torch.testing.assert_close(td[keys.PREFIX], torch.ones(N, 2, A))
+    chunk = 0.01 * torch.arange(6.0)[None, :, None].expand(N, 6, A)
+    td[keys.ACTION_CHUNK] = chunk
+    out = env.step(td)["next"]
+    torch.testing.assert_close(out["observation"], td["observation"] + chunk[:, 0:3].sum(1))
+    # o- after s - d' = 1 step; P' = U[1:3]
+    torch.testing.assert_close(out[keys.OBS_MINUS], td["observation"] + chunk[:, 0])
+    torch.testing.assert_close(out[keys.PREFIX], chunk[:, 1:3])
+
+
+def test_oplus_never_reaches_generator_inputs():
+    """A kick between o- and o+ (inner step 3 of 4, d = 2) changes o+ but no generator input."""
+    s, d, H = 4, 2, 8
+    clean, _ = transformed(FixedDelay(d), s, H, 0, 1)
+    kicked, _ = transformed(FixedDelay(d), s, H, 0, 1, perturb_at=3)
+    a, b = clean["next"], kicked["next"]
+    assert not torch.allclose(a[keys.OBS_PLUS], b[keys.OBS_PLUS])
+    for key in (keys.OBS_MINUS, keys.PREFIX, keys.DELAY, keys.PREV_CHUNK):
+        torch.testing.assert_close(a[key], b[key])
+    # hence the next chunk, computed from those keys only, is unchanged as well
+    ga = actor_fn(a[keys.OBS_MINUS], a[keys.PREFIX], a[keys.DELAY].float(), a[keys.PREV_CHUNK])
+    gb = actor_fn(b[keys.OBS_MINUS], b[keys.PREFIX], b[keys.DELAY].float(), b[keys.PREV_CHUNK])
+    torch.testing.assert_close(ga, gb)
+    # a kick before o- (step 1) does change o-
+    early, _ = transformed(FixedDelay(d), s, H, 0, 1, perturb_at=1)
+    assert not torch.allclose(early["next"][keys.OBS_MINUS], a[keys.OBS_MINUS])
+
+
+def test_partial_reset_keeps_other_envs():
+    base = IntegratorEnv(N, A, **ENV_KW)
+    env = TransformedEnv(base, DelayTransform(1, s=2, H=4))
+    td = env.reset()
+    td[keys.ACTION_CHUNK] = torch.full((N, 4, A), 0.1)
+    td = env.step(td)["next"]
+    before = td.clone()
+    td["_reset"] = torch.tensor([True, False, True, False])[:, None]
+    out = env.reset(td)
+    for i in range(N):
+        if i in (1, 3):
+            torch.testing.assert_close(out[keys.OBS_MINUS][i], before[keys.OBS_MINUS][i])
+            assert int(out[keys.DELAY][i]) == 1
+        else:
+            assert int(out[keys.DELAY][i]) == 0
+            torch.testing.assert_close(out[keys.OBS_MINUS][i], out["observation"][i])
+    assert env.transform._delay.tolist() == [0, 1, 0, 1]
+
+
+def _sub_env():
+    return TransformedEnv(IntegratorEnv(1, A, max_steps=5), DelayTransform(RandomDelay(DelayDistribution.uniform(2)), s=3, H=6))
+
+
+def test_check_env_specs_plain_serial_parallel():
+    check_env_specs(TransformedEnv(IntegratorEnv(N, A, max_steps=5), DelayTransform(2, s=3, H=5)))
+    check_env_specs(SerialEnv(2, _sub_env))
+    check_env_specs(TransformedEnv(SerialEnv(2, lambda: IntegratorEnv(1, A, max_steps=5)), DelayTransform(0, s=2, H=2)))
+    penv = ParallelEnv(2, _sub_env, mp_start_method="fork")
+    try:
+        check_env_specs(penv)
+        roll = penv.rollout(6, lambda td: td.set(keys.ACTION_CHUNK, torch.full((2, 1, 6, A), 0.1)),
+                            break_when_any_done=False)
+        assert roll["next", EXECUTED_STEPS].shape == (2, 1, 6)
+    finally:
+        penv.close()
+
+
+def test_determinism_under_seed():
+    def run(seed):
+        env = TransformedEnv(IntegratorEnv(N, A, **ENV_KW), DelayTransform(RandomDelay(DelayDistribution.uniform(3)), s=4, H=8, seed=seed))
+        return env.rollout(10, policy, break_when_any_done=False)
+    a, b, c = run(1), run(1), run(2)
+    assert (a == b).all()
+    assert not torch.equal(a["next", keys.DELAY], c["next", keys.DELAY])
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(delay=3, s=2, H=8), "0 <= d <= s"),
+    (dict(delay=2, s=3, H=4), "s \\+ d_max <= H"),
+    (dict(delay=0, s=0, H=4), "s must be"),
+    (dict(delay=-1, s=2, H=4), "delay must be"),
+    (dict(delay="x", s=2, H=4), "DelayStrategy"),
+])
+def test_validation(kwargs, match):
+    with pytest.raises((ValueError, TypeError), match=match):
+        DelayTransform(kwargs.pop("delay"), **kwargs)
+
+
+def test_trace_delay_seconds_and_errors():
+    t = TraceDelay([0.0, 0.021, 0.06], control_period=0.02)
+    assert t.trace.tolist() == [0, 2, 3] and t.max_delay == 3
+    with pytest.raises(ValueError, match="integer control steps"):
+        TraceDelay([0.5])
+    with pytest.raises(ValueError, match="-1"):
+        TraceDelay([1, -1])

@@ -1,0 +1,438 @@
+"""Demonstration recording (rfd_torchrl.data.demos) and handoff sampling (rfd_torchrl.data.handoff)."""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from rfd_torchrl import keys
+from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
+from rfd_torchrl.data.handoff import HandoffSampler
+from rfd_torchrl.delays import DelayDistribution
+
+
+# ----------------------------------------------------------------------------------------
+# A tiny deterministic batched env: env i's k-th episode (k = 0, 1, ...) lasts
+# L(i, k) = 2 + (i + k + offset) % 3 steps, with offset = seed % 3 (0 before set_seed).
+# Observation [i, step, k]; "success" is True on the last step of even episodes.
+def episode_length(i: int, k: int, offset: int) -> int:
+    return 2 + (i + k + offset) % 3
+
+
+class CountingEnv(EnvBase):
+    def __init__(self, n: int, length_fn=episode_length):
+        super().__init__(batch_size=[n])
+        self.n = n
+        self.length_fn = length_fn
+        self.offset = 0
+        self.observation_spec = Composite(
+            observation=Unbounded((n, 3)), success=Categorical(2, (n, 1), dtype=torch.bool), shape=(n,)
+        )
+        self.action_spec = Unbounded((n, 2))
+        self.reward_spec = Unbounded((n, 1))
+        self.full_done_spec = Composite(
+            done=Categorical(2, (n, 1), dtype=torch.bool),
+            terminated=Categorical(2, (n, 1), dtype=torch.bool),
+            shape=(n,),
+        )
+        self.steps = torch.zeros(n, dtype=torch.long)
+        self.episodes = torch.full((n,), -1, dtype=torch.long)
+
+    def _length(self) -> torch.Tensor:
+        return torch.tensor([self.length_fn(i, int(k), self.offset) for i, k in enumerate(self.episodes)])
+
+    def _obs(self) -> torch.Tensor:
+        return torch.stack([torch.arange(self.n), self.steps, self.episodes], -1).float()
+
+    def _reset(self, td):
+        mask = torch.ones(self.n, dtype=torch.bool)
+        if td is not None and "_reset" in td.keys():
+            mask = td.get("_reset").reshape(self.n)
+        self.episodes = torch.where(mask, self.episodes + 1, self.episodes)
+        self.steps = torch.where(mask, 0, self.steps)
+        zeros = torch.zeros(self.n, 1, dtype=torch.bool)
+        return TensorDict(
+            {"observation": self._obs(), "success": zeros, "done": zeros, "terminated": zeros.clone()},
+            batch_size=[self.n],
+        )
+
+    def _step(self, td):
+        self.steps = self.steps + 1
+        done = (self.steps >= self._length())[:, None]
+        success = done & (self.episodes % 2 == 0)[:, None]
+        return TensorDict(
+            {
+                "observation": self._obs(),
+                "reward": td.get("action")[:, :1].clone(),
+                "success": success,
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch_size=[self.n],
+        )
+
+    def _set_seed(self, seed):
+        self.offset = int(seed) % 3
+        return seed
+
+
+def demonstrator() -> TensorDictModule:
+    # a_t = [10 * step + env, episode]: every action tells where it came from.
+    def act(obs):
+        return torch.stack([10 * obs[:, 1] + obs[:, 0], obs[:, 2]], -1)
+
+    return TensorDictModule(act, in_keys=["observation"], out_keys=["action"])
+
+
+def reference_episodes(n_env: int, num: int, offset: int, max_steps: int = 10**9, length_fn=episode_length):
+    """(env, k, length, truncated) in finishing order (global step, then env index), by a plain loop."""
+    events = []
+    for i in range(n_env):
+        clock, k = 0, 0
+        while clock < 10 * num * max(1, min(max_steps, 10)):
+            natural = length_fn(i, k, offset)
+            length = min(natural, max_steps)
+            clock += length
+            events.append((clock, i, k, length, natural > max_steps))
+            k += 1
+    events.sort()
+    return [(i, k, length, trunc) for _, i, k, length, trunc in events[:num]]
+
+
+def check_against_reference(demos, ref):
+    assert demos.num_episodes == len(ref)
+    assert demos.lengths.tolist() == [r[2] for r in ref]
+    offset = 0
+    for e, (i, k, length, _) in enumerate(ref):
+        assert int(demos.starts[e]) == offset
+        offset += length
+        ep = demos.episode(e)
+        obs = ep["observation"]
+        assert obs[:, 0].tolist() == [float(i)] * length
+        assert obs[:, 1].tolist() == [float(t) for t in range(length)]
+        assert obs[:, 2].tolist() == [float(k)] * length
+        assert ep["action"].tolist() == [[10.0 * t + i, float(k)] for t in range(length)]
+        assert ep["episode"].tolist() == [e] * length
+        assert ep["step"].tolist() == list(range(length))
+
+
+# ----------------------------------------------------------------------------------------
+# Recording
+
+
+def test_record_matches_reference_loop_with_partial_resets():
+    env = CountingEnv(3)
+    demos = record_demonstrations(env, demonstrator(), 7, max_steps=50, extra_keys=["success"], progress=False)
+    ref = reference_episodes(3, 7, offset=0)
+    assert len(set(r[2] for r in ref)) > 1  # episodes of different lengths
+    check_against_reference(demos, ref)
+    assert not demos.is_memmap
+    # success: only the last step of an even episode.
+    for e, (i, k, length, _) in enumerate(ref):
+        expected = [False] * (length - 1) + [k % 2 == 0]
+        assert demos.episode(e)["success"].reshape(-1).tolist() == expected
+    assert demos.metadata["seed"] is None and demos.metadata["truncated_episodes"] == []
+
+
+def test_record_truncates_at_max_steps():
+    env = CountingEnv(2)
+    demos = record_demonstrations(env, demonstrator(), 6, max_steps=3, progress=False)
+    ref = reference_episodes(2, 6, offset=0, max_steps=3)
+    check_against_reference(demos, ref)
+    assert any(r[3] for r in ref)
+    assert demos.metadata["truncated_episodes"] == [e for e, r in enumerate(ref) if r[3]]
+
+
+def test_record_seed_is_applied_and_recorded(tmp_path):
+    demos = record_demonstrations(CountingEnv(2), demonstrator(), 5, max_steps=10, seed=4, progress=False)
+    check_against_reference(demos, reference_episodes(2, 5, offset=4 % 3))
+    assert demos.metadata["seed"] == 4
+    again = record_demonstrations(CountingEnv(2), demonstrator(), 5, max_steps=10, seed=4, progress=False)
+    assert torch.equal(again.data["action"], demos.data["action"])
+
+
+def test_record_memmap_storage_and_save_load_roundtrip(tmp_path):
+    storage = tmp_path / "scratch"
+    demos = record_demonstrations(
+        CountingEnv(3), demonstrator(), 5, max_steps=8, storage_dir=storage, seed=1, progress=False
+    )
+    assert demos.is_memmap
+    assert any(name.endswith(".memmap") for name in os.listdir(storage))
+    check_against_reference(demos, reference_episodes(3, 5, offset=1))
+
+    path = tmp_path / "sets" / "demo"
+    demos.save(path)
+    assert sorted(os.listdir(path)) == ["data", "index.pt", "meta.json"]
+    assert [p for p in os.listdir(path.parent) if p != "demo"] == []  # no temporary left behind
+    back = Demonstrations.load(path)
+    assert back.is_memmap and back.metadata["seed"] == 1
+    assert torch.equal(back.starts, demos.starts) and torch.equal(back.lengths, demos.lengths)
+    assert (back.data == demos.data).all()
+    assert back.obs_keys == demos.obs_keys and back.action_key == demos.action_key
+
+    with pytest.raises(FileExistsError, match="already exists"):
+        demos.save(path)
+    with pytest.raises(ValueError, match="loaded from"):
+        back.save(path, overwrite=True)
+    small = Demonstrations.from_episodes([demos.episode(0).clone()], metadata={"seed": 9})
+    small.save(path, overwrite=True)
+    assert Demonstrations.load(path).num_episodes == 1
+    assert Demonstrations.load(path).metadata == {"seed": 9}
+    assert sorted(os.listdir(path.parent)) == ["demo"]
+
+
+def test_record_rejects_bad_arguments(tmp_path):
+    env = CountingEnv(2)
+    with pytest.raises(ValueError, match="num_episodes.*0"):
+        record_demonstrations(env, demonstrator(), 0, max_steps=5, progress=False)
+    with pytest.raises(ValueError, match="max_steps.*-1"):
+        record_demonstrations(env, demonstrator(), 1, max_steps=-1, progress=False)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    with pytest.raises(ValueError, match="empty or absent"):
+        record_demonstrations(env, demonstrator(), 1, max_steps=5, storage_dir=tmp_path / "full", progress=False)
+
+
+def test_from_episodes_validation():
+    ep = TensorDict({"observation": torch.zeros(3, 2), "action": torch.zeros(3, 1)}, [3])
+    with pytest.raises(ValueError, match="at least one episode"):
+        Demonstrations.from_episodes([])
+    with pytest.raises(ValueError, match="batch size"):
+        Demonstrations.from_episodes([ep, TensorDict({}, [])])
+    with pytest.raises(ValueError, match="same entries"):
+        Demonstrations.from_episodes([ep, TensorDict({"observation": torch.zeros(2, 2)}, [2])])
+    with pytest.raises(KeyError, match="state"):
+        Demonstrations.from_episodes([ep], obs_keys="state")
+    demos = Demonstrations.from_episodes([ep, ep[:1]])
+    with pytest.raises(ValueError, match="contiguously"):
+        Demonstrations(demos.buffer, torch.tensor([0, 2]), torch.tensor([3, 1]))
+    with pytest.raises(ValueError, match="sum to 5"):
+        Demonstrations(demos.buffer, torch.tensor([0, 3]), torch.tensor([3, 2]))
+    with pytest.raises(IndexError, match="episode index 2"):
+        demos.episode(2)
+
+
+# ----------------------------------------------------------------------------------------
+# Handoff sampling
+
+LENGTHS = [6, 2, 1, 9, 4]
+H = 5
+
+
+def make_demos(lengths=LENGTHS, storage_dir=None) -> Demonstrations:
+    # a_t of episode e = [c, -c] with c = 100 e + t + 1 (never zero);  o_t = [e, t, 1].
+    eps = []
+    for e, n in enumerate(lengths):
+        t = torch.arange(n, dtype=torch.float32)
+        code = 100 * e + t + 1
+        eps.append(
+            TensorDict(
+                {"observation": torch.stack([torch.full_like(t, e), t, torch.ones_like(t)], -1),
+                 "action": torch.stack([code, -code], -1)},
+                [n],
+            )
+        )
+    return Demonstrations.from_episodes(eps, storage_dir=storage_dir)
+
+
+def reference_handoff(lengths, e, t, d, horizon, d_max):
+    """The expected tuple by plain indexing into the episode's own lists."""
+    acts = [[100.0 * e + j + 1, -(100.0 * e + j + 1)] for j in range(lengths[e])]
+    obs = [[float(e), float(j), 1.0] for j in range(lengths[e])]
+    last = lengths[e] - 1
+    chunk = [acts[min(t - d + i, last)] for i in range(horizon)]
+    pad = [t - d + i > last for i in range(horizon)]
+    if d > 0:
+        prefix = [acts[t - d + i] if i < d else acts[t - 1] for i in range(d_max)]
+    else:
+        prefix = [acts[t - 1] if t >= 1 else acts[t] for _ in range(d_max)]
+    return obs[t - d], obs[t], prefix, chunk, pad
+
+
+@pytest.mark.parametrize("memmap", [False, True])
+def test_gather_matches_reference_for_every_handoff(memmap, tmp_path):
+    demos = make_demos(storage_dir=tmp_path / "m" if memmap else None)
+    d_max = 3
+    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(d_max), batch_size=4, seed=0)
+    for d in range(d_max + 1):
+        pairs = [(e, t) for e, n in enumerate(LENGTHS) for t in range(d, n)]
+        e_idx, t_idx = sampler.valid_pairs(d)
+        assert list(zip(e_idx.tolist(), t_idx.tolist())) == pairs
+        batches = list(sampler.all_handoffs(d, batch_size=4))
+        assert [b.shape[0] for b in batches] == [4] * (len(pairs) // 4) + ([len(pairs) % 4] if len(pairs) % 4 else [])
+        td = torch.cat(batches, 0)
+        assert td[keys.PREFIX].shape == (len(pairs), d_max, 2)
+        assert td[keys.ACTION_CHUNK].shape == (len(pairs), H, 2)
+        assert td[keys.ACTION_IS_PAD].dtype == torch.bool and td[keys.DELAY].dtype == torch.long
+        for row, (e, t) in enumerate(pairs):
+            o_minus, o_plus, prefix, chunk, pad = reference_handoff(LENGTHS, e, t, d, H, d_max)
+            assert td[keys.OBS_MINUS][row].tolist() == o_minus
+            assert td[keys.OBS_PLUS][row].tolist() == o_plus
+            assert td[keys.OBSERVATION][row].tolist() == o_plus
+            assert td[keys.PREFIX][row].tolist() == prefix
+            assert td[keys.ACTION_CHUNK][row].tolist() == chunk
+            assert td[keys.ACTION_IS_PAD][row].tolist() == pad
+            assert (int(td["episode"][row]), int(td["step"][row]), int(td[keys.DELAY][row])) == (e, t, d)
+        # B_D[0:d] == P and padding repeats the last real action.
+        assert torch.equal(td[keys.ACTION_CHUNK][:, :d], td[keys.PREFIX][:, :d])
+        assert not (td[keys.ACTION_CHUNK] == 0).any() and not (td[keys.PREFIX] == 0).any()
+
+
+def test_padding_at_episode_end_hand_example():
+    demos = make_demos([3])
+    sampler = HandoffSampler(demos, horizon=4, delays=DelayDistribution.fixed(1), batch_size=1, seed=0)
+    td = sampler.gather(torch.tensor([0]), torch.tensor([2]), 1)
+    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [2.0, 3.0, 3.0, 3.0]  # a_1, a_2, then a_2 repeated
+    assert td[keys.ACTION_IS_PAD][0].tolist() == [False, False, True, True]
+    assert td[keys.PREFIX][0, :, 0].tolist() == [2.0]
+    # A single-step episode: everything after position 0 is padding with a_0 (not zeros).
+    demos = make_demos([1, 3])
+    sampler = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(0), batch_size=1, seed=0)
+    td = sampler.gather(torch.tensor([0]), torch.tensor([0]), 0)
+    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [1.0, 1.0, 1.0]
+    assert td[keys.ACTION_IS_PAD][0].tolist() == [False, True, True]
+    td = sampler.gather(torch.tensor([1]), torch.tensor([2]), 0)
+    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [103.0, 103.0, 103.0]
+    assert td[keys.PREFIX].shape == (1, 0, 2)
+
+
+def test_gather_rejects_invalid_pairs():
+    sampler = HandoffSampler(make_demos(), horizon=H, delays=DelayDistribution.uniform(2), batch_size=2, seed=0)
+    with pytest.raises(IndexError, match=r"\(1, 1, 2\)"):
+        sampler.gather(torch.tensor([0, 1]), torch.tensor([3, 1]), 2)  # t < d
+    with pytest.raises(IndexError, match=r"\(2, 1, 0\)"):
+        sampler.gather(torch.tensor([2]), torch.tensor([1]), 0)  # t past the end
+    with pytest.raises(ValueError, match=r"\[3\]"):
+        sampler.gather(torch.tensor([3]), torch.tensor([5]), 3)  # d > d_max
+    with pytest.raises(IndexError, match="episode indices"):
+        sampler.gather(torch.tensor([5]), torch.tensor([0]), 0)
+    with pytest.raises(ValueError, match="got 3"):
+        sampler.valid_pairs(3)
+
+
+def test_sample_is_valid_and_matches_gather():
+    demos = make_demos()
+    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(3), batch_size=256, seed=3)
+    td = sampler.sample()
+    e, t, d = td["episode"], td["step"], td[keys.DELAY]
+    lengths = torch.tensor(LENGTHS)
+    assert td.batch_size == torch.Size([256])
+    assert ((t >= d) & (t < lengths[e])).all()
+    assert (td[keys.OBS_PLUS][:, 0] == e).all() and (td[keys.OBS_PLUS][:, 1] == t).all()
+    assert (td[keys.OBS_MINUS][:, 1] == t - d).all()
+    assert torch.equal(td[keys.ACTION_CHUNK][:, 0, 0], 100.0 * e + (t - d) + 1)
+    again = sampler.gather(e, t, d)
+    assert (again == td).all()
+
+
+def test_sampling_law_is_uniform_over_valid_pairs_given_d():
+    demos = make_demos()
+    probs = [0.1, 0.2, 0.3, 0.4]
+    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4096, seed=11)
+    batches = [sampler.sample() for _ in range(10)]
+    draws = torch.cat([torch.stack([b[keys.DELAY], b["episode"], b["step"]], -1) for b in batches])
+    n = draws.shape[0]
+    # delays follow the law
+    freq_d = torch.bincount(draws[:, 0], minlength=4).double() / n
+    assert torch.allclose(freq_d, torch.tensor(probs, dtype=torch.float64), atol=0.015)
+    # within each d, every valid pair is equally likely: chi-square against 1 / N_d
+    for d in range(4):
+        rows = draws[draws[:, 0] == d]
+        pairs = [(e, t) for e, L in enumerate(LENGTHS) for t in range(d, L)]
+        counts = torch.tensor([int(((rows[:, 1] == e) & (rows[:, 2] == t)).sum()) for e, t in pairs], dtype=torch.float64)
+        assert counts.sum() == rows.shape[0]  # nothing outside the valid set
+        expected = rows.shape[0] / len(pairs)
+        chi2 = float(((counts - expected) ** 2 / expected).sum())
+        dof = len(pairs) - 1
+        assert chi2 < dof + 5 * math.sqrt(2 * dof), (d, chi2, dof)
+
+
+def test_fixed_seed_determinism():
+    demos = make_demos()
+    kw = dict(horizon=H, delays=DelayDistribution.uniform(3), batch_size=64)
+    a = HandoffSampler(demos, seed=5, **kw)
+    b = HandoffSampler(demos, seed=5, **kw)
+    c = HandoffSampler(demos, generator=torch.Generator().manual_seed(5), **kw)
+    other = HandoffSampler(demos, seed=6, **kw)
+    for _ in range(3):
+        ta, tb, tc, to = a.sample(), b.sample(), c.sample(), other.sample()
+        assert (ta == tb).all() and (ta == tc).all()
+    assert not torch.equal(ta["step"], to["step"]) or not torch.equal(ta["episode"], to["episode"])
+    torch.manual_seed(0)
+    x = HandoffSampler(demos, **kw).sample()
+    torch.manual_seed(0)
+    y = HandoffSampler(demos, **kw).sample()
+    assert (x == y).all()
+
+
+def test_base_policy_batches_feed_flow_matching_loss():
+    from rfd_torchrl.models import MixerFlowPolicy
+    from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss
+
+    sampler = HandoffSampler(make_demos(), horizon=H, delays=DelayDistribution.fixed(0), batch_size=16, seed=0)
+    td = sampler.sample()
+    assert (td[keys.DELAY] == 0).all()
+    assert torch.equal(td[keys.OBS_MINUS], td[keys.OBS_PLUS])
+    assert torch.equal(td[keys.ACTION_CHUNK][:, 0, 0], 100.0 * td["episode"] + td["step"] + 1)
+    policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=H, width=16, depth=1)
+    loss = FlowMatchingLoss(policy)(td)["loss_flow"]
+    assert torch.isfinite(loss)
+
+
+def test_sub_tensordict_observation_and_obs_key():
+    eps = [
+        TensorDict({"observation": {"state": torch.arange(n)[:, None].float(), "pixels": torch.zeros(n, 2, 2)},
+                    "action": torch.arange(n)[:, None].float(), "other": torch.arange(n)[:, None] + 50.0}, [n])
+        for n in (4, 3)
+    ]
+    demos = Demonstrations.from_episodes(eps, obs_keys=["observation", "other"])
+    sampler = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0)
+    td = sampler.gather(torch.tensor([1]), torch.tensor([2]), 1)
+    assert td[keys.OBS_MINUS, "state"].tolist() == [[1.0]] and td[keys.OBS_PLUS, "pixels"].shape == (1, 2, 2)
+    other = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0, obs_key="other")
+    assert other.gather(torch.tensor([1]), torch.tensor([2]), 1)[keys.OBS_MINUS].tolist() == [[51.0]]
+
+
+def test_sampler_rejects_bad_configuration():
+    demos = make_demos()
+    with pytest.raises(ValueError, match="d_max=5 and horizon=5"):
+        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(5), batch_size=1)
+    with pytest.raises(ValueError, match="s=2"):
+        HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=2)
+    with pytest.raises(ValueError, match="s=6"):
+        HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=6)
+    HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=5)
+    with pytest.raises(ValueError, match="d=9"):
+        HandoffSampler(demos, horizon=12, delays=DelayDistribution.fixed(9), batch_size=1)
+    with pytest.raises(ValueError, match="batch_size.*0"):
+        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=0)
+    with pytest.raises(ValueError, match="not both"):
+        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=1, seed=0,
+                       generator=torch.Generator())
+    with pytest.raises(KeyError, match="pixels"):
+        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=1, obs_key="pixels")
+    with pytest.raises(TypeError, match="DelayDistribution"):
+        HandoffSampler(demos, horizon=5, delays=[0.5, 0.5], batch_size=1)
+
+
+def test_sampling_is_fast_on_memmap_storage(tmp_path):
+    lengths = [200 + (7 * e) % 50 for e in range(250)]  # ~56k steps
+    eps = [TensorDict({"observation": torch.randn(n, 16), "action": torch.randn(n, 7)}, [n]) for n in lengths]
+    demos = Demonstrations.from_episodes(eps, storage_dir=tmp_path / "big")
+    assert demos.is_memmap
+    sampler = HandoffSampler(demos, horizon=50, delays=DelayDistribution.uniform(10), batch_size=256, seed=0)
+    for _ in range(3):
+        sampler.sample()
+    start = time.perf_counter()
+    for _ in range(20):
+        sampler.sample()
+    per_batch = (time.perf_counter() - start) / 20
+    # ~1 ms on an idle core; generous bound for a shared 2-core machine.
+    assert per_batch < 0.03, per_batch

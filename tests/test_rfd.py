@@ -1,0 +1,116 @@
+"""RFDLoss: the paper's objective against a reference loop, a frozen teacher, keys."""
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rfd_torchrl import keys
+from rfd_torchrl.models import MixerFlowPolicy
+from rfd_torchrl.objectives.rfd import RFDLoss
+from rfd_torchrl.utils import OptimConfig, train
+
+
+def _pair(H=8, A=2, obs_dim=3):
+    torch.manual_seed(0)
+    teacher = MixerFlowPolicy(obs_dim=obs_dim, action_dim=A, horizon=H, width=16, depth=2, time_dim=8)
+    with torch.no_grad():
+        for p in teacher.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    teacher.set_action_stats(torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.5]))
+    student = copy.deepcopy(teacher)
+    with torch.no_grad():
+        for p in student.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return student, teacher
+
+
+def _handoffs(n=6, H=8, A=2, obs_dim=3, d=(0, 1, 3, 5, 8, 2)):
+    g = torch.Generator().manual_seed(2)
+    return TensorDict(
+        {
+            keys.OBS_MINUS: torch.randn(n, obs_dim, generator=g),
+            keys.OBS_PLUS: torch.randn(n, obs_dim, generator=g),
+            keys.PREFIX: torch.randn(n, H, A, generator=g),
+            keys.DELAY: torch.tensor(d),
+            keys.TEACHER_CHUNK: torch.randn(n, H, A, generator=g),
+            keys.FLOW_NOISE: torch.randn(n, H, A, generator=g),
+            keys.FLOW_TIME: torch.rand(n, generator=g),
+        },
+        batch_size=[n],
+    )
+
+
+def test_rfd_loss_equals_reference_loop():
+    student, teacher = _pair()
+    td = _handoffs()
+    loss = RFDLoss(student, teacher)(td)["loss_rfd"]
+    H = 8
+    total, count = 0.0, 0
+    for i in range(6):
+        d = int(td[keys.DELAY][i])
+        B_V = teacher.normalize_action(td[keys.TEACHER_CHUNK][i])
+        P = student.normalize_action(td[keys.PREFIX][i, :d])
+        eps, tau = td[keys.FLOW_NOISE][i], td[keys.FLOW_TIME][i]
+        z = tau * eps + (1 - tau) * B_V
+        T = teacher.velocity(z[None], tau.expand(1, H), teacher.encode(td[keys.OBS_PLUS][i : i + 1]))[0]
+        z_bar = torch.cat([P, z[: H - d]])
+        times = torch.cat([torch.zeros(d), tau.expand(H - d)])
+        v = student.velocity(z_bar[None], times[None], student.encode(td[keys.OBS_MINUS][i : i + 1]))[0]
+        for h in range(d, H):
+            total = total + ((v[h] - T[h - d]) ** 2).mean()
+            count += 1
+    torch.testing.assert_close(loss, total / count, atol=1e-6, rtol=1e-5)
+
+
+def test_teacher_is_frozen_and_bit_identical_after_training():
+    student, teacher = _pair()
+    before = {k: v.clone() for k, v in teacher.state_dict().items()}
+    student_before = copy.deepcopy(student.state_dict())
+    loss_fn = RFDLoss(student, teacher)
+    assert not any(p.requires_grad for p in teacher.parameters())
+    td = _handoffs().exclude(keys.FLOW_NOISE, keys.FLOW_TIME)
+    train(loss_fn, lambda step: td, steps=5, config=OptimConfig(lr=1e-2, warmup_steps=0), progress=False)
+    loss_fn.train()
+    assert not teacher.training and student.training
+    for k, v in teacher.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert any(not torch.equal(v, student_before[k]) for k, v in student.state_dict().items())
+
+
+def test_online_teacher_samples_when_no_bank_chunk():
+    student, teacher = _pair()
+    td = _handoffs().exclude(keys.TEACHER_CHUNK)
+    out = RFDLoss(student, teacher, teacher_num_steps=3)(td)
+    assert torch.isfinite(out["loss_rfd"]) and out["loss_rfd"].requires_grad
+
+
+def test_padding_and_set_keys():
+    student, teacher = _pair()
+    td = _handoffs()
+    loss_fn = RFDLoss(student, teacher)
+    pad = torch.zeros(6, 8, dtype=torch.bool)
+    pad[:, 6:] = True
+    td_pad = td.clone()
+    td_pad[keys.ACTION_IS_PAD] = pad
+    assert not torch.allclose(loss_fn(td_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
+    renamed = td.clone()
+    renamed["o_minus"] = renamed.pop(keys.OBS_MINUS)
+    loss_fn.set_keys(obs_minus="o_minus")
+    torch.testing.assert_close(loss_fn(renamed)["loss_rfd"], RFDLoss(copy.deepcopy(student), copy.deepcopy(teacher))(td)["loss_rfd"])
+    with pytest.raises(ValueError, match="bogus"):
+        loss_fn.set_keys(bogus="x")
+
+
+def test_incompatible_student_teacher_raise():
+    student, teacher = _pair()
+    other = copy.deepcopy(student)
+    other.set_action_stats(torch.zeros(2), torch.ones(2))
+    with pytest.raises(ValueError, match="normalisation"):
+        RFDLoss(other, teacher)
+    with pytest.raises(ValueError, match="H=4"):
+        RFDLoss(MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=4, width=8, depth=1), teacher)
+    with pytest.raises(ValueError, match="distinct"):
+        RFDLoss(teacher, teacher)
