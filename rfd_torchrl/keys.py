@@ -27,6 +27,7 @@ __all__ = [
     "DELAY",
     "PREV_CHUNK",
     "TEACHER_CHUNK",
+    "TEACHER_IS_PAD",
     "RESOLVER_LOC",
     "RESOLVER_LOG_SCALE",
     "RESOLVER_SCORES",
@@ -67,6 +68,8 @@ PREV_CHUNK = (HANDOFF, "prev_chunk")
 
 #: A teacher (VLA) chunk ``B_V ~ pi_VLA(. | o+)`` for RFD / TSS ``[*B, H, A]``.
 TEACHER_CHUNK = ("teacher", "chunk")
+#: Optional padding of the student's positions in RFD / TSS ``[*B, H]`` (absent: no padding).
+TEACHER_IS_PAD = ("teacher", "action_is_pad")
 
 #: Resolver output: mean of the executed segment ``[*B, s, A]`` (VLA-normalised units).
 RESOLVER_LOC = ("resolver", "loc")

@@ -44,3 +44,39 @@ class PointMassPolicy(FlowPolicy):
 @pytest.fixture
 def point_mass_policy():
     return PointMassPolicy()
+
+
+class GaussianPolicy(FlowPolicy):
+    """The exact flow field of a Gaussian chunk law ``B ~ N(mu(o), diag(s^2))`` (normalised units).
+
+    With ``z = tau eps + (1 - tau) B`` the conditional mean velocity is
+    ``E[eps - B | z] = -mu + (tau - (1 - tau) s^2) / (tau^2 + (1 - tau)^2 s^2) (z - (1 - tau) mu)``,
+    per coordinate and per position's own ``tau``. ``mu(o)`` is linear in ``o``.
+    """
+
+    def __init__(self, obs_dim: int = 2, action_dim: int = 2, horizon: int = 6, std: float = 0.5):
+        super().__init__(horizon=horizon, action_dim=action_dim)
+        g = torch.Generator().manual_seed(7)
+        self.register_buffer("weight", torch.randn(obs_dim, horizon * action_dim, generator=g))
+        self.std = std
+
+    @property
+    def feature_dim(self) -> int:
+        return self.horizon * self.action_dim
+
+    def encode(self, observation):
+        mu = (observation @ self.weight).reshape(*observation.shape[:-1], self.horizon, self.action_dim)
+        return TensorDict({"mu": mu}, batch_size=observation.shape[:-1])
+
+    def sample_exact(self, observation, generator=None):
+        mu = self.encode(observation)["mu"]
+        return mu + self.std * torch.randn(mu.shape, generator=generator)
+
+    def velocity(self, z, tau, context):
+        mu, s2 = context["mu"], self.std**2
+        t = tau.unsqueeze(-1)
+        gain = (t - (1 - t) * s2) / (t**2 + (1 - t) ** 2 * s2)
+        return -mu + gain * (z - (1 - t) * mu)
+
+    def features(self, context):
+        return context["mu"].flatten(-2)

@@ -94,8 +94,12 @@ def test_padding_and_set_keys():
     pad = torch.zeros(6, 8, dtype=torch.bool)
     pad[:, 6:] = True
     td_pad = td.clone()
-    td_pad[keys.ACTION_IS_PAD] = pad
+    td_pad[keys.TEACHER_IS_PAD] = pad
     assert not torch.allclose(loss_fn(td_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
+    # A demonstration's padding describes the demonstrated chunk and is ignored.
+    td_demo_pad = td.clone()
+    td_demo_pad[keys.ACTION_IS_PAD] = pad
+    torch.testing.assert_close(loss_fn(td_demo_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
     renamed = td.clone()
     renamed["o_minus"] = renamed.pop(keys.OBS_MINUS)
     loss_fn.set_keys(obs_minus="o_minus")

@@ -113,7 +113,9 @@ class RFDLoss(LossModule):
             prefix: committed prefix ``P`` ``[*B, D, A]`` (physical units).
             delay: delay per example ``[*B]``.
             teacher_chunk: ``B_V`` ``[*B, H, A]`` (physical units; optional).
-            action_is_pad: padding of the student's positions (optional).
+            action_is_pad: padding of the student's positions (optional). Defaults to
+                ``("teacher", "action_is_pad")``: a demonstration's ``action_is_pad``
+                describes the demonstrated chunk, not the teacher's, and is not applied.
             noise: fixed flow noise (optional). flow_time: fixed flow time (optional).
         """
 
@@ -122,7 +124,7 @@ class RFDLoss(LossModule):
         prefix: NestedKey = keys.PREFIX
         delay: NestedKey = keys.DELAY
         teacher_chunk: NestedKey = keys.TEACHER_CHUNK
-        action_is_pad: NestedKey = keys.ACTION_IS_PAD
+        action_is_pad: NestedKey = keys.TEACHER_IS_PAD
         noise: NestedKey = keys.FLOW_NOISE
         flow_time: NestedKey = keys.FLOW_TIME
 

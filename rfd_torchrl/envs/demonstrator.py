@@ -1,0 +1,233 @@
+"""The scripted demonstrator of :class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`.
+
+It commands a velocity toward the goal, rotated by a *route curvature* ``c * theta``
+that it keeps, hidden, for the whole episode (``c in {-1, +1}`` drawn at the episode's
+start; ``theta`` shrinks to 0 near the goal, so routes are spiral arcs that bend left
+or right). An active hazard that the route would cut is passed on the tangent of a
+safety circle around it, on the side the route already leans to. With the env's
+``non_markovian=False`` there is no curvature (``c = 0``): the action is then a
+function of the current observation plus fresh independent noise, with no memory and
+no filtering of its own past actions.
+
+Nominal action (``g`` goal, ``p`` position, ``rho = ||g - p||``):
+
+.. code-block:: text
+
+    dir   = R(c * theta_max * min(1, rho / straight_radius)) (g - p) / rho
+    dir   = R(sigma * alpha) h_hat     if the ray along dir passes within r_safe of the hazard
+    a     = speed * min(1, max(min_speed, rho / slow_radius)) * dir + noise_std * xi
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
+
+from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
+
+__all__ = ["DemonstratorConfig", "ScriptedDemonstrator"]
+
+
+@dataclass(frozen=True)
+class DemonstratorConfig:
+    """Fixed parameters of :class:`ScriptedDemonstrator` (see ``docs/embedded_env.md``).
+
+    Args:
+        speed: commanded speed far from the goal (action units, <= the env's bound).
+        curvature: ``theta_max`` in radians, the route's heading offset from the goal.
+        straight_radius: the offset shrinks linearly to 0 within this goal distance.
+        slow_radius: the speed shrinks linearly within this goal distance ...
+        min_speed: ... down to this fraction of ``speed``.
+        safety_margin: hazards are passed at ``hazard_radius + safety_margin``.
+        noise_std: std of the fresh Gaussian noise added to each action coordinate.
+
+    Example:
+        >>> DemonstratorConfig().speed
+        0.6
+        >>> DemonstratorConfig(curvature=2.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: curvature must be in [0, pi/2), got 2.0
+    """
+
+    speed: float = 0.6
+    curvature: float = math.pi / 4
+    straight_radius: float = 0.3
+    slow_radius: float = 0.25
+    min_speed: float = 0.25
+    safety_margin: float = 0.08
+    noise_std: float = 0.05
+
+    def __post_init__(self):
+        for name in ("speed", "straight_radius", "slow_radius", "min_speed", "safety_margin"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if not 0 <= self.curvature < math.pi / 2:
+            raise ValueError(f"curvature must be in [0, pi/2), got {self.curvature!r}")
+        if not self.min_speed <= 1:
+            raise ValueError(f"min_speed must be <= 1, got {self.min_speed!r}")
+        if not self.noise_std >= 0:
+            raise ValueError(f"noise_std must be >= 0, got {self.noise_std!r}")
+
+
+def _rotate(v: Tensor, angle: Tensor) -> Tensor:
+    c, s = angle.cos(), angle.sin()
+    return torch.cat([c * v[..., :1] - s * v[..., 1:], s * v[..., :1] + c * v[..., 1:]], -1)
+
+
+class ScriptedDemonstrator(TensorDictModuleBase):
+    """The env's scripted expert, usable as a policy: ``env.rollout(T, policy=demo)``.
+
+    It reads the env's :meth:`~EmbeddedEnv.privileged_state` (the observation never
+    holds its latent), keeps its curvature ``c`` per env (redrawn for the envs that
+    started a new episode, i.e. after a full or partial reset) and writes
+    ``"action"`` ``[N, 2]``. :meth:`plan` returns the next ``H`` actions it would take
+    if nothing new happened (the env's dynamics simulated forward, hazards frozen).
+
+    Args:
+        env: the :class:`EmbeddedEnv` it demonstrates (not a ``SerialEnv``; use the
+            env's own batch instead).
+        config: its :class:`DemonstratorConfig`.
+
+    Keyword Args:
+        seed: seed of its generator (latents and noise).
+
+    Example:
+        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> env = EmbeddedEnv(num_envs=4, seed=0)
+        >>> demo = ScriptedDemonstrator(env, seed=0)
+        >>> traj = env.rollout(20, policy=demo, break_when_any_done=False)
+        >>> traj["action"].shape, demo.plan(10).shape
+        (torch.Size([4, 20, 2]), torch.Size([4, 10, 2]))
+    """
+
+    def __init__(self, env: EmbeddedEnv, config: DemonstratorConfig | None = None, *, seed: int = 0):
+        super().__init__()
+        config = DemonstratorConfig() if config is None else config
+        if not isinstance(config, DemonstratorConfig):
+            raise TypeError(f"config must be a DemonstratorConfig, got {type(config).__name__}")
+        if not hasattr(env, "privileged_state") or not hasattr(env, "config"):
+            raise TypeError(f"env must be an EmbeddedEnv (with privileged_state()), got {type(env).__name__}")
+        if config.speed > env.config.action_bound:
+            raise ValueError(f"speed {config.speed!r} exceeds the env's action_bound {env.config.action_bound!r}")
+        self.env = env
+        self.config = config
+        self.in_keys = []
+        self.out_keys = ["action"]
+        self.generator = torch.Generator(device=env.device).manual_seed(int(seed))
+        self.register_buffer("curvature_sign", torch.zeros(env.num_envs, 1, device=env.device))
+        self.register_buffer("episode_seen", torch.full((env.num_envs, 1), -2, dtype=torch.long, device=env.device))
+
+    # ----------------------------------------------------------------- latent
+    def _refresh_latent(self, episode: Tensor) -> None:
+        """Redraws ``c`` for envs that started a new episode (static shapes, no host sync)."""
+        draw = torch.rand(self.curvature_sign.shape, generator=self.generator, device=self.curvature_sign.device)
+        sign = torch.where(draw < 0.5, -1.0, 1.0)
+        if not self.env.config.non_markovian:
+            sign = torch.zeros_like(sign)
+        self.curvature_sign = torch.where(episode != self.episode_seen, sign, self.curvature_sign)
+        self.episode_seen = episode.clone()
+
+    # ----------------------------------------------------------------- policy
+    def nominal(self, position: Tensor, goal: Tensor, hazard: Tensor, hazard_active: Tensor,
+                sign: Tensor) -> Tensor:
+        """The noise-free action for given state and curvature sign (all ``[N, .]``).
+
+        Example:
+            >>> env = EmbeddedEnv(num_envs=1, seed=0)
+            >>> demo = ScriptedDemonstrator(env)
+            >>> z = torch.zeros(1, 2)
+            >>> demo.nominal(z, torch.tensor([[1.0, 0.0]]), z, torch.zeros(1, 1, dtype=torch.bool),
+            ...              torch.zeros(1, 1)).tolist()
+            [[0.6000000238418579, 0.0]]
+        """
+        cfg, r_h = self.config, self.env.config.hazard_radius
+        to_goal = goal - position
+        rho = to_goal.norm(dim=-1, keepdim=True)
+        g_hat = to_goal / rho.clamp_min(1e-6)
+        theta = sign * cfg.curvature * (rho / cfg.straight_radius).clamp(max=1.0)
+        direction = _rotate(g_hat, theta)
+        # hazard: follow the tangent of the safety circle when the route would cut it
+        to_h = hazard - position
+        rho_h = to_h.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        h_hat = to_h / rho_h
+        r_safe = r_h + cfg.safety_margin
+        alpha = torch.asin((r_safe / rho_h).clamp(max=1.0))
+        cos_dh = (direction * h_hat).sum(-1, keepdim=True)
+        cross = h_hat[:, :1] * direction[:, 1:] - h_hat[:, 1:] * direction[:, :1]
+        side = torch.where(cross != 0, cross.sign(), torch.where(sign != 0, sign, torch.ones_like(sign)))
+        blocked = hazard_active & (cos_dh > alpha.cos()) & (rho_h < rho + r_h)
+        # inside the safety circle, also push outward in proportion to the intrusion
+        push = ((r_safe - rho_h) / cfg.safety_margin).clamp(0.0, 1.0)
+        tangent = _rotate(h_hat, side * (alpha + push * 0.5))
+        direction = torch.where(blocked, tangent, direction)
+        scale = (rho / cfg.slow_radius).clamp(min=cfg.min_speed, max=1.0)
+        return cfg.speed * scale * direction
+
+    def _noise(self, shape) -> Tensor:
+        if self.config.noise_std == 0:
+            return torch.zeros(shape, device=self.curvature_sign.device)
+        return self.config.noise_std * torch.randn(shape, generator=self.generator, device=self.curvature_sign.device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the demonstrator's ``"action"`` for the env's current state."""
+        state = self.env.privileged_state()
+        self._refresh_latent(state["reset_count"])
+        action = self.nominal(state["position"], state["goal"], state["hazard"], state["hazard_active"],
+                              self.curvature_sign)
+        b = self.env.config.action_bound
+        tensordict.set("action", (action + self._noise(action.shape)).clamp(-b, b))
+        return tensordict
+
+    def plan(self, horizon: int, prefix: Tensor | None = None, *, noise: bool = True) -> Tensor:
+        """The next ``horizon`` actions ``[N, horizon, 2]`` it would take if no new event happened.
+
+        The env's controller and dynamics are simulated from the current state with the
+        current hazard frozen. With ``prefix`` ``[N, d, 2]`` (the committed actions that
+        will run first), positions ``0:d`` are the prefix and the plan continues from the
+        state the prefix leads to. ``noise=False`` gives the nominal plan. The env is not
+        changed; the latent is refreshed as :meth:`forward` would.
+
+        Example:
+            >>> env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=2, seed=1)
+            >>> td = env.reset()
+            >>> demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0))
+            >>> plan = demo.plan(5)
+            >>> bool(torch.allclose(demo(td)["action"], plan[:, 0]))
+            True
+            >>> demo.plan(5, torch.zeros(2, 2, 2))[:, :2].abs().sum().item()
+            0.0
+        """
+        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        n = self.env.num_envs
+        d = 0
+        if prefix is not None:
+            if prefix.dim() != 3 or prefix.shape[0] != n or prefix.shape[-1] != 2 or prefix.shape[1] > horizon:
+                raise ValueError(f"prefix must have shape [{n}, d <= {horizon}, 2], got {tuple(prefix.shape)}")
+            d = prefix.shape[1]
+        env_cfg = self.env.config
+        state = self.env.privileged_state()
+        self._refresh_latent(state["reset_count"])
+        pos, cmd, first = state["position"], state["command"], state["step_count"] == 0
+        goal, hazard, active = state["goal"], state["hazard"], state["hazard_active"]
+        actions = []
+        for i in range(int(horizon)):
+            if i < d:
+                a = prefix[:, i].to(pos.dtype)
+            else:
+                a = self.nominal(pos, goal, hazard, active, self.curvature_sign)
+                if noise:
+                    a = a + self._noise(a.shape)
+            a = a.clamp(-env_cfg.action_bound, env_cfg.action_bound)
+            actions.append(a)
+            cmd, _, _ = controller_step(cmd, a, env_cfg.rate_limit, first=first)
+            first = torch.zeros_like(first)
+            pos = integrate_position(pos, cmd, env_cfg.dt, env_cfg.arena)
+        return torch.stack(actions, 1)
+
