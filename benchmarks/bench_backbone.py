@@ -4,7 +4,8 @@
 
 One flow-matching step (forward, backward, AdamW) per configuration, interleaved.
 Prints examples/s and the ratio to the RTC-reference-like configuration (4 layers of
-128 channels, one token per action). This is the measurement behind the embedded
+128 channels, one token per action, per-token adaLN), and inference velocity
+evaluations per second (64 observations x K = 32). This is the measurement behind the embedded
 default (patch tokens): the main job trains several policies in its time budget.
 """
 from __future__ import annotations
@@ -20,13 +21,16 @@ from rfd_torchrl import keys
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss
 
+TOKEN = dict(time_conditioning="token_adaln")
 CONFIGS = {
-    "w128 d4 patch1": dict(width=128, depth=4, patch=1, time_dim=32),
-    "w128 d4 patch5": dict(width=128, depth=4, patch=5, time_dim=16),
-    "w96 d3 patch5": dict(width=96, depth=3, patch=5, time_dim=16),
-    "w64 d3 patch5": dict(width=64, depth=3, patch=5, time_dim=16),
-    "w64 d2 patch5": dict(width=64, depth=2, patch=5, time_dim=16),
+    "w128 d4 patch1 token-adaLN": dict(width=128, depth=4, patch=1, time_dim=32, **TOKEN),
+    "w128 d4 patch5 token-adaLN": dict(width=128, depth=4, patch=5, time_dim=16, **TOKEN),
+    "w64 d3 patch5 token-adaLN": dict(width=64, depth=3, patch=5, time_dim=16, **TOKEN),
+    "w128 d4 patch1 input-time": dict(width=128, depth=4, patch=1, time_dim=32),
+    "w64 d3 patch5 input-time": dict(width=64, depth=3, patch=5, time_dim=16),
+    "w64 d3 patch10 input-time": dict(width=64, depth=3, patch=10, time_dim=16),
 }
+REFERENCE = "w128 d4 patch1 token-adaLN"
 
 
 def main() -> None:
@@ -61,13 +65,24 @@ def main() -> None:
             t0 = time.perf_counter()
             step(name)
             times[name].append(time.perf_counter() - t0)
-    ref = statistics.mean(times["w128 d4 patch1"])
+    ref = statistics.mean(times[REFERENCE])
+    # Inference: one velocity call on 64 observations x K = 32 samples sharing a context.
+    infer = {}
+    with torch.no_grad():
+        for name, (policy, _, _) in runs.items():
+            ctx = policy.expand_context(policy.encode(torch.randn(64, obs_dim)), 32)
+            z, tau = torch.randn(64, 32, H, A), torch.rand(64, 32, 1).expand(64, 32, H)
+            policy.velocity(z, tau, ctx)
+            t0 = time.perf_counter()
+            for _ in range(5):
+                policy.velocity(z, tau, ctx)
+            infer[name] = 5 * 64 * 32 / (time.perf_counter() - t0)
     print(f"flow-matching training step, H={H}, batch {B}, {args.threads} threads")
-    print(f"{'config':<16} {'params M':>9} {'ms/step':>9} {'examples/s':>11} {'speed-up':>9}")
+    print(f"{'config':<28} {'params M':>9} {'ms/step':>9} {'examples/s':>11} {'speed-up':>9} {'infer evals/s':>14}")
     for name, ts in times.items():
         m = statistics.mean(ts)
         n = sum(p.numel() for p in runs[name][0].parameters()) / 1e6
-        print(f"{name:<16} {n:9.2f} {1e3 * m:9.1f} {B / m:11.0f} {ref / m:9.2f}")
+        print(f"{name:<28} {n:9.2f} {1e3 * m:9.1f} {B / m:11.0f} {ref / m:9.2f} {infer[name]:14.0f}")
 
 
 if __name__ == "__main__":

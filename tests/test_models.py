@@ -31,11 +31,14 @@ def test_mixer_is_a_flow_policy_with_arbitrary_batch_dims():
     assert policy.features(ctx).shape == (3, 5, policy.feature_dim)
 
 
-@pytest.mark.parametrize("patch", [1, 5])
-def test_shared_context_over_k_equals_per_sample_calls(patch):
+CONFIGS = [dict(patch=1), dict(patch=5), dict(patch=5, time_conditioning="token_adaln")]
+
+
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_shared_context_over_k_equals_per_sample_calls(cfg):
     # K samples that share one encoded context give the same velocities as K
     # separate calls with their own copy of the context.
-    policy = _policy(patch=patch)
+    policy = _policy(**cfg)
     obs = torch.randn(3, 4)
     ctx = policy.encode(obs)
     K = 4
@@ -45,11 +48,11 @@ def test_shared_context_over_k_equals_per_sample_calls(patch):
         torch.testing.assert_close(batched[:, k], policy.velocity(z[:, k], tau[:, k], ctx), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("patch", [1, 5])
-def test_every_position_time_matters(patch):
+@pytest.mark.parametrize("cfg", CONFIGS)
+def test_every_position_time_matters(cfg):
     # Per-position time: changing the time of one position (also inside a patch)
     # changes the output; the network is not reading one time per chunk.
-    policy = _policy(patch=patch)
+    policy = _policy(**cfg)
     ctx = policy.encode(torch.randn(1, 4))
     z = torch.randn(1, 10, 2)
     tau = torch.full((1, 10), 0.7)
@@ -82,6 +85,8 @@ def test_action_normalisation_round_trip():
 def test_validation_quotes_bad_values():
     with pytest.raises(ValueError, match="patch.*3"):
         MixerFlowPolicy(obs_dim=2, action_dim=2, horizon=10, patch=3)
+    with pytest.raises(ValueError, match="'film'"):
+        MixerFlowPolicy(obs_dim=2, action_dim=2, horizon=10, time_conditioning="film")
     with pytest.raises(ValueError, match="horizon H.*0"):
         MixerFlowPolicy(obs_dim=2, action_dim=2, horizon=0)
     policy = _policy()

@@ -85,28 +85,38 @@ class TimeEmbedding(nn.Module):
 
 
 class TokenModulation(nn.Module):
-    """Per-token adaLN parameters ``[*B, H, n * D]`` from a chunk context and token times.
+    """adaLN parameters ``[*B, H, n * D]`` (or ``[*B, 1, n * D]``) from a chunk context and token times.
 
     ``mod_i = W_c silu(c) + W_t e_i`` with ``e_i`` the :class:`TimeEmbedding` of
-    ``tau_i``. Initialised to zero (adaLN-Zero): every block starts as the identity.
+    ``tau_i``; with ``time_dim=None`` the modulation is per chunk only (``W_c silu(c)``,
+    broadcast over tokens). Initialised to zero (adaLN-Zero): every block starts as
+    the identity.
 
     Example:
         >>> m = TokenModulation(context_dim=16, width=8, chunks=3, time_dim=8)
         >>> m(torch.randn(2, 16), torch.randn(2, 5, 8)).shape
         torch.Size([2, 5, 24])
+        >>> TokenModulation(context_dim=16, width=8, chunks=3)(torch.randn(2, 16)).shape
+        torch.Size([2, 1, 24])
     """
 
-    def __init__(self, context_dim: int, width: int, chunks: int, *, time_dim: int = 32):
+    def __init__(self, context_dim: int, width: int, chunks: int, *, time_dim: int | None = None):
         super().__init__()
         self.from_context = nn.Linear(context_dim, chunks * width)
-        self.from_time = nn.Linear(time_dim, chunks * width, bias=False)
-        for lin in (self.from_context, self.from_time):
-            nn.init.zeros_(lin.weight)
+        nn.init.zeros_(self.from_context.weight)
         nn.init.zeros_(self.from_context.bias)
+        self.from_time = None
+        if time_dim is not None:
+            self.from_time = nn.Linear(time_dim, chunks * width, bias=False)
+            nn.init.zeros_(self.from_time.weight)
 
-    def forward(self, context: Tensor, time_emb: Tensor) -> Tensor:
-        per_chunk = self.from_context(nn.functional.silu(context)).unsqueeze(-2)
-        return per_chunk + self.from_time(time_emb)
+    def forward(self, context: Tensor, time_emb: Tensor | None = None) -> Tensor:
+        out = self.from_context(nn.functional.silu(context)).unsqueeze(-2)
+        if self.from_time is not None:
+            if time_emb is None:
+                raise ValueError("this modulation is per token: pass the token time embedding")
+            out = out + self.from_time(time_emb)
+        return out
 
 
 def modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:

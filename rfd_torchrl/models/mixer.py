@@ -14,7 +14,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
 from .interface import FlowPolicy
-from .layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate
+from .layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
 
 __all__ = ["MixerBlock", "MixerFlowPolicy"]
 
@@ -26,9 +26,14 @@ class MixerBlock(nn.Module):
         >>> blk = MixerBlock(horizon=6, width=16, token_hidden=12, channel_hidden=32, context_dim=16, time_dim=8)
         >>> blk(torch.randn(2, 6, 16), torch.randn(2, 16), torch.randn(2, 6, 8)).shape
         torch.Size([2, 6, 16])
+        >>> blk = MixerBlock(horizon=6, width=16, token_hidden=12, channel_hidden=32, context_dim=16, time_dim=None)
+        >>> blk(torch.randn(2, 6, 16), torch.randn(2, 16), None).shape
+        torch.Size([2, 6, 16])
     """
 
-    def __init__(self, *, horizon: int, width: int, token_hidden: int, channel_hidden: int, context_dim: int, time_dim: int):
+    def __init__(
+        self, *, horizon: int, width: int, token_hidden: int, channel_hidden: int, context_dim: int, time_dim: int | None
+    ):
         super().__init__()
         self.norm_tokens = nn.LayerNorm(width, elementwise_affine=False)
         self.token_mlp = nn.Sequential(nn.Linear(horizon, token_hidden), nn.GELU(), nn.Linear(token_hidden, horizon))
@@ -36,7 +41,7 @@ class MixerBlock(nn.Module):
         self.channel_mlp = nn.Sequential(nn.Linear(width, channel_hidden), nn.GELU(), nn.Linear(channel_hidden, width))
         self.modulation = TokenModulation(context_dim, width, 6, time_dim=time_dim)
 
-    def forward(self, x: Tensor, context: Tensor, time_emb: Tensor) -> Tensor:
+    def forward(self, x: Tensor, context: Tensor, time_emb: Tensor | None) -> Tensor:
         shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(context, time_emb).chunk(6, dim=-1)
         h = modulate(self.norm_tokens(x), shift1, scale1)
         h = self.token_mlp(h.transpose(-1, -2)).transpose(-1, -2)
@@ -66,6 +71,13 @@ class MixerFlowPolicy(FlowPolicy):
             block by ``patch`` while keeping one flow time *per position*: a token's
             time input concatenates the embeddings of its ``patch`` positions, so a
             prefix boundary inside a patch is still seen exactly.
+        time_conditioning: how per-position times enter the network.
+            ``"input"`` (default): the token time embeddings are projected once into
+            the token stream, and every block's adaLN is per chunk, from the context
+            plus an embedding of the chunk's shared (largest) flow time.
+            ``"token_adaln"``: every block's adaLN is per token, from the context and
+            the token's time embedding. Same inputs, about 2.5x the compute at
+            ``width=64, patch=5`` (``benchmarks/bench_backbone.py``).
 
     Example:
         >>> policy = MixerFlowPolicy(obs_dim=4, action_dim=2, horizon=10, width=32, depth=2)
@@ -87,6 +99,7 @@ class MixerFlowPolicy(FlowPolicy):
         time_dim: int = 32,
         obs_hidden: int = 256,
         patch: int = 1,
+        time_conditioning: str = "input",
     ):
         super().__init__(horizon=horizon, action_dim=action_dim)
         for name, value in dict(obs_dim=obs_dim, width=width, depth=depth, time_dim=time_dim).items():
@@ -94,6 +107,9 @@ class MixerFlowPolicy(FlowPolicy):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if int(patch) != patch or patch < 1 or self.horizon % patch:
             raise ValueError(f"patch must be a positive divisor of horizon H={self.horizon}, got {patch!r}")
+        if time_conditioning not in ("input", "token_adaln"):
+            raise ValueError(f"time_conditioning must be 'input' or 'token_adaln', got {time_conditioning!r}")
+        self.time_conditioning = time_conditioning
         self.obs_dim = int(obs_dim)
         self.width = int(width)
         self.patch = int(patch)
@@ -105,6 +121,11 @@ class MixerFlowPolicy(FlowPolicy):
         self.time_embedding = TimeEmbedding(time_dim)
         self.action_in = nn.Linear(self.action_dim * self.patch, self.width)
         self.position = nn.Parameter(torch.randn(self.num_tokens, self.width) * 0.02)
+        per_token = time_conditioning == "token_adaln"
+        block_time_dim = token_time_dim if per_token else None
+        if not per_token:
+            self.time_in = nn.Linear(token_time_dim, self.width)
+            self.global_time = nn.Sequential(nn.Linear(time_dim, self.width), nn.SiLU(), nn.Linear(self.width, self.width))
         self.blocks = nn.ModuleList(
             MixerBlock(
                 horizon=self.num_tokens,
@@ -112,12 +133,12 @@ class MixerFlowPolicy(FlowPolicy):
                 token_hidden=token_hidden,
                 channel_hidden=channel_hidden,
                 context_dim=self.width,
-                time_dim=token_time_dim,
+                time_dim=block_time_dim,
             )
             for _ in range(int(depth))
         )
         self.final_norm = nn.LayerNorm(self.width, elementwise_affine=False)
-        self.final_modulation = TokenModulation(self.width, self.width, 2, time_dim=token_time_dim)
+        self.final_modulation = TokenModulation(self.width, self.width, 2, time_dim=block_time_dim)
         self.action_out = nn.Linear(self.width, self.action_dim * self.patch)
 
     @property
@@ -148,6 +169,12 @@ class MixerFlowPolicy(FlowPolicy):
         # [*B, H, E] -> [*B, H/p, p*E]: each token sees the times of its p positions.
         time_emb = self.time_embedding(tau).reshape(*batch, self.num_tokens, -1)
         x = self.action_in(z.reshape(*batch, self.num_tokens, -1)) + self.position
+        if self.time_conditioning == "input":
+            x = x + self.time_in(time_emb)
+            # The chunk's shared time: the largest per-position time (the prefix is at 0).
+            shared = sinusoidal_embedding(tau.amax(-1), self.time_embedding.dim)
+            c = c + self.global_time(shared)
+            time_emb = None
         for block in self.blocks:
             x = block(x, c, time_emb)
         shift, scale = self.final_modulation(c, time_emb).chunk(2, dim=-1)

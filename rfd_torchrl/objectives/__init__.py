@@ -1,4 +1,19 @@
-"""TorchRL ``LossModule``s: flow matching (and, later, TT-RTC, TSS, RFD, resolver)."""
+"""TorchRL ``LossModule``s: flow matching, TT-RTC, teacher-sample supervision, RFD, the resolver."""
 from .flow_matching import FlowMatchingLoss, masked_mean
+from .resolver import ResolverLoss, resolver_nll, segment_moments
+from .rfd import RFDLoss, check_compatible, freeze
+from .tss import TeacherSampleLoss
+from .ttrtc import TTRTCLoss
 
-__all__ = ["FlowMatchingLoss", "masked_mean"]
+__all__ = [
+    "FlowMatchingLoss",
+    "masked_mean",
+    "TTRTCLoss",
+    "TeacherSampleLoss",
+    "RFDLoss",
+    "check_compatible",
+    "freeze",
+    "ResolverLoss",
+    "resolver_nll",
+    "segment_moments",
+]

@@ -1,0 +1,312 @@
+"""RTC: closed-form weights, per-sample reference VJP, Jacobian variants, prefix matching."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rfd_torchrl import keys
+from rfd_torchrl.flow import align_prefix, predicted_endpoint, time_grid
+from rfd_torchrl.models import MixerFlowPolicy
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.proposers import NaiveAsyncProposer
+from rfd_torchrl.modules.rtc import (
+    RTCConfig,
+    RTCProposer,
+    rtc_guidance_weight,
+    rtc_guided_velocity,
+    rtc_prefix_weights,
+    rtc_sample,
+)
+
+
+# -- analytic policies ----------------------------------------------------------------
+class MixturePolicy(FlowPolicy):
+    """Exact flow of a chunk-level Gaussian mixture ``sum_m pi_m N(mu_m + o, sigma^2 I)``.
+
+    Per-position times are handled exactly (a clean position at ``tau = 0`` conditions
+    the mode posterior), so it is also the ideal prefix-conditioned network.
+    """
+
+    def __init__(self, means: torch.Tensor, sigma: float = 0.1, weights=None):
+        super().__init__(horizon=means.shape[-2], action_dim=means.shape[-1])
+        self.register_buffer("means", means)
+        w = torch.full((means.shape[0],), 1.0 / means.shape[0]) if weights is None else torch.as_tensor(weights)
+        self.register_buffer("log_pi", w.log())
+        self.sigma = sigma
+
+    def encode(self, observation):
+        mu = self.means + observation[..., None, None, :1]  # [*B, M, H, A]
+        return TensorDict({"mu": mu}, batch_size=observation.shape[:-1])
+
+    def velocity(self, z, tau, context):
+        mu = context["mu"]
+        t = tau[..., None, :, None]
+        zz = z.unsqueeze(-3)
+        var = t**2 + (1 - t) ** 2 * self.sigma**2
+        diff = zz - (1 - t) * mu
+        logp = self.log_pi - 0.5 * (diff**2 / var + var.log()).sum((-1, -2))
+        r = logp.softmax(-1)[..., None, None]
+        v_m = t * diff / var - (mu + (1 - t) * self.sigma**2 * diff / var)
+        return (r * v_m).sum(-3)
+
+    def features(self, context):
+        return context["mu"].flatten(-3)
+
+
+class ConstantFieldPolicy(FlowPolicy):
+    """``v = tau * c(o)``, independent of ``z``: the endpoint has unit Jacobian."""
+
+    def __init__(self, horizon=6, action_dim=2):
+        super().__init__(horizon=horizon, action_dim=action_dim)
+
+    def encode(self, observation):
+        c = observation[..., None, :1].expand(*observation.shape[:-1], self.horizon, self.action_dim) * torch.arange(
+            1.0, self.horizon + 1
+        ).unsqueeze(-1)
+        return TensorDict({"c": c}, batch_size=observation.shape[:-1])
+
+    def velocity(self, z, tau, context):
+        return tau.unsqueeze(-1) * context["c"] + 0.0 * z
+
+    def features(self, context):
+        return context["c"].flatten(-2)
+
+
+def random_mixer(horizon=8, action_dim=2, seed=0):
+    torch.manual_seed(seed)
+    policy = MixerFlowPolicy(obs_dim=3, action_dim=action_dim, horizon=horizon, width=16, depth=2, obs_hidden=16)
+    with torch.no_grad():
+        for p in policy.parameters():  # leave adaLN-Zero: make every block nonlinear
+            p.add_(0.3 * torch.randn_like(p))
+    policy.set_action_stats(torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.5]))
+    return policy
+
+
+def handoff(policy, batch=2, d=(1, 3), seed=1):
+    g = torch.Generator().manual_seed(seed)
+    H, A = policy.horizon, policy.action_dim
+    obs_dim = getattr(policy, "obs_dim", 1)
+    return TensorDict(
+        {
+            keys.OBS_MINUS: torch.randn(batch, obs_dim, generator=g),
+            keys.OBS_PLUS: torch.randn(batch, obs_dim, generator=g),
+            keys.PREFIX: torch.randn(batch, max(d), A, generator=g),
+            keys.DELAY: torch.tensor(d),
+            keys.PREV_CHUNK: torch.randn(batch, H, A, generator=g),
+        },
+        batch_size=[batch],
+    )
+
+
+# -- weights ----------------------------------------------------------------------------
+def reference_weight(i, d, s, H, schedule):
+    start, end = min(d, H - s), H - s
+    if i >= end:
+        return 0.0
+    if schedule == "ones":
+        return 1.0
+    if schedule == "zeros":
+        return 1.0 if i < start else 0.0
+    w = min(max((start - 1 - i) / (end - start + 1) + 1, 0.0), 1.0)
+    return w * (math.exp(w) - 1) / (math.e - 1) if schedule == "exp" else w
+
+
+@pytest.mark.parametrize("schedule", ["exp", "linear", "ones", "zeros"])
+@pytest.mark.parametrize("d,s,H", [(0, 10, 50), (5, 10, 50), (10, 25, 50), (3, 4, 8), (1, 1, 4), (4, 4, 8)])
+def test_prefix_weights_closed_form(schedule, d, s, H):
+    got = rtc_prefix_weights(d, H, s, schedule)
+    want = torch.tensor([reference_weight(i, d, s, H, schedule) for i in range(H)])
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    if schedule in ("exp", "linear"):
+        assert bool((got[:d] == 1).all())  # w_i = 1 on the prefix
+    assert bool((got[H - s :] == 0).all())
+
+
+def test_prefix_weights_per_element_delay():
+    d = torch.tensor([[0, 2], [5, 7]])
+    got = rtc_prefix_weights(d, 20, 6, "exp")
+    assert got.shape == (2, 2, 20)
+    for idx in [(0, 0), (0, 1), (1, 0), (1, 1)]:
+        torch.testing.assert_close(got[idx], rtc_prefix_weights(int(d[idx]), 20, 6, "exp"))
+
+
+def test_guidance_weight_closed_form():
+    beta = 10.0
+    for tau in [1.0, 0.9, 0.7, 0.5, 0.3, 0.1, 0.05]:
+        t = 1 - tau
+        if t == 0:
+            want = beta
+        else:
+            r2 = (1 - t) ** 2 / (t**2 + (1 - t) ** 2)
+            want = min(beta, (1 - t) / (t * r2))
+        assert float(rtc_guidance_weight(torch.tensor(tau), beta)) == pytest.approx(want, rel=1e-5)
+    assert float(rtc_guidance_weight(0.5, 1.5)) == pytest.approx(1.5)  # clipped at beta
+
+
+def test_validation_messages():
+    with pytest.raises(ValueError, match="'cubic'"):
+        rtc_prefix_weights(1, 8, 2, "cubic")
+    with pytest.raises(ValueError, match="got 9"):
+        rtc_prefix_weights(1, 8, 9)
+    with pytest.raises(ValueError, match="-1"):
+        RTCConfig(execution_horizon=4, max_guidance_weight=-1)
+    with pytest.raises(ValueError, match="s=9"):
+        RTCProposer(random_mixer(), RTCConfig(execution_horizon=9))
+    td = handoff(random_mixer(), d=(1, 5))  # d = 5 > s = 3
+    with pytest.raises(ValueError, match=r"\[0, 3\].*\[1, 5\]"):
+        RTCProposer(random_mixer(), RTCConfig(execution_horizon=3))(td)
+
+
+# -- the guided step against a per-sample reference -------------------------------------
+def reference_guided_velocity(policy, obs, z, tau, Y, w, beta, stop_gradient=False):
+    """One sample at a time, with the explicit Jacobian matrix."""
+    ctx = policy.encode(obs[None])
+    tau_vec = torch.full((1, z.shape[0]), tau)
+
+    def endpoint(zz):
+        return predicted_endpoint(zz[None], tau_vec, policy.velocity(zz[None], tau_vec, ctx))[0]
+
+    with torch.no_grad():
+        v = policy.velocity(z[None], tau_vec, ctx)[0]
+        b_hat = endpoint(z)
+    c = w[:, None] * (Y - b_hat)
+    if stop_gradient:
+        g = c
+    else:
+        jac = torch.autograd.functional.jacobian(endpoint, z)  # [H, A, H, A]
+        g = torch.einsum("ijkl,ij->kl", jac, c)
+    t = 1 - tau
+    gw = beta if t == 0 else min(beta, (1 - t) / (t * ((1 - t) ** 2 / (t**2 + (1 - t) ** 2))))
+    return v - gw * g
+
+
+@pytest.mark.parametrize("stop_gradient", [False, True])
+def test_guided_velocity_matches_per_sample_loop(stop_gradient):
+    policy = random_mixer()
+    B, K, H, A = 2, 3, policy.horizon, policy.action_dim
+    obs = torch.randn(B, 3)
+    z = torch.randn(B, K, H, A)
+    Y = torch.randn(B, K, H, A)
+    w = rtc_prefix_weights(torch.tensor([1, 3]), H, 3).unsqueeze(1).expand(B, K, H)
+    ctx = policy.expand_context(policy.encode(obs), K)
+    for tau in [1.0, 0.6, 0.2]:
+        tau_t = torch.full((B, K, H), tau)
+        with torch.no_grad():  # gradients must be switched on inside
+            got = rtc_guided_velocity(
+                lambda zz, tt: policy.velocity(zz, tt, ctx), z, tau_t, Y, w, max_guidance_weight=10.0,
+                stop_gradient=stop_gradient,
+            )
+        for b in range(B):
+            for k in range(K):
+                want = reference_guided_velocity(policy, obs[b], z[b, k], tau, Y[b, k], w[b, k], 10.0, stop_gradient)
+                torch.testing.assert_close(got[b, k], want, rtol=1e-4, atol=1e-5)
+
+
+def test_proposer_matches_per_sample_euler_loop():
+    policy = random_mixer()
+    cfg = RTCConfig(execution_horizon=3, max_guidance_weight=10.0)
+    K, N = 3, 4
+    td = handoff(policy, d=(1, 3))
+    out = RTCProposer(policy, cfg, num_samples=K, num_steps=N, generator=torch.Generator().manual_seed(7))(td.clone())
+    noise = torch.randn(2, K, policy.horizon, policy.action_dim, generator=torch.Generator().manual_seed(7))
+    H = policy.horizon
+    for b in range(2):
+        d = int(td[keys.DELAY][b])
+        P = policy.normalize_action(td[keys.PREFIX][b, :d])
+        Y = policy.normalize_action(td[keys.PREV_CHUNK][b]).clone()
+        Y[:d] = P  # the proposer writes P into Y[0:d]
+        w = torch.tensor([reference_weight(i, d, 3, H, "exp") for i in range(H)])
+        for k in range(K):
+            z = noise[b, k]
+            for tau in time_grid(N):
+                z = z - reference_guided_velocity(policy, td[keys.OBS_MINUS][b], z, tau, Y, w, 10.0) / N
+            torch.testing.assert_close(out[keys.PROPOSALS][b, k], policy.unnormalize_action(z), rtol=1e-4, atol=1e-4)
+
+
+# -- full Jacobian versus stop-gradient --------------------------------------------------
+def _rtc_both(policy, td):
+    outs = []
+    for stop in (False, True):
+        cfg = RTCConfig(execution_horizon=3, stop_gradient=stop)
+        prop = RTCProposer(policy, cfg, num_samples=2, num_steps=5, generator=torch.Generator().manual_seed(3))
+        outs.append(prop(td.clone())[keys.PROPOSALS])
+    return outs
+
+
+def test_full_jacobian_differs_on_nonlinear_network():
+    full, stop = _rtc_both(random_mixer(), handoff(random_mixer()))
+    assert (full - stop).abs().max() > 1e-2
+
+
+def test_full_jacobian_equals_stop_gradient_for_unit_jacobian():
+    policy = ConstantFieldPolicy(horizon=8, action_dim=2)
+    full, stop = _rtc_both(policy, handoff(policy))
+    torch.testing.assert_close(full, stop, rtol=1e-6, atol=1e-6)
+
+
+# -- grad modes --------------------------------------------------------------------------
+@pytest.mark.parametrize("mode", ["grad", "no_grad", "inference_mode"])
+def test_runs_under_any_grad_mode(mode):
+    policy = random_mixer()
+    td = handoff(policy)
+    prop = RTCProposer(policy, RTCConfig(execution_horizon=3), num_samples=2, num_steps=3,
+                       generator=torch.Generator().manual_seed(0))
+    ref = prop(td.clone())[keys.PROPOSALS]
+    prop.generator.manual_seed(0)
+    ctx = {"grad": torch.enable_grad, "no_grad": torch.no_grad, "inference_mode": torch.inference_mode}[mode]
+    with ctx():
+        out = prop(td.clone())[keys.PROPOSALS]
+    assert not out.requires_grad
+    torch.testing.assert_close(out, ref)
+    assert all(p.grad is None for p in policy.parameters())
+
+
+# -- behaviour: RTC matches the prefix far better than naive sampling --------------------
+def test_rtc_reduces_prefix_mismatch_versus_naive():
+    torch.manual_seed(0)
+    H, A, s = 16, 2, 4
+    frac = torch.linspace(0, 1, H)
+    means = torch.stack([torch.stack([frac, -frac], -1), torch.stack([-frac, frac], -1)])  # two modes
+    policy = MixturePolicy(means, sigma=0.2)
+    B, K, d = 16, 8, 4
+    obs = torch.rand(B, 1) * 0.4 - 0.2
+    chunk = means[0] + obs[:, None, :1]  # the previous plan followed mode 0
+    chunk = chunk + 0.2 * torch.randn(B, H, A)
+    prev = torch.cat([chunk[:, s:], chunk[:, -1:].expand(B, s, A)], dim=1)  # aligned: Y[i] = old[i + s]
+    td = TensorDict(
+        {keys.OBS_MINUS: obs, keys.PREFIX: prev[:, :d], keys.DELAY: torch.full((B,), d), keys.PREV_CHUNK: prev},
+        batch_size=[B],
+    )
+    rtc = RTCProposer(policy, RTCConfig(execution_horizon=s), num_samples=K, generator=torch.Generator().manual_seed(1))
+    naive = NaiveAsyncProposer(policy, num_samples=K, generator=torch.Generator().manual_seed(1))
+    P = td[keys.PREFIX].unsqueeze(1)
+    err_rtc = (rtc(td.clone())[keys.PROPOSALS][:, :, :d] - P).abs().mean()
+    err_naive = (naive(td.clone())[keys.PROPOSALS][:, :, :d] - P).abs().mean()
+    assert err_naive > 5 * err_rtc, (float(err_naive), float(err_rtc))  # measured: 0.43 vs 0.061
+
+
+def test_rtc_ignores_obs_plus():
+    policy = random_mixer()
+    td = handoff(policy)
+    prop = RTCProposer(policy, RTCConfig(execution_horizon=3), num_samples=2, num_steps=3)
+    assert keys.OBS_PLUS not in prop.in_keys
+    prop.generator = torch.Generator().manual_seed(5)
+    a = prop(td.clone())[keys.PROPOSALS]
+    td2 = td.clone()
+    td2[keys.OBS_PLUS] = td2[keys.OBS_PLUS] + 100.0
+    prop.generator.manual_seed(5)
+    torch.testing.assert_close(prop(td2)[keys.PROPOSALS], a, rtol=0, atol=0)
+
+
+def test_zero_delay_and_zeros_schedule_is_unguided_for_untargeted_positions():
+    # With w = 0 everywhere (zeros schedule, d = 0) RTC reduces to plain sampling.
+    policy = random_mixer()
+    td = handoff(policy, d=(0, 0))
+    td[keys.PREFIX] = torch.zeros(2, 1, 2)
+    rtc = RTCProposer(policy, RTCConfig(execution_horizon=3, schedule="zeros"), num_samples=2, num_steps=4,
+                      generator=torch.Generator().manual_seed(2))
+    naive = NaiveAsyncProposer(policy, num_samples=2, num_steps=4, generator=torch.Generator().manual_seed(2))
+    torch.testing.assert_close(rtc(td.clone())[keys.PROPOSALS], naive(td.clone())[keys.PROPOSALS], rtol=1e-5, atol=1e-6)
