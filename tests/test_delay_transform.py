@@ -7,7 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
-from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
+from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform, window_key
 from rfd_torchrl.envs.latency import FixedDelay, RandomDelay, TraceDelay
 from rfd_torchrl.envs.testing import IntegratorEnv
 
@@ -69,6 +69,7 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
         om = obs.clone()
         captured = [int(dn[i]) == s for i in range(N)]
         seam, event, success = torch.zeros(N), [False] * N, [False] * N
+        window = [False] * N  # an event between o- and o+ (after o- was recorded)
         done_flags = torch.zeros(N, 3, dtype=torch.bool)
         for k in range(s):
             live = torch.tensor([not e for e in ended])
@@ -83,6 +84,7 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
                 rew[i] += nxt["reward"][i, 0]
                 seam[i] += nxt["info", "seam"][i, 0]
                 event[i] |= bool(nxt["info", "event"][i, 0])
+                window[i] |= bool(nxt["info", "event"][i, 0]) and captured[i]
                 success[i] |= bool(nxt["success"][i, 0])
                 obs[i] = nxt["observation"][i]
                 if count[i] == s - int(dn[i]):
@@ -102,7 +104,7 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
                 Y[i, j] = chunk[i, min(d[i] + s - int(dn[i]) + j, H - 1)]
         recs.append(dict(o_minus=om.clone(), o_plus=obs.clone(), prefix=P, prev=Y, delay=dn.clone(), reward=rew,
                          done=done_flags, count=torch.tensor(count), seam=seam, event=torch.tensor(event),
-                         success=torch.tensor(success)))
+                         success=torch.tensor(success), window=torch.tensor(window)))
         mask = torch.tensor(ended)
         o_minus, prefix, prev, delay = om.clone(), P.clone(), Y.clone(), dn.clone()
         d = [int(x) for x in dn]
@@ -150,11 +152,15 @@ def test_matches_reference_loop(s, d, kind):
         torch.testing.assert_close(nxt["info", "seam"][:, m, 0], r["seam"])
         assert nxt["info", "event"][:, m, 0].tolist() == r["event"].tolist()
         assert nxt["success"][:, m, 0].tolist() == r["success"].tolist()
+        assert nxt[window_key(("info", "event"))][:, m, 0].tolist() == r["window"].tolist()
         got = torch.stack([nxt["done"][:, m, 0], nxt["terminated"][:, m, 0], nxt["truncated"][:, m, 0]], -1)
         assert got.tolist() == r["done"].tolist()
     for i in range(N):
         assert len(log[i]) == len(ref_log[i])
         torch.testing.assert_close(torch.stack(log[i]), torch.stack(ref_log[i]))
+    # events do fall inside the window between o- and o+ in the delayed cases
+    if d > 0:
+        assert any(bool(r["window"].any()) for r in recs)
     # the scenario really has episodes ending inside a chunk, at different times per env
     short = (nxt[EXECUTED_STEPS] < s) & nxt["done"].squeeze(-1)
     assert short.any() or s == 1

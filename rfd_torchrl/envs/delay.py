@@ -22,7 +22,10 @@ Outputs (observation entries of the handoff-level env), all per env:
 * :data:`keys.PREV_CHUNK` ``[*B, H, A]``: the previous plan aligned to the next chunk's
   positions, ``Y[i] = B~[d + s - d' + i]`` (``= B~[s + i]`` when ``d = d'``), padded with
   ``B~[H-1]`` past the end; ``Y[0:d'] = P'``;
-* :data:`EXECUTED_STEPS` ``[*B]`` long: control steps executed in this macro-step.
+* :data:`EXECUTED_STEPS` ``[*B]`` long: control steps executed in this macro-step;
+* ``("handoff", "window", name)`` for every boolean ``("info", name)`` entry of the base
+  env: whether it fired between ``o-`` and ``o+`` (:func:`window_key`), e.g. a hazard
+  that appeared after inference started.
 
 Rewards are summed over the executed inner steps; done flags come from the step where
 the episode ended; the rest of the chunk is not executed for that env (the others go
@@ -41,12 +44,27 @@ from torchrl.envs.transforms import Transform
 from rfd_torchrl import keys
 from rfd_torchrl.envs.latency import DelayStrategy, FixedDelay
 
-__all__ = ["DelayTransform", "default_aggregation", "EXECUTED_STEPS", "AGGREGATIONS"]
+__all__ = ["DelayTransform", "default_aggregation", "window_key", "EXECUTED_STEPS", "AGGREGATIONS"]
 
 #: Number of control steps executed in the macro-step ``[*B]`` (long).
 EXECUTED_STEPS = (keys.HANDOFF, "executed_steps")
 #: Reductions over the executed inner steps of a macro-step.
 AGGREGATIONS = ("last", "sum", "mean", "any", "all", "max")
+
+
+def window_key(info_key: NestedKey) -> NestedKey:
+    """Where a boolean ``("info", name)`` entry is reported for the window between ``o-`` and ``o+``.
+
+    ``("handoff", "window", name)`` is ``True`` when the entry fired on one of the steps
+    executed after ``o-`` was recorded: an event no generator conditioned on ``(o-, P)``
+    could have seen (issue 3: "the evaluation reports how often they occur").
+
+    Example:
+        >>> window_key(("info", "event"))
+        ('handoff', 'window', 'event')
+    """
+    info_key = unravel_key(info_key)
+    return (keys.HANDOFF, "window", *info_key[1:])
 
 
 def default_aggregation(key: NestedKey, dtype: torch.dtype) -> str:
@@ -241,7 +259,9 @@ class DelayTransform(Transform):
         for k in obs_keys:
             if k not in leaves:
                 raise KeyError(f"obs key {k!r} is not an observation of the base env ({sorted(map(str, leaves))})")
+        window = [k for k, spec in leaves.items() if isinstance(k, tuple) and k[0] == "info" and spec.dtype == torch.bool]
         self._plan_cache = dict(
+            window_keys=window,
             action_key=action_key,
             action_dim=parent.full_action_spec[action_key].shape[-1],
             modes=modes,
@@ -289,7 +309,11 @@ class DelayTransform(Transform):
             for k in obs_keys:
                 obs[k] = observation_spec[k].clone()
             obs_plus = obs.clone()
+        window = Composite(shape=batch)
+        for k in plan["window_keys"]:
+            window[k[1:]] = observation_spec[k].clone()
         observation_spec[keys.HANDOFF] = Composite(
+            window=window,
             obs_minus=obs,
             obs_plus=obs_plus,
             prefix=Unbounded((*batch, self.prefix_width, a)),
@@ -322,6 +346,8 @@ class DelayTransform(Transform):
         tensordict_reset.set(keys.PREV_CHUNK, neutral.expand(*batch, self.H, -1).clone())
         tensordict_reset.set(keys.DELAY, zeros.clone())
         tensordict_reset.set(EXECUTED_STEPS, zeros.clone())
+        for k in plan["window_keys"]:
+            tensordict_reset.set(window_key(k), torch.zeros(plan["specs"][k].shape, dtype=torch.bool, device=device))
         return tensordict_reset
 
     # ------------------------------------------------------------------ step
@@ -343,6 +369,11 @@ class DelayTransform(Transform):
                 acc[k] = old & (value.bool() | ~m)
             else:  # max
                 acc[k] = torch.where(m, torch.maximum(old, value), old)
+        in_window = live & state["captured"]  # steps after o- was recorded: between o- and o+
+        for k in self._plan()["window_keys"]:
+            value = nxt.get(k, None)
+            if value is not None:
+                state["window"][k] = state["window"][k] | (value.bool() & _bcast(in_window, value))
         obs = {k: nxt.get(k) for k in self._plan()["obs_keys"]}
         state["last_obs"] = {k: torch.where(_bcast(live, v), v, state["last_obs"][k]) for k, v in obs.items()}
         state["count"] = state["count"] + live.long()
@@ -393,6 +424,7 @@ class DelayTransform(Transform):
             chunk=chunk, delay=delay, next_delay=next_delay, continuation=continuation, live=live, acc=acc,
             count=torch.zeros(batch, dtype=torch.long, device=device), last_obs=obs, obs_minus=dict(obs),
             captured=reach, batch=batch,
+            window={k: torch.zeros(plan["specs"][k].shape, dtype=torch.bool, device=device) for k in plan["window_keys"]},
         )
 
     def _finalize(self, state: dict) -> TensorDictBase:
@@ -418,6 +450,8 @@ class DelayTransform(Transform):
         out.set(keys.DELAY, state["next_delay"].clone())
         out.set(keys.PREV_CHUNK, self.form_prev_chunk(state["chunk"], state["delay"], state["next_delay"]))
         out.set(EXECUTED_STEPS, count.clone())
+        for k, value in state["window"].items():
+            out.set(window_key(k), value)
         self._delay = state["next_delay"].clone()
         return out
 

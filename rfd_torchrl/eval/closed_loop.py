@@ -13,7 +13,10 @@ Reported per run (:class:`EvalResult`): success rate (an episode succeeds if
 of rewards), mean episode length in control steps, seam statistics per handoff (the
 ``("info", "seam")`` summed over a macro-step, i.e. the jump at the switch: mean, max,
 violation rate from ``("info", "seam_violation")``) and counts of every other
-``("info", *)`` entry, summed over the first episodes.
+``("info", *)`` entry, summed over the first episodes, plus the number of handoffs
+whose window between ``o-`` and ``o+`` saw a boolean info entry fire
+(``"handoff/window/<name>"``, e.g. hazards that appeared after inference started:
+reactions no proposer could foresee).
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
+from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl.envs.latency import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
@@ -116,6 +120,8 @@ def evaluate(
     tenv = TransformedEnv(base, transform)
     spec_keys = set(tenv.full_observation_spec.keys(True, True))
     info_keys = [k for k in spec_keys if isinstance(k, tuple) and k[0] == "info" and k not in (SEAM, SEAM_VIOLATION)]
+    # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)
+    info_keys += sorted(k for k in spec_keys if isinstance(k, tuple) and k[:2] == (keys.HANDOFF, "window"))
 
     E = episodes
     finished = torch.zeros(E, dtype=torch.bool)

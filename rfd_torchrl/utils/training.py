@@ -75,12 +75,16 @@ def train(
     log_every: int = 50,
     logger=None,
     progress: bool = True,
+    callback: Callable[[int], None] | None = None,
+    callback_every: int = 0,
 ) -> list[dict[str, float]]:
     """Minimises the sum of the ``loss_*`` entries of ``loss_module`` for ``steps`` steps.
 
     ``batches(step)`` returns the training tensordict of that step. Returns the logged
     history (every ``log_every`` steps: step, each loss entry, learning rate); a TorchRL
     logger, when given, receives the same scalars. Host syncs happen only at log steps.
+    ``callback(step)`` runs after every ``callback_every`` updates (validation, checkpoint
+    selection) with the module in training mode restored afterwards.
 
     Example:
         >>> from tensordict import TensorDict
@@ -108,6 +112,10 @@ def train(
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         sched.step()
+        if callback is not None and callback_every > 0 and ((step + 1) % callback_every == 0 or step + 1 == steps):
+            loss_module.eval()
+            callback(step + 1)
+            loss_module.train()
         if (step + 1) % log_every == 0 or step + 1 == steps:
             row = {"step": step + 1, "lr": sched.get_last_lr()[0]}
             row.update({k: float(v.detach()) for k, v in out.items() if v.numel() == 1})

@@ -1,0 +1,37 @@
+# The main job: the paper's analysis end to end on the embedded env.
+#   python recipes/rfd_pr.py                      # default run (~20 min on 2 CPU cores)
+#   python recipes/rfd_pr.py size=smoke           # reduced sizes for CI (~2 min)
+#   python recipes/rfd_pr.py env.non_markovian=false   # control: Markovian demonstrator
+#   python recipes/rfd_pr.py env.events=false          # control: no handoff-time events
+defaults:
+  - size: default
+  - _self_
+
+seed: 0
+out_root: outputs/rfd_pr          # stage cache and reports; one folder per variant
+progress: true
+threads: 2
+
+env:                              # EmbeddedEnvConfig fields (the benchmark's parameters are fixed)
+  non_markovian: true
+  events: true
+
+chunk:
+  H: 50                           # chunk length
+  s: 10                           # actions executed per chunk
+  N: 10                           # Euler steps
+
+policy:                           # MixerFlowPolicy (see benchmarks/bench_backbone.py)
+  width: 64
+  depth: 3
+  patch: 5
+  time_dim: 16
+
+delays:
+  train_max: 10                   # students train across d in 0..10
+  law: uniform                    # or exponential (p(d) ~ exp(d_max - d))
+
+methods:
+  alignment: [rtc, ttrtc, paint, tss, rfd]
+  closed_loop: [naive, rtc, ttrtc, paint, rfd]
+  latency: rfd

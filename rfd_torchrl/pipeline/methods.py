@@ -1,0 +1,95 @@
+"""The methods the paper compares, built from trained policies: proposers and executing actors.
+
+============  =================================================  ==================
+name          proposer                                           network
+============  =================================================  ==================
+``sync``      :class:`SynchronousProposer` (VLA at ``o+``)       base policy
+``naive``     :class:`NaiveAsyncProposer` (VLA at ``o-``)        base policy
+``rtc``       :class:`RTCProposer` (guidance, full Jacobian)     base policy
+``ttrtc``     :class:`TTRTCProposer` (prefix clamp)              TT-RTC student
+``paint``     :class:`PAINTProposer` (invert and repaint)        base policy
+``tss``       :class:`TTRTCProposer` (prefix clamp)              TSS student
+``rfd``       :class:`RFDProposer` (prefix clamp)                RFD student
+============  =================================================  ==================
+
+With ``K > 1`` the actor is Propose–Resolve (:class:`ProposeResolveActor` with the
+resolver); with ``K = 1`` it executes the single proposal.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+from ..models.interface import FlowPolicy
+from ..modules import (
+    NaiveAsyncProposer,
+    PAINTProposer,
+    ProposeResolveActor,
+    Proposer,
+    Resolver,
+    RFDProposer,
+    RTCConfig,
+    RTCProposer,
+    SynchronousProposer,
+    TTRTCProposer,
+)
+
+__all__ = ["METHODS", "ASYNC_METHODS", "make_proposer", "make_actor"]
+
+#: Every method name, in the paper's order.
+METHODS = ("sync", "naive", "rtc", "ttrtc", "paint", "tss", "rfd")
+#: The asynchronous proposers evaluated against the synchronous VLA.
+ASYNC_METHODS = ("naive", "rtc", "ttrtc", "paint", "tss", "rfd")
+
+_NETWORK = {"sync": "vla", "naive": "vla", "rtc": "vla", "paint": "vla", "ttrtc": "ttrtc", "tss": "tss", "rfd": "rfd"}
+
+
+def make_proposer(method: str, policies: Mapping[str, FlowPolicy], *, num_samples: int, s: int, num_steps: int = 10) -> Proposer:
+    """The proposer of ``method`` with ``K = num_samples``; ``policies`` maps ``vla``/``ttrtc``/``tss``/``rfd``.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=8, depth=1)
+        >>> type(make_proposer("rtc", {"vla": vla}, num_samples=4, s=3)).__name__
+        'RTCProposer'
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    network = _NETWORK[method]
+    if network not in policies:
+        raise KeyError(f"method {method!r} needs the {network!r} policy; have {sorted(policies)}")
+    policy = policies[network]
+    kw = dict(num_samples=num_samples, num_steps=num_steps)
+    if method == "sync":
+        return SynchronousProposer(policy, **kw)
+    if method == "naive":
+        return NaiveAsyncProposer(policy, **kw)
+    if method == "rtc":
+        return RTCProposer(policy, RTCConfig(execution_horizon=s), **kw)
+    if method == "paint":
+        return PAINTProposer(policy, **kw)
+    if method == "rfd":
+        return RFDProposer(policy, **kw)
+    return TTRTCProposer(policy, **kw)
+
+
+def make_actor(
+    method: str,
+    policies: Mapping[str, FlowPolicy],
+    *,
+    num_samples: int,
+    s: int,
+    resolver: Resolver | None = None,
+    num_steps: int = 10,
+) -> ProposeResolveActor:
+    """An executing actor: ``K = 1`` runs the proposal, ``K > 1`` is Propose–Resolve.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=8, depth=1)
+        >>> make_actor("naive", {"vla": vla}, num_samples=1, s=3).resolver is None
+        True
+    """
+    if num_samples > 1 and resolver is None:
+        raise ValueError(f"K={num_samples} proposals need a resolver (Propose-Resolve)")
+    proposer = make_proposer(method, policies, num_samples=num_samples, s=s, num_steps=num_steps)
+    return ProposeResolveActor(proposer, resolver if num_samples > 1 else None, segment=s)

@@ -1,0 +1,264 @@
+"""The stages of the main job, each cached in a :class:`~rfd_torchrl.pipeline.store.StageStore`.
+
+The order follows the paper: (1) demonstrations, (2) base policy ("VLA"), (3) teacher
+banks, (4) TT-RTC / TSS / RFD students, (5) resolver, (6) distribution alignment,
+(7) closed-loop success, (8) latency. Every stage takes a :class:`Task` (any env and
+policy), its settings and its upstream stages, writes its outputs atomically into its
+own folder and returns the :class:`Stage`; ``load_*`` functions read them back.
+"""
+from __future__ import annotations
+
+import copy
+import statistics
+import time
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import torch
+from tensordict import TensorDict
+
+from .. import keys
+from ..data.demos import Demonstrations, record_demonstrations
+from ..data.teacher_bank import TeacherBank
+from ..delays import DelayDistribution
+from ..eval.closed_loop import evaluate
+from ..metrics import summarize_support
+from ..models.interface import FlowPolicy
+from ..modules import Resolver
+from ..utils.io import atomic_save
+from .alignment import demonstration_states, rollout_states, support_alignment
+from .methods import make_actor, make_proposer
+from .store import Stage, StageStore
+from .task import Task
+from .training import TrainSettings, fit_base_policy, fit_resolver, fit_student
+
+__all__ = [
+    "stage_demonstrations", "load_demonstrations",
+    "stage_base_policy", "stage_student", "load_policy",
+    "stage_banks", "load_bank",
+    "stage_resolver", "load_resolver",
+    "stage_alignment", "stage_closed_loop", "stage_latency",
+]
+
+
+def _settings(cfg: Mapping) -> TrainSettings:
+    return TrainSettings(**{k: v for k, v in dict(cfg).items() if k in TrainSettings.__dataclass_fields__})
+
+
+# (1) ---------------------------------------------------------------------------------
+def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_envs: int, seed: int,
+                         successful_only: bool = True, progress: bool = True) -> Stage:
+    """Records ``episodes`` scripted demonstrations (successful ones only, by default)."""
+
+    def run(path: Path) -> dict:
+        env = task.make_env(num_envs, seed)
+        demo = task.make_demonstrator(env, seed)
+        want = episodes if not successful_only else int(episodes * 1.25) + num_envs
+        demos = record_demonstrations(env, demo, want, max_steps=task.max_steps, extra_keys=["success"], seed=seed,
+                                      progress=progress)
+        success = torch.stack([demos.episode(e)["success"].any() for e in range(demos.num_episodes)])
+        keep = [e for e in range(demos.num_episodes) if (bool(success[e]) or not successful_only)][:episodes]
+        if len(keep) < episodes:
+            raise RuntimeError(f"only {len(keep)} successful demonstrations out of {demos.num_episodes}; need {episodes}")
+        kept = Demonstrations.from_episodes([demos.episode(e).clone() for e in keep],
+                                            metadata={**demos.metadata, "successful_only": successful_only})
+        kept.save(path / "demos")
+        return {"episodes": kept.num_episodes, "steps": kept.num_steps, "mean_length": float(kept.lengths.float().mean()),
+                "demonstrator_success_rate": float(success.float().mean()), "seed": seed}
+
+    return store.run("demonstrations", {"task": task.settings, "episodes": episodes, "num_envs": num_envs, "seed": seed,
+                                        "successful_only": successful_only}, run)
+
+
+def load_demonstrations(stage: Stage) -> Demonstrations:
+    """The demonstrations written by :func:`stage_demonstrations`."""
+    return Demonstrations.load(stage.path / "demos")
+
+
+# (2), (4) ----------------------------------------------------------------------------------
+def load_policy(task: Task, stage: Stage) -> FlowPolicy:
+    """A policy of ``task`` with the weights saved by a training stage (eval mode, no gradients)."""
+    policy = task.make_policy()
+    policy.load_state_dict(torch.load(stage.path / "policy.pt", weights_only=True))
+    policy.requires_grad_(False)
+    return policy.eval()
+
+
+def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping, *, seed: int, progress: bool = True,
+                      logger=None) -> Stage:
+    """Flow matching of the base policy (the "VLA") on the demonstrations."""
+
+    def run(path: Path) -> dict:
+        torch.manual_seed(seed)  # the initial weights too
+        policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), _settings(cfg), seed=seed,
+                                          progress=progress, logger=logger)
+        atomic_save(path / "policy.pt", policy.state_dict())
+        return {"final": history[-1], "seed": seed}
+
+    return store.run("base_policy", {"cfg": dict(cfg), "seed": seed, "task": task.settings}, run, deps=[demos])
+
+
+def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: Stage, banks: Stage | None, cfg: Mapping,
+                  *, d_max: int, delay_law: str = "uniform", seed: int, progress: bool = True, logger=None) -> Stage:
+    """A TT-RTC, TSS or RFD student trained across delays ``0..d_max``."""
+
+    def run(path: Path) -> dict:
+        bank = None if banks is None else load_bank(banks, "rfd")
+        student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), _settings(cfg),
+                                       delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
+                                       progress=progress, logger=logger)
+        atomic_save(path / "policy.pt", student.state_dict())
+        return {"final": history[-1], "seed": seed}
+
+    deps = [demos, vla] + ([banks] if banks is not None and kind != "ttrtc" else [])
+    return store.run(f"student_{kind}", {"cfg": dict(cfg), "d_max": d_max, "delay_law": delay_law, "seed": seed}, run,
+                     deps=deps)
+
+
+# (3) ---------------------------------------------------------------------------------
+def stage_banks(store: StageStore, task: Task, demos: Stage, vla: Stage, *, rfd_samples: int, resolver_samples: int,
+                resolver_observations: int, num_steps: int, batch_size: int, seed: int, progress: bool = True) -> Stage:
+    """Teacher banks: ``M`` VLA chunks for every logged observation (RFD), ``M'`` for a subset (resolver)."""
+
+    def run(path: Path) -> dict:
+        policy = load_policy(task, vla)
+        observations = load_demonstrations(demos).data[keys.OBSERVATION][:]
+        t0 = time.perf_counter()
+        rfd = TeacherBank.build(policy, observations, num_samples=rfd_samples, root=path / "rfd", num_steps=num_steps,
+                                batch_size=batch_size, seed=seed, progress=progress)
+        t1 = time.perf_counter()
+        n = min(resolver_observations, len(observations))
+        index = torch.randperm(len(observations), generator=torch.Generator().manual_seed(seed))[:n].sort().values
+        atomic_save(path / "resolver_index.pt", index)
+        res = TeacherBank.build(policy, observations[index], num_samples=resolver_samples, root=path / "resolver",
+                                num_steps=num_steps, batch_size=max(1, batch_size // 4), seed=seed + 1, progress=progress)
+        return {"rfd_bank": str(rfd.path.relative_to(path)), "resolver_bank": str(res.path.relative_to(path)),
+                "rfd_seconds": t1 - t0, "resolver_seconds": time.perf_counter() - t1, "observations": len(observations),
+                "resolver_observations": n}
+
+    # Banks resume on their own (per-batch completion flags), so an interrupted stage keeps its finished batches.
+    return store.run("teacher_banks", {"rfd_samples": rfd_samples, "resolver_samples": resolver_samples,
+                                       "resolver_observations": resolver_observations, "num_steps": num_steps,
+                                       "batch_size": batch_size, "seed": seed}, run, deps=[demos, vla])
+
+
+def load_bank(stage: Stage, which: str) -> TeacherBank:
+    """The ``"rfd"`` or ``"resolver"`` bank of :func:`stage_banks`."""
+    return TeacherBank(stage.path / stage.summary[f"{which}_bank"])
+
+
+# (5) ---------------------------------------------------------------------------------
+def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, banks: Stage, cfg: Mapping, *, s: int,
+                   seed: int, progress: bool = True, logger=None) -> Stage:
+    """The resolver on frozen VLA features, selected by validation NLL per coordinate."""
+
+    def run(path: Path) -> dict:
+        policy = load_policy(task, vla)
+        index = torch.load(banks.path / "resolver_index.pt", weights_only=True)
+        observations = load_demonstrations(demos).data[keys.OBSERVATION][:][index]
+        resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), segment=s,
+                                      hidden=tuple(cfg.get("hidden", (754, 512, 256))), seed=seed, progress=progress,
+                                      logger=logger)
+        atomic_save(path / "resolver.pt", resolver.state_dict())
+        return {"val_nll_per_coordinate": info["val_nll"], "best_step": info["best_step"], "seed": seed}
+
+    return store.run("resolver", {"cfg": dict(cfg), "s": s, "seed": seed}, run, deps=[vla, banks])
+
+
+def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: Sequence[int]) -> Resolver:
+    """The resolver saved by :func:`stage_resolver`, bound to the loaded VLA."""
+    resolver = Resolver(vla, segment=s, hidden=tuple(hidden))
+    resolver.load_state_dict(torch.load(stage.path / "resolver.pt", weights_only=True))
+    return resolver.eval()
+
+
+# (6) ---------------------------------------------------------------------------------
+def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], deps: Sequence[Stage],
+                    demos: Stage, *, split: str, delay: int, methods: Sequence[str], num_states: int, num_samples: int,
+                    k: int, s: int, horizon: int, seed: int, keep_samples: int = 1, progress: bool = True) -> Stage:
+    """Support precision / recall of each method against the VLA at ``o+`` (demonstration or rollout states)."""
+    if split not in ("demo", "rollout"):
+        raise ValueError(f"split must be 'demo' or 'rollout', got {split!r}")
+
+    def run(path: Path) -> dict:
+        vla = policies["vla"]
+        if split == "demo":
+            states = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon,
+                                          num_states=num_states, seed=seed)
+        else:
+            states = rollout_states(task.make_env, vla, delay=delay, s=s, horizon=horizon, num_states=num_states,
+                                    seed=seed)
+        proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s) for m in methods}
+        out = support_alignment(proposers, vla, states, s=s, num_vla_samples=num_samples, k=k, seed=seed,
+                                progress=progress, keep_samples=keep_samples)
+        samples = out.pop("_samples", {})
+        per_state = {m: {name: out[m][name].clone() for name in out[m].keys()} for m in methods}
+        atomic_save(path / "alignment.pt", {"per_state": per_state, "samples": samples})
+        summary = {}
+        for m in methods:
+            summary[m] = {name: {key: float(v) for key, v in stats.items()} for name, stats in summarize_support(out[m]).items()}
+        return summary
+
+    return store.run(f"alignment_{split}_d{delay}",
+                     {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
+                      "seed": seed, "delay": delay, "s": s}, run, deps=list(deps))
+
+
+# (7) ---------------------------------------------------------------------------------
+def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver | None,
+                      deps: Sequence[Stage], *, method: str, delay: int, num_samples: int, episodes: int, s: int,
+                      horizon: int, seed: int, progress: bool = True) -> Stage:
+    """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``."""
+
+    def run(path: Path) -> dict:
+        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver)
+        with torch.no_grad():
+            result = evaluate(task.make_env, actor, episodes=episodes, delay=delay, s=s, H=horizon, seed=seed,
+                              progress=progress)
+        out = result.as_dict()
+        out.pop("per_episode", None)
+        out["handoffs"] = int(result.per_episode["handoffs"].sum())
+        atomic_save(path / "per_episode.pt", result.per_episode)
+        return out
+
+    return store.run(f"closed_loop_{method}_d{delay}_K{num_samples}",
+                     {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method},
+                     run, deps=list(deps))
+
+
+# (8) ---------------------------------------------------------------------------------
+def _time(fn, repeats: int, warmup: int = 3) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t0))
+    times.sort()
+    return {"mean_ms": statistics.mean(times), "p99_ms": times[min(len(times) - 1, int(0.99 * len(times)))]}
+
+
+def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver,
+                  deps: Sequence[Stage], demos: Stage, *, method: str, ks: Sequence[int], delay: int, s: int,
+                  horizon: int, repeats: int, seed: int) -> Stage:
+    """Mean and p99 latency of one proposal (each ``K``) and of one resolution, after warm-up.
+
+    Both include the handoff tensordict's preparation from one demonstration state
+    (preprocessing) and run on the policies' device with a host read of the result.
+    """
+
+    def run(path: Path) -> dict:
+        state = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon, num_states=1, seed=seed)
+        out: dict = {"propose": {}, "device": str(policies["vla"].action_loc.device), "method": method}
+        with torch.no_grad():
+            for K in ks:
+                proposer = make_proposer(method, policies, num_samples=K, s=s)
+                out["propose"][str(K)] = _time(lambda: proposer(state.copy()).get(keys.PROPOSALS).cpu(), repeats)
+            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver)
+            proposed = actor.proposer(state.copy())
+            out["resolve"] = _time(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK).cpu(), repeats)
+        return out
+
+    return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats, "seed": seed},
+                     run, deps=list(deps))

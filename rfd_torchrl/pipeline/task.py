@@ -1,0 +1,77 @@
+"""What a recipe needs to know about an environment: a :class:`Task` bundles its factories.
+
+The stages of :mod:`rfd_torchrl.pipeline.stages` take a task, so the same pipeline
+runs on the embedded env (:func:`embedded_task`) and, through other task factories,
+on simulators (robosuite, LIBERO) with any :class:`~rfd_torchrl.models.FlowPolicy`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from torchrl.envs import EnvBase
+
+from ..models.interface import FlowPolicy
+from ..models.mixer import MixerFlowPolicy
+
+__all__ = ["Task", "embedded_task"]
+
+
+@dataclass
+class Task:
+    """An environment with its demonstrator and policy factory.
+
+    Attributes:
+        name: short name used in stage folders and the report.
+        make_env: ``(num_envs, seed) -> EnvBase`` with ``batch_size [num_envs]``.
+        make_demonstrator: ``(env, seed) -> policy`` writing ``"action"`` (a scripted
+            expert; for dataset-based tasks, the recorder is replaced by a loader).
+        make_policy: ``() -> FlowPolicy`` (fresh, untrained).
+        max_steps: episode length cap at control rate.
+        settings: the task's own settings (recorded with every stage).
+    """
+
+    name: str
+    make_env: Callable[[int, int | None], EnvBase]
+    make_demonstrator: Callable[[EnvBase, int], Callable]
+    make_policy: Callable[[], FlowPolicy]
+    max_steps: int
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+
+def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int) -> Task:
+    """The embedded benchmark env (:class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`) with its scripted demonstrator.
+
+    ``env`` holds :class:`~rfd_torchrl.envs.embedded.EmbeddedEnvConfig` fields (the two
+    switches ``non_markovian`` and ``events`` above all); ``policy`` holds
+    :class:`~rfd_torchrl.models.MixerFlowPolicy` keyword arguments.
+
+    Example:
+        >>> task = embedded_task({"events": False}, {"width": 16, "depth": 1, "patch": 5}, horizon=10)
+        >>> env = task.make_env(3, 0)
+        >>> tuple(env.batch_size), task.make_policy().horizon
+        ((3,), 10)
+    """
+    from ..envs.demonstrator import ScriptedDemonstrator
+    from ..envs.embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig
+
+    env_config = EmbeddedEnvConfig(**dict(env))
+    policy_kwargs = dict(policy)
+
+    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
+        return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed)
+
+    def make_demonstrator(env_: EnvBase, seed: int = 0):
+        return ScriptedDemonstrator(env_, seed=seed)
+
+    def make_policy() -> FlowPolicy:
+        return MixerFlowPolicy(obs_dim=OBS_DIM, action_dim=2, horizon=horizon, **policy_kwargs)
+
+    return Task(
+        name="embedded",
+        make_env=make_env,
+        make_demonstrator=make_demonstrator,
+        make_policy=make_policy,
+        max_steps=env_config.max_steps,
+        settings={"env": dict(env), "policy": policy_kwargs, "horizon": horizon},
+    )

@@ -1,0 +1,214 @@
+"""Training stages shared by every recipe: base policy, asynchronous students, resolver.
+
+Each function takes demonstrations, a policy (any :class:`~rfd_torchrl.models.FlowPolicy`)
+and plain settings, and returns the trained module; the recipes wrap them in cached
+stages (:mod:`rfd_torchrl.pipeline.store`). The data flow follows the paper's method
+section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``; TT-RTC,
+TSS and RFD students start from a copy of it and train on handoff tuples with delays
+drawn per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict
+
+from .. import keys
+from ..data.demos import Demonstrations
+from ..data.handoff import HandoffSampler
+from ..data.teacher_bank import TeacherBank
+from ..delays import DelayDistribution
+from ..models.interface import FlowPolicy
+from ..modules.resolver import Resolver
+from ..objectives import FlowMatchingLoss, ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss, segment_moments
+from ..utils.training import OptimConfig, train
+
+__all__ = ["TrainSettings", "set_normalization", "fit_base_policy", "fit_student", "fit_resolver", "STUDENT_KINDS"]
+
+#: The asynchronous students trained on handoff tuples.
+STUDENT_KINDS = ("ttrtc", "tss", "rfd")
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Steps, batch size and optimiser of one training stage.
+
+    Example:
+        >>> TrainSettings(steps=10).optim.lr
+        0.001
+    """
+
+    steps: int = 2000
+    batch_size: int = 256
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    weight_decay: float = 1e-4
+    grad_clip: float = 5.0
+    time_sampler: str = "beta"
+
+    @property
+    def optim(self) -> OptimConfig:
+        return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay, grad_clip=self.grad_clip)
+
+
+def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:
+    """Sets the policy's action (and, if it has one, observation) standardisation from demonstrations.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": torch.randn(5, 3),
+        ...     "action": torch.randn(5, 2)}, [5])])
+        >>> p = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=4, width=8, depth=1)
+        >>> set_normalization(p, demos); bool(torch.allclose(p.action_loc, demos.actions.mean(0)))
+        True
+    """
+    actions = demos.actions.float()
+    policy.set_action_stats(actions.mean(0), actions.std(0))
+    if hasattr(policy, "set_observation_stats"):
+        obs = demos.data[demos.obs_keys[0]].float()
+        policy.set_observation_stats(obs.mean(0), obs.std(0))
+
+
+def fit_base_policy(
+    policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None
+) -> tuple[FlowPolicy, list[dict]]:
+    """Flow matching of the base policy on ``(o_t, B_D = a_{t:t+H})`` (padding masked).
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": torch.randn(9, 3),
+        ...     "action": torch.randn(9, 2)}, [9])])
+        >>> p = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=4, width=8, depth=1)
+        >>> _, hist = fit_base_policy(p, demos, TrainSettings(steps=3, batch_size=4), progress=False)
+        >>> hist[-1]["step"]
+        3
+    """
+    torch.manual_seed(seed)
+    set_normalization(policy, demos)
+    sampler = HandoffSampler(demos, horizon=policy.horizon, delays=DelayDistribution.fixed(0),
+                             batch_size=settings.batch_size, seed=seed)
+    loss = FlowMatchingLoss(policy, time_sampler=settings.time_sampler)
+    history = train(loss, lambda step: sampler.sample(), steps=settings.steps, config=settings.optim,
+                    desc="base policy", progress=progress, logger=logger)
+    return policy.eval(), history
+
+
+def fit_student(
+    kind: str,
+    vla: FlowPolicy,
+    demos: Demonstrations,
+    settings: TrainSettings,
+    *,
+    delays: DelayDistribution,
+    bank: TeacherBank | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    logger=None,
+) -> tuple[FlowPolicy, list[dict]]:
+    """Trains an asynchronous student initialised from a copy of the VLA.
+
+    ``kind``: ``"ttrtc"`` (demonstrated continuations, :class:`TTRTCLoss`), ``"tss"``
+    (teacher samples from ``bank`` at ``o+``, :class:`TeacherSampleLoss`) or ``"rfd"``
+    (the VLA's field at ``o+`` on bank chunks, :class:`RFDLoss`). Delays are drawn per
+    example from ``delays``.
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": torch.randn(9, 3),
+        ...     "action": torch.randn(9, 2)}, [9])])
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=4, width=8, depth=1)
+        >>> s, _ = fit_student("ttrtc", vla, demos, TrainSettings(steps=2, batch_size=4),
+        ...                    delays=DelayDistribution.uniform(2), progress=False)
+        >>> s is vla
+        False
+    """
+    if kind not in STUDENT_KINDS:
+        raise ValueError(f"unknown student kind {kind!r}; expected one of {STUDENT_KINDS}")
+    if kind != "ttrtc" and bank is None:
+        raise ValueError(f"student {kind!r} needs a teacher bank of VLA chunks at o+")
+    torch.manual_seed(seed)
+    student = copy.deepcopy(vla).train()
+    student.requires_grad_(True)
+    sampler = HandoffSampler(demos, horizon=vla.horizon, delays=delays, batch_size=settings.batch_size, seed=seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    starts = demos.starts
+
+    def batch(step: int) -> TensorDict:
+        td = sampler.sample()
+        if bank is not None:
+            flat = starts[td["episode"]] + td["step"]  # index of o+ among the logged observations
+            td.set(keys.TEACHER_CHUNK, bank.sample(flat, generator=gen))
+        return td
+
+    if kind == "ttrtc":
+        loss = TTRTCLoss(student, time_sampler=settings.time_sampler)
+    elif kind == "tss":
+        loss = TeacherSampleLoss(student, time_sampler=settings.time_sampler)
+    else:
+        teacher = copy.deepcopy(vla)
+        loss = RFDLoss(student, teacher, time_sampler=settings.time_sampler)
+    history = train(loss, batch, steps=settings.steps, config=settings.optim, desc=f"{kind} student",
+                    progress=progress, logger=logger)
+    student.requires_grad_(False)
+    return student.eval(), history
+
+
+def fit_resolver(
+    vla: FlowPolicy,
+    observations: torch.Tensor,
+    bank: TeacherBank,
+    settings: TrainSettings,
+    *,
+    segment: int,
+    hidden=(754, 512, 256),
+    validation_fraction: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+    logger=None,
+) -> tuple[Resolver, dict]:
+    """Trains the resolver on the moments of ``M`` bank chunks per observation (positions ``0:s``).
+
+    The bank's chunks are normalised with the VLA's action statistics; a held-out
+    fraction of observations gives the validation NLL per coordinate of their bank
+    segments, evaluated every ``steps // 5`` updates; the best checkpoint is kept (the
+    paper's selection rule). Features are the frozen VLA's (:class:`Resolver`).
+
+    Returns ``(resolver, {"val_nll": best, "history": [...]})``.
+    """
+    from ..objectives.resolver import resolver_nll
+
+    torch.manual_seed(seed)
+    n = len(observations)
+    chunks = vla.normalize_action(bank.chunks[:].float())  # [n, M, H, A]
+    if chunks.shape[1] < 2:
+        raise ValueError(f"the resolver bank needs M >= 2 samples per observation, got M={chunks.shape[1]}")
+    loc, scale = segment_moments(chunks, segment)
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    n_val = max(1, int(validation_fraction * n))
+    val, tr = perm[:n_val], perm[n_val:]
+    resolver = Resolver(vla, segment=segment, hidden=hidden)
+    loss = ResolverLoss(resolver)
+    gen = torch.Generator().manual_seed(seed + 1)
+    data = TensorDict({keys.OBS_PLUS: observations, keys.RESOLVER_TARGET_LOC: loc, keys.RESOLVER_TARGET_SCALE: scale}, [n])
+
+    def batch(step: int) -> TensorDict:
+        return data[tr[torch.randint(0, len(tr), (settings.batch_size,), generator=gen)]]
+
+    best = {"val_nll": float("inf"), "state": None, "step": 0}
+    val_segments = chunks[val][..., :segment, :]
+    val_features = resolver.features(observations[val])
+
+    def validate(step: int) -> None:
+        with torch.no_grad():
+            mu, log_sigma = resolver.head(val_features)
+            nll = float(resolver_nll(mu, log_sigma, val_segments))
+        if nll < best["val_nll"]:
+            best.update(val_nll=nll, state=copy.deepcopy(resolver.head.state_dict()), step=step)
+
+    history = train(loss, batch, steps=settings.steps, config=settings.optim, desc="resolver", progress=progress,
+                    logger=logger, callback=validate, callback_every=max(1, settings.steps // 5))
+    resolver.head.load_state_dict(best["state"])
+    resolver.eval()
+    return resolver, {"val_nll": best["val_nll"], "best_step": best["step"], "history": history}
