@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.rfd-installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo controls toy test bench clean
 
 setup: $(STAMP)
 
@@ -16,6 +16,14 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: setup
+	$(PY) recipes/rfd_pr.py
+
+controls: setup
+	$(PY) recipes/rfd_pr.py env.non_markovian=false
+	$(PY) recipes/rfd_pr.py env.events=false
+	$(PY) recipes/rfd_pr.py
+
+toy: setup
 	$(PY) recipes/toy_flow.py
 
 test: setup
@@ -23,6 +31,8 @@ test: setup
 
 bench: setup
 	$(PY) benchmarks/bench_sampling.py
+	$(PY) benchmarks/bench_proposers.py
+	$(PY) benchmarks/bench_rfd.py
 
 clean:
 	rm -rf $(VENV) outputs multirun

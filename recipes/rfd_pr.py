@@ -104,7 +104,8 @@ def main(cfg: DictConfig) -> dict:
                             repeats=cfg.latency.repeats, seed=seed)
 
     # The report: paper-style tables, plots, and every claim marked reproduced or not.
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # Peak memory of the runs that computed the stages (this process only reloaded the cached ones).
+    peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     results, arrays = assemble_results(cfg=OmegaConf.to_container(cfg, resolve=True), variant=variant, store=store,
                                        demos=demos, alignment=alignment, closed_loop=closed, latency=latency,
                                        wall_seconds=time.perf_counter() - start, peak_memory_mb=peak_mb)

@@ -129,3 +129,10 @@ def test_wilson_and_mean_sem():
     with pytest.raises(ValueError, match="11"):
         wilson_interval(11, 10)
     assert mean_sem([2.0, 4.0]) == pytest.approx((3.0, 1.0))
+
+
+def test_wilson_interval_always_contains_the_rate():
+    for n in (1, 7, 24, 100, 333, 400, 1000):
+        for k in range(n + 1):
+            lo, hi = wilson_interval(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)

@@ -112,7 +112,7 @@ def test_tables_show_the_input_numbers(example, tmp_path):
     assert "43.2 ± 1.2" in text
     assert "| 8 | 41.2 / 47.8 |" in text or "| 8 | 41.3 / 47.8 |" in text
     assert "| TT-RTC | 1 | 5 | 400 | 1000 | 25.0 |" in text
-    assert "total wall time: 442.0 s" in text and "1234 MB" in text
+    assert "442.0 s" in text and "1234 MB" in text
 
 
 def test_missing_controls_say_not_measured_with_the_command(example, tmp_path):

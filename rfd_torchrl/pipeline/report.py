@@ -309,6 +309,7 @@ def _plot_success(results, path) -> Path | None:
             x = np.array([p[0] for p in pts])
             y = np.array([100 * p[1]["success_rate"] for p in pts])
             err = np.array([[y[j] - 100 * p[1]["success_ci"][0], 100 * p[1]["success_ci"][1] - y[j]] for j, p in enumerate(pts)]).T
+            err = np.clip(err, 0.0, None)  # intervals from other sources may not contain the rate
             name = f"{_label(m)}+PR (K=32)" if k == "K32" else f"{_label(m)} (K=1)"
             ax.errorbar(x, y, yerr=err, color=_color(m), ls=ls, marker="o" if k == "K32" else "s",
                         ms=4, capsize=3, lw=1.6 if k == "K32" else 1.0, label=name)
@@ -334,7 +335,7 @@ def _plot_ablation(results, path) -> Path | None:
                 continue
             y, (lo, hi) = 100 * r["success_rate"], r["success_ci"]
             ax.bar(i + (j - 0.5) * 0.38, y, 0.36, color=_color(m), alpha=alpha, hatch=hatch, edgecolor="white",
-                   yerr=[[y - 100 * lo], [100 * hi - y]], capsize=3, ecolor="black")
+                   yerr=[[max(y - 100 * lo, 0.0)], [max(100 * hi - y, 0.0)]], capsize=3, ecolor="black")
     _sync_band(ax, _sync(results))
     ax.bar([0], [0], color="grey", alpha=0.45, hatch="//", label="K=1")
     ax.bar([0], [0], color="grey", label="K=32 + PR")
@@ -415,8 +416,8 @@ def _header(results) -> list[str]:
            f"events: {env.get('events', '?')})",
            f"- seed: {results.get('seed', '?')}; chunk: H = {ch.get('H', '?')}, s = {ch.get('s', '?')}; "
            f"delays d = {results.get('delays', '?')} (largest: {_dmax(results)})",
-           f"- total wall time: {sum(float(v) for v in t.values()):.1f} s; peak memory: "
-           + (f"{mem:.0f} MB" if mem is not None else NM), ""]
+           f"- total wall time (sum of the stages' times when they ran): {sum(float(v) for v in t.values()):.1f} s; "
+           "peak memory: " + (f"{mem:.0f} MB" if mem is not None else NM), ""]
     if t:
         out += [_table(["stage", "seconds"], [[k, f"{float(v):.1f}"] for k, v in t.items()]), ""]
     return out

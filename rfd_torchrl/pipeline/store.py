@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import resource
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -108,7 +109,7 @@ class StageStore:
         seconds = time.perf_counter() - start
         atomic_write_json(stage.path / "stage.json", {
             "name": name, "config": stage.config, "deps": stage.deps, "summary": _canonical(summary or {}),
-            "seconds": seconds,
+            "seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         })
         self.timings[name] = seconds
         self.log(f"[{name}] done in {seconds:.1f} s")
@@ -117,6 +118,16 @@ class StageStore:
     def stage_seconds(self) -> dict[str, float]:
         """Wall-clock seconds of every stage run through this store, as recorded when it ran."""
         return {name: stage.seconds for name, stage in self.stages.items() if stage.done}
+
+    def peak_memory_mb(self) -> float | None:
+        """The largest process peak RSS recorded when this store's stages finished (``None`` if unknown)."""
+        peaks = []
+        for stage in self.stages.values():
+            if stage.done:
+                peak = json.loads((stage.path / "stage.json").read_text()).get("peak_rss_mb")
+                if peak is not None:
+                    peaks.append(float(peak))
+        return max(peaks) if peaks else None
 
     def clear(self, stage: Stage) -> None:
         """Removes a stage's folder (forces it to run again)."""
