@@ -23,7 +23,29 @@ from .. import keys
 from ..flow import TimeSampler, interpolate, make_time_sampler, velocity_target
 from ..models.interface import FlowPolicy
 
-__all__ = ["FlowMatchingLoss", "masked_mean"]
+__all__ = ["FlowMatchingLoss", "masked_mean", "draw_noise_and_time"]
+
+
+def draw_noise_and_time(tensordict: TensorDictBase, like: Tensor, noise_key, time_key, time_sampler) -> tuple[Tensor, Tensor]:
+    """``(eps, tau)`` for a loss: fixed entries of the input when present, fresh draws otherwise.
+
+    ``eps`` has the shape of ``like`` ``[*B, H, A]``; ``tau`` is one time per chunk ``[*B]``.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> from rfd_torchrl.flow import UniformTime
+        >>> td = TensorDict({"t": torch.full((2,), 0.5)}, [2])
+        >>> eps, tau = draw_noise_and_time(td, torch.zeros(2, 4, 1), "eps", "t", UniformTime())
+        >>> eps.shape, tau.tolist()
+        (torch.Size([2, 4, 1]), [0.5, 0.5])
+    """
+    noise = tensordict.get(noise_key, None)
+    if noise is None:
+        noise = torch.randn_like(like)
+    tau = tensordict.get(time_key, None)
+    if tau is None:
+        tau = time_sampler(like.shape[:-2], device=like.device)
+    return noise, tau.to(like.dtype)
 
 
 def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
@@ -107,15 +129,10 @@ class FlowMatchingLoss(LossModule):
 
     def draw_noise_and_time(self, tensordict: TensorDictBase, chunk: Tensor) -> tuple[Tensor, Tensor]:
         """Returns ``(eps, tau)``: the input's fixed entries when present, fresh draws otherwise."""
-        noise = tensordict.get(self.tensor_keys.noise, None)
-        if noise is None:
-            noise = torch.randn_like(chunk)
-        tau = tensordict.get(self.tensor_keys.flow_time, None)
-        if tau is None:
-            tau = self.time_sampler(chunk.shape[:-2], device=chunk.device)
-        return noise, tau.to(chunk.dtype)
+        return draw_noise_and_time(tensordict, chunk, self.tensor_keys.noise, self.tensor_keys.flow_time, self.time_sampler)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def normalized_chunk(self, tensordict: TensorDictBase) -> Tensor:
+        """The input chunk in the policy's normalised action space, shape-checked ``[..., H, A]``."""
         policy = self.policy
         chunk = policy.normalize_action(tensordict.get(self.tensor_keys.action_chunk))
         if chunk.shape[-2:] != (policy.horizon, policy.action_dim):
@@ -123,6 +140,11 @@ class FlowMatchingLoss(LossModule):
                 f"chunk at {self.tensor_keys.action_chunk!r} has shape {tuple(chunk.shape)}, "
                 f"expected [..., H={policy.horizon}, A={policy.action_dim}]"
             )
+        return chunk
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        policy = self.policy
+        chunk = self.normalized_chunk(tensordict)
         noise, tau = self.draw_noise_and_time(tensordict, chunk)
         z = interpolate(chunk, noise, tau)
         tau_per_position = tau.unsqueeze(-1).expand(chunk.shape[:-1])

@@ -27,7 +27,7 @@ from .. import keys
 from ..flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
 from ..models.interface import FlowPolicy
 from ..modules.sampler import sample_chunks
-from .flow_matching import masked_mean
+from .flow_matching import draw_noise_and_time, masked_mean
 
 __all__ = ["RFDLoss", "freeze", "check_compatible"]
 
@@ -161,15 +161,6 @@ class RFDLoss(LossModule):
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def _draw(self, tensordict: TensorDictBase, like: Tensor) -> tuple[Tensor, Tensor]:
-        noise = tensordict.get(self.tensor_keys.noise, None)
-        if noise is None:
-            noise = torch.randn_like(like)
-        tau = tensordict.get(self.tensor_keys.flow_time, None)
-        if tau is None:
-            tau = self.time_sampler(like.shape[:-2], device=like.device)
-        return noise, tau.to(like.dtype)
-
     def teacher_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
         """Returns ``(z, tau, T)``: the noised teacher chunk, its time, and ``v_VLA(z, tau | o+)``.
 
@@ -183,7 +174,8 @@ class RFDLoss(LossModule):
                 chunk_n = sample_chunks(teacher, context, num_steps=self.teacher_num_steps)
             else:
                 chunk_n = teacher.normalize_action(chunk)
-            noise, tau = self._draw(tensordict, chunk_n)
+            noise, tau = draw_noise_and_time(tensordict, chunk_n, self.tensor_keys.noise, self.tensor_keys.flow_time,
+                                             self.time_sampler)
             z = interpolate(chunk_n, noise, tau)
             T = teacher.velocity(z, tau.unsqueeze(-1).expand(z.shape[:-1]), context)
         return z, tau, T

@@ -127,12 +127,7 @@ class TTRTCLoss(FlowMatchingLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         policy = self.policy
-        chunk = policy.normalize_action(tensordict.get(self.tensor_keys.action_chunk))
-        if chunk.shape[-2:] != (policy.horizon, policy.action_dim):
-            raise ValueError(
-                f"chunk at {self.tensor_keys.action_chunk!r} has shape {tuple(chunk.shape)}, "
-                f"expected [..., H={policy.horizon}, A={policy.action_dim}]"
-            )
+        chunk = self.normalized_chunk(tensordict)
         batch = chunk.shape[:-2]
         delay = self._delay(tensordict, batch, chunk.device)
         committed = prefix_mask(delay, policy.horizon)
