@@ -80,3 +80,19 @@ class GaussianPolicy(FlowPolicy):
 
     def features(self, context):
         return context["mu"].flatten(-2)
+
+
+def generic_mixer(**kwargs):
+    """A seeded ``MixerFlowPolicy`` with every weight perturbed.
+
+    adaLN-Zero makes a fresh network ignore its conditioning; the perturbation gives the
+    tests a generic network whose output depends on every input.
+    """
+    from rfd_torchrl.models import MixerFlowPolicy
+
+    torch.manual_seed(0)
+    policy = MixerFlowPolicy(**kwargs)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return policy

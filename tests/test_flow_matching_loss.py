@@ -5,6 +5,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from conftest import generic_mixer
 from rfd_torchrl import keys
 from rfd_torchrl.data.toy import mode_of, two_mode_chunks
 from rfd_torchrl.models import MixerFlowPolicy
@@ -14,14 +15,7 @@ from rfd_torchrl.utils import OptimConfig, train
 
 
 def _policy(**kw):
-    torch.manual_seed(0)
-    args = dict(obs_dim=3, action_dim=2, horizon=6, width=16, depth=1, time_dim=8)
-    args.update(kw)
-    policy = MixerFlowPolicy(**args)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    return policy
+    return generic_mixer(**{**dict(obs_dim=3, action_dim=2, horizon=6, width=16, depth=1, time_dim=8), **kw})
 
 
 def _batch(n=8, H=6, pad_from=None):

@@ -5,20 +5,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from conftest import generic_mixer
 from rfd_torchrl.models import FlowPolicy, MixerFlowPolicy, expand_context
 
 
 def _policy(**kw):
-    torch.manual_seed(0)
-    args = dict(obs_dim=4, action_dim=2, horizon=10, width=32, depth=2, time_dim=8)
-    args.update(kw)
-    policy = MixerFlowPolicy(**args)
-    # adaLN-Zero makes a fresh network ignore its conditioning; perturb every weight so
-    # the tests below see a generic network.
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    return policy
+    return generic_mixer(**{**dict(obs_dim=4, action_dim=2, horizon=10, width=32, depth=2, time_dim=8), **kw})
 
 
 def test_mixer_is_a_flow_policy_with_arbitrary_batch_dims():
