@@ -139,29 +139,18 @@ def test_padding_is_never_read(make):
     torch.testing.assert_close(make(policy)(td)[keys.PROPOSALS], out, rtol=0, atol=0)
 
 
-def test_synchronous_actor_reads_only_obs_plus():
+@pytest.mark.parametrize("cls,obs_key", [(SynchronousProposer, keys.OBS_PLUS), (NaiveAsyncProposer, keys.OBS_MINUS)])
+def test_unconditioned_proposers_read_one_observation_and_match_reference(cls, obs_key):
+    # The synchronous actor reads only o+; naive async only o- (and ignores P).
     policy = random_mixer()
     td = handoff(policy)
-    prop = seeded(SynchronousProposer, policy)
-    assert prop.in_keys == [keys.OBS_PLUS]
+    prop = seeded(cls, policy)
+    assert prop.in_keys == [obs_key]
     out = prop(td.clone())[keys.PROPOSALS]
     noise = same_noise(policy, 2)
     for b in range(2):
         for k in range(3):
-            want = policy.unnormalize_action(ref_integrate(policy, td[keys.OBS_PLUS][b], noise[b, k]))
-            torch.testing.assert_close(out[b, k], want, rtol=1e-5, atol=1e-5)
-
-
-def test_naive_matches_reference_and_ignores_prefix():
-    policy = random_mixer()
-    td = handoff(policy)
-    prop = seeded(NaiveAsyncProposer, policy)
-    assert prop.in_keys == [keys.OBS_MINUS]
-    out = prop(td.clone())[keys.PROPOSALS]
-    noise = same_noise(policy, 2)
-    for b in range(2):
-        for k in range(3):
-            want = policy.unnormalize_action(ref_integrate(policy, td[keys.OBS_MINUS][b], noise[b, k]))
+            want = policy.unnormalize_action(ref_integrate(policy, td[obs_key][b], noise[b, k]))
             torch.testing.assert_close(out[b, k], want, rtol=1e-5, atol=1e-5)
 
 
