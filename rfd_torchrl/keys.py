@@ -26,6 +26,9 @@ __all__ = [
     "PREFIX",
     "DELAY",
     "PREV_CHUNK",
+    "PREV_VALID",
+    "DEMO_CHUNK",
+    "DEMO_IS_PAD",
     "TEACHER_CHUNK",
     "TEACHER_IS_PAD",
     "RESOLVER_LOC",
@@ -65,6 +68,15 @@ PREFIX = (HANDOFF, "prefix")
 DELAY = (HANDOFF, "delay")
 #: The previous plan aligned to the new chunk's positions ``[*B, H, A]`` (RTC's ``Y``).
 PREV_CHUNK = (HANDOFF, "prev_chunk")
+#: Where :data:`PREV_CHUNK` holds a real previous plan ``[*B, H]`` (bool): ``False`` at reset
+#: (no previous chunk) and past the previous chunk's end (padding). RTC guides only there.
+PREV_VALID = (HANDOFF, "prev_valid")
+#: The demonstrated chunk of a handoff tuple, ``B_D = a_{t-d : t-d+H}`` ``[*B, H, A]``: it starts
+#: at ``o-``'s time, not at ``o+``'s, so it has its own key (a base flow-matching loss must
+#: never pair it with ``o+``).
+DEMO_CHUNK = (HANDOFF, "demo_chunk")
+#: ``True`` where :data:`DEMO_CHUNK` runs past its episode's end ``[*B, H]``.
+DEMO_IS_PAD = (HANDOFF, "demo_is_pad")
 
 #: A teacher (VLA) chunk ``B_V ~ pi_VLA(. | o+)`` for RFD / TSS ``[*B, H, A]``.
 TEACHER_CHUNK = ("teacher", "chunk")
