@@ -39,7 +39,7 @@ def actor_fn(o_minus, prefix, delay, prev):
     """A deterministic generator reading only the generator keys."""
     h = torch.arange(H_DEFAULT, dtype=torch.float32)[:, None]
     base = 0.25 * o_minus.unsqueeze(-2) + 0.15 * torch.cos(h + o_minus.sum(-1, keepdim=True).unsqueeze(-1))
-    return base + 0.1 * prefix.mean(-2, keepdim=True) + 0.05 * prev.mean(-2, keepdim=True) + 0.01 * delay[:, None, None]
+    return base + 0.1 * prefix.sum(-2, keepdim=True) + 0.05 * prev.mean(-2, keepdim=True) + 0.01 * delay[:, None, None]
 
 
 H_DEFAULT = 8
@@ -51,11 +51,16 @@ def policy(td):
 
 
 def reference(strategy, s, H, seed, n_macro, perturb_at=None):
-    """Hand-written loop: per env, run s-d' actions, record o-, run d' more, record o+."""
+    """Hand-written loop: per env, run s-d' actions, record o-, run d' more, record o+.
+
+    ``P'`` is read off the log of executed actions (the last ``d'`` of the macro-step),
+    never computed with the transform's index formula; ``Y`` is checked separately by
+    time stamps (:func:`test_prefix_and_previous_plan_by_time_stamps`).
+    """
     env = LoggedEnv(N, A, perturb_at=perturb_at, **ENV_KW)
     td = env.reset()
     gen = torch.Generator().manual_seed(seed)
-    W = max(strategy.max_delay, 1)
+    W = strategy.max_delay
     obs = td["observation"].clone()
     d = [0] * N
     o_minus, prefix, prev, delay = obs.clone(), torch.zeros(N, W, A), torch.zeros(N, H, A), torch.zeros(N, dtype=torch.long)
@@ -66,6 +71,7 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
         ended = [False] * N
         count = [0] * N
         rew = torch.zeros(N)
+        executed = [[] for _ in range(N)]
         om = obs.clone()
         captured = [int(dn[i]) == s for i in range(N)]
         seam, event, success = torch.zeros(N), [False] * N, [False] * N
@@ -80,6 +86,7 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
             for i in range(N):
                 if not live[i]:
                     continue
+                executed[i].append(act[i])
                 count[i] += 1
                 rew[i] += nxt["reward"][i, 0]
                 seam[i] += nxt["info", "seam"][i, 0]
@@ -93,16 +100,16 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
                     ended[i] = True
                     done_flags[i] = torch.stack([nxt["done"][i, 0], nxt["terminated"][i, 0], nxt["truncated"][i, 0]])
         P = torch.zeros(N, W, A)
-        Y = torch.zeros(N, H, A)
         for i in range(N):
             if not captured[i]:
                 om[i] = obs[i]
-            U = chunk[i, d[i]:d[i] + s]
-            for j in range(W):
-                P[i, j] = U[s - int(dn[i]) + j] if j < dn[i] else U[s - 1]
-            for j in range(H):
-                Y[i, j] = chunk[i, min(d[i] + s - int(dn[i]) + j, H - 1)]
-        recs.append(dict(o_minus=om.clone(), o_plus=obs.clone(), prefix=P, prev=Y, delay=dn.clone(), reward=rew,
+            if not ended[i]:  # the committed prefix: the last d' actions the robot executed
+                committed = executed[i][len(executed[i]) - int(dn[i]):]
+                for j in range(W):
+                    P[i, j] = committed[j] if j < len(committed) else executed[i][-1]
+        Y = transform_prev_chunk(chunk, d, dn, s, H)  # only fed back to the actor
+        recs.append(dict(o_minus=om.clone(), o_plus=obs.clone(), prefix=P, delay=dn.clone(), ended=torch.tensor(ended),
+                         reward=rew,
                          done=done_flags, count=torch.tensor(count), seam=seam, event=torch.tensor(event),
                          success=torch.tensor(success), window=torch.tensor(window)))
         mask = torch.tensor(ended)
@@ -115,6 +122,11 @@ def reference(strategy, s, H, seed, n_macro, perturb_at=None):
                     d[i] = 0
                     o_minus[i], prefix[i], prev[i], delay[i] = obs[i], 0.0, 0.0, 0
     return recs, env.log
+
+
+def transform_prev_chunk(chunk, d, dn, s, H):
+    t = DelayTransform(FixedDelay(0), s=s, H=H)
+    return t.form_prev_chunk(chunk, torch.tensor(d), dn)
 
 
 def transformed(strategy, s, H, seed, n_macro, perturb_at=None):
@@ -144,8 +156,8 @@ def test_matches_reference_loop(s, d, kind):
         torch.testing.assert_close(nxt[keys.OBS_MINUS][:, m], r["o_minus"])
         torch.testing.assert_close(nxt[keys.OBS_PLUS][:, m], r["o_plus"])
         torch.testing.assert_close(nxt["observation"][:, m], r["o_plus"])
-        torch.testing.assert_close(nxt[keys.PREFIX][:, m], r["prefix"])
-        torch.testing.assert_close(nxt[keys.PREV_CHUNK][:, m], r["prev"])
+        live = ~r["ended"]
+        torch.testing.assert_close(nxt[keys.PREFIX][:, m][live], r["prefix"][live])
         assert nxt[keys.DELAY][:, m].tolist() == r["delay"].tolist()
         assert nxt[EXECUTED_STEPS][:, m].tolist() == r["count"].tolist()
         torch.testing.assert_close(nxt["reward"][:, m, 0], r["reward"])
@@ -266,3 +278,73 @@ def test_trace_delay_seconds_and_errors():
         TraceDelay([0.5])
     with pytest.raises(ValueError, match="-1"):
         TraceDelay([1, -1])
+
+
+# -- P', Y and Y's validity from time stamps (independent of the transform's index formulas) --
+def _stamp(time, chunk_id):
+    """An action that names the control time it was planned for and the chunk it came from."""
+    time = torch.as_tensor(time, dtype=torch.float32)
+    return torch.stack([1e-3 * (time + 1), torch.full_like(time, 1e-2 * chunk_id)], -1)
+
+
+def test_prefix_and_previous_plan_by_time_stamps():
+    """Every chunk position ``i`` is stamped with its planned time ``T - d + i`` and the chunk's id.
+
+    Then, whatever the transform's index arithmetic, ``P'[j]`` must be stamped
+    ``(T' - d' + j, this chunk)``, ``Y[k]`` must be stamped ``(T' - d' + k, this chunk)``
+    wherever this chunk plans that time (``T' - d' + k < T - d + H``), and
+    :data:`keys.PREV_VALID` must be exactly that condition. After any (partial) reset the
+    actor must see no valid previous plan.
+    """
+    s, H = 3, 8
+    strategy = TraceDelay([3, 0, 1, 3, 2, 0, 2])  # the delay grows and shrinks (d > d' included)
+    env = TransformedEnv(IntegratorEnv(N, A, **dict(ENV_KW, max_steps=14, event_kick=0.0)),
+                         DelayTransform(strategy, s=s, H=H, seed=0))
+    seen = []
+
+    def stamping_actor(td):
+        T, d = td["step_count"].squeeze(-1), td[keys.DELAY]
+        chunk_id = len(seen)
+        times = (T - d).unsqueeze(-1) + torch.arange(H)
+        seen.append(dict(T=T.clone(), d=d.clone(), valid=td[keys.PREV_VALID].clone()))
+        return td.set(keys.ACTION_CHUNK, _stamp(times.float(), float(chunk_id)))
+
+    roll = env.rollout(12, stamping_actor, break_when_any_done=False)
+    nxt = roll["next"]
+    checked_invalid = 0
+    for m, inp in enumerate(seen):
+        if m + 1 < len(seen):  # an episode's first handoff has no previous plan
+            fresh = seen[m + 1]["T"] == 0
+            assert not seen[m + 1]["valid"][fresh].any()
+        for b in range(N):
+            if bool(nxt["done"][b, m]):
+                continue
+            T, d = int(inp["T"][b]), int(inp["d"][b])
+            T1, d1 = int(nxt["step_count"][b, m]), int(nxt[keys.DELAY][b, m])
+            assert T1 == T + s
+            for j in range(d1):
+                torch.testing.assert_close(nxt[keys.PREFIX][b, m, j], _stamp(torch.tensor(T1 - d1 + j), float(m)))
+            for k in range(H):
+                planned = T1 - d1 + k < T - d + H
+                assert bool(nxt[keys.PREV_VALID][b, m, k]) == planned, (m, b, k)
+                if planned:
+                    torch.testing.assert_close(nxt[keys.PREV_CHUNK][b, m, k], _stamp(torch.tensor(T1 - d1 + k), float(m)))
+                else:
+                    checked_invalid += 1
+    assert checked_invalid > 0
+    assert any(bool((s["T"] == 0).any()) for s in seen[1:])  # partial resets did happen mid-rollout
+
+
+def test_delay_and_prefix_specs_are_bounded_like_the_actions():
+    env = TransformedEnv(IntegratorEnv(N, A, max_steps=5, action_bound=0.5), DelayTransform(2, s=3, H=6))
+    spec = env.observation_spec[keys.HANDOFF]
+    delay = spec["delay"]
+    assert delay.dtype == torch.long and int(delay.space.low.min()) == 0 and int(delay.space.high.max()) == 2
+    assert int(spec["executed_steps"].space.high.max()) == 3
+    for name, width in (("prefix", 2), ("prev_chunk", 6)):
+        assert spec[name].shape == (N, width, A)
+        assert float(spec[name].space.low.min()) == -0.5 and float(spec[name].space.high.max()) == 0.5
+    assert spec["prev_valid"].dtype == torch.bool and spec["prev_valid"].shape == (N, 6)
+    check_env_specs(env)
+    sync = TransformedEnv(IntegratorEnv(N, A, max_steps=5), DelayTransform(0, s=3, H=6))
+    assert sync.reset()[keys.PREFIX].shape == (N, 0, A)  # d_max = 0: an empty prefix, never padding

@@ -7,55 +7,20 @@ from tensordict import TensorDict
 
 from rfd_torchrl import keys
 from rfd_torchrl.flow import time_grid
+from policies import MixturePolicy, random_mixer
 from rfd_torchrl.models import MixerFlowPolicy
-from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules import TakeProposal
 from rfd_torchrl.modules.proposers import (
     NaiveAsyncProposer,
     PAINTProposer,
     ProposerKeys,
+    RTCConfig,
+    RTCProposer,
     SynchronousProposer,
-    TakeProposal,
     TTRTCProposer,
 )
-from rfd_torchrl.modules.rtc import RTCConfig, RTCProposer
 
 N = 4
-
-
-class MixturePolicy(FlowPolicy):
-    """Exact flow of a chunk-level Gaussian mixture ``sum_m pi_m N(mu_m + o, sigma^2 I)``.
-
-    Per-position times are exact: clean positions at ``tau = 0`` condition the mode
-    posterior, so this is also the ideal prefix-conditioned (TT-RTC) network.
-    """
-
-    def __init__(self, means: torch.Tensor, sigma: float = 0.1):
-        super().__init__(horizon=means.shape[-2], action_dim=means.shape[-1])
-        self.register_buffer("means", means)
-        self.sigma = sigma
-
-    def encode(self, observation):
-        return TensorDict({"mu": self.means + observation[..., None, None, :1]}, batch_size=observation.shape[:-1])
-
-    def velocity(self, z, tau, context):
-        mu, t = context["mu"], tau[..., None, :, None]
-        var = t**2 + (1 - t) ** 2 * self.sigma**2
-        diff = z.unsqueeze(-3) - (1 - t) * mu
-        r = (-0.5 * (diff**2 / var + var.log()).sum((-1, -2))).softmax(-1)[..., None, None]
-        return (r * (t * diff / var - (mu + (1 - t) * self.sigma**2 * diff / var))).sum(-3)
-
-    def features(self, context):
-        return context["mu"].flatten(-3)
-
-
-def random_mixer(horizon=8, seed=0):
-    torch.manual_seed(seed)
-    policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=horizon, width=16, depth=2, obs_hidden=16)
-    with torch.no_grad():
-        for p in policy.parameters():
-            p.add_(0.3 * torch.randn_like(p))
-    policy.set_action_stats(torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.5]))
-    return policy
 
 
 def handoff(policy, d=(1, 3), d_max=4, seed=1):
@@ -69,6 +34,7 @@ def handoff(policy, d=(1, 3), d_max=4, seed=1):
             keys.PREFIX: torch.randn(B, d_max, A, generator=g),
             keys.DELAY: torch.tensor(d),
             keys.PREV_CHUNK: torch.randn(B, H, A, generator=g),
+            keys.PREV_VALID: torch.ones(B, H, dtype=torch.bool),
         },
         batch_size=[B],
     )
@@ -105,7 +71,7 @@ ASYNC = [
     lambda p: seeded(NaiveAsyncProposer, p),
     lambda p: seeded(TTRTCProposer, p),
     lambda p: seeded(PAINTProposer, p),
-    lambda p: seeded(RTCProposer, p, RTCConfig(execution_horizon=3)),
+    lambda p: seeded(RTCProposer, p, RTCConfig(s=3)),
 ]
 
 

@@ -1,4 +1,4 @@
-"""RTC: closed-form weights, per-sample reference VJP, Jacobian variants, prefix matching."""
+"""RTC: closed-form weights, per-sample reference VJP, Jacobian variants, prefix matching, and from reset."""
 from __future__ import annotations
 
 import math
@@ -8,81 +8,17 @@ import torch
 from tensordict import TensorDict
 
 from rfd_torchrl import keys
-from rfd_torchrl.flow import align_prefix, predicted_endpoint, time_grid
-from rfd_torchrl.models import MixerFlowPolicy
-from rfd_torchrl.models.interface import FlowPolicy
-from rfd_torchrl.modules.proposers import NaiveAsyncProposer
-from rfd_torchrl.modules.rtc import (
-    RTCConfig,
-    RTCProposer,
+from policies import ConstantFieldPolicy, MixturePolicy, random_mixer
+from rfd_torchrl.flow import (
+    align_prefix,
+    predicted_endpoint,
     rtc_guidance_weight,
     rtc_guided_velocity,
     rtc_prefix_weights,
     rtc_sample,
+    time_grid,
 )
-
-
-# -- analytic policies ----------------------------------------------------------------
-class MixturePolicy(FlowPolicy):
-    """Exact flow of a chunk-level Gaussian mixture ``sum_m pi_m N(mu_m + o, sigma^2 I)``.
-
-    Per-position times are handled exactly (a clean position at ``tau = 0`` conditions
-    the mode posterior), so it is also the ideal prefix-conditioned network.
-    """
-
-    def __init__(self, means: torch.Tensor, sigma: float = 0.1, weights=None):
-        super().__init__(horizon=means.shape[-2], action_dim=means.shape[-1])
-        self.register_buffer("means", means)
-        w = torch.full((means.shape[0],), 1.0 / means.shape[0]) if weights is None else torch.as_tensor(weights)
-        self.register_buffer("log_pi", w.log())
-        self.sigma = sigma
-
-    def encode(self, observation):
-        mu = self.means + observation[..., None, None, :1]  # [*B, M, H, A]
-        return TensorDict({"mu": mu}, batch_size=observation.shape[:-1])
-
-    def velocity(self, z, tau, context):
-        mu = context["mu"]
-        t = tau[..., None, :, None]
-        zz = z.unsqueeze(-3)
-        var = t**2 + (1 - t) ** 2 * self.sigma**2
-        diff = zz - (1 - t) * mu
-        logp = self.log_pi - 0.5 * (diff**2 / var + var.log()).sum((-1, -2))
-        r = logp.softmax(-1)[..., None, None]
-        v_m = t * diff / var - (mu + (1 - t) * self.sigma**2 * diff / var)
-        return (r * v_m).sum(-3)
-
-    def features(self, context):
-        return context["mu"].flatten(-3)
-
-
-class ConstantFieldPolicy(FlowPolicy):
-    """``v = tau * c(o)``, independent of ``z``: the endpoint has unit Jacobian."""
-
-    def __init__(self, horizon=6, action_dim=2):
-        super().__init__(horizon=horizon, action_dim=action_dim)
-
-    def encode(self, observation):
-        c = observation[..., None, :1].expand(*observation.shape[:-1], self.horizon, self.action_dim) * torch.arange(
-            1.0, self.horizon + 1
-        ).unsqueeze(-1)
-        return TensorDict({"c": c}, batch_size=observation.shape[:-1])
-
-    def velocity(self, z, tau, context):
-        return tau.unsqueeze(-1) * context["c"] + 0.0 * z
-
-    def features(self, context):
-        return context["c"].flatten(-2)
-
-
-def random_mixer(horizon=8, action_dim=2, seed=0):
-    torch.manual_seed(seed)
-    policy = MixerFlowPolicy(obs_dim=3, action_dim=action_dim, horizon=horizon, width=16, depth=2, obs_hidden=16)
-    with torch.no_grad():
-        for p in policy.parameters():  # leave adaLN-Zero: make every block nonlinear
-            p.add_(0.3 * torch.randn_like(p))
-    policy.set_action_stats(torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.5]))
-    return policy
+from rfd_torchrl.modules.proposers import NaiveAsyncProposer, RTCConfig, RTCProposer
 
 
 def handoff(policy, batch=2, d=(1, 3), seed=1):
@@ -96,6 +32,7 @@ def handoff(policy, batch=2, d=(1, 3), seed=1):
             keys.PREFIX: torch.randn(batch, max(d), A, generator=g),
             keys.DELAY: torch.tensor(d),
             keys.PREV_CHUNK: torch.randn(batch, H, A, generator=g),
+            keys.PREV_VALID: torch.ones(batch, H, dtype=torch.bool),
         },
         batch_size=[batch],
     )
@@ -152,12 +89,12 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="got 9"):
         rtc_prefix_weights(1, 8, 9)
     with pytest.raises(ValueError, match="-1"):
-        RTCConfig(execution_horizon=4, max_guidance_weight=-1)
+        RTCConfig(s=4, max_guidance_weight=-1)
     with pytest.raises(ValueError, match="s=9"):
-        RTCProposer(random_mixer(), RTCConfig(execution_horizon=9))
+        RTCProposer(random_mixer(), RTCConfig(s=9))
     td = handoff(random_mixer(), d=(1, 5))  # d = 5 > s = 3
     with pytest.raises(ValueError, match=r"\[0, 3\].*\[1, 5\]"):
-        RTCProposer(random_mixer(), RTCConfig(execution_horizon=3))(td)
+        RTCProposer(random_mixer(), RTCConfig(s=3))(td)
 
 
 # -- the guided step against a per-sample reference -------------------------------------
@@ -207,7 +144,7 @@ def test_guided_velocity_matches_per_sample_loop(stop_gradient):
 
 def test_proposer_matches_per_sample_euler_loop():
     policy = random_mixer()
-    cfg = RTCConfig(execution_horizon=3, max_guidance_weight=10.0)
+    cfg = RTCConfig(s=3, max_guidance_weight=10.0)
     K, N = 3, 4
     td = handoff(policy, d=(1, 3))
     out = RTCProposer(policy, cfg, num_samples=K, num_steps=N, generator=torch.Generator().manual_seed(7))(td.clone())
@@ -230,7 +167,7 @@ def test_proposer_matches_per_sample_euler_loop():
 def _rtc_both(policy, td):
     outs = []
     for stop in (False, True):
-        cfg = RTCConfig(execution_horizon=3, stop_gradient=stop)
+        cfg = RTCConfig(s=3, stop_gradient=stop)
         prop = RTCProposer(policy, cfg, num_samples=2, num_steps=5, generator=torch.Generator().manual_seed(3))
         outs.append(prop(td.clone())[keys.PROPOSALS])
     return outs
@@ -252,7 +189,7 @@ def test_full_jacobian_equals_stop_gradient_for_unit_jacobian():
 def test_runs_under_any_grad_mode(mode):
     policy = random_mixer()
     td = handoff(policy)
-    prop = RTCProposer(policy, RTCConfig(execution_horizon=3), num_samples=2, num_steps=3,
+    prop = RTCProposer(policy, RTCConfig(s=3), num_samples=2, num_steps=3,
                        generator=torch.Generator().manual_seed(0))
     ref = prop(td.clone())[keys.PROPOSALS]
     prop.generator.manual_seed(0)
@@ -277,10 +214,11 @@ def test_rtc_reduces_prefix_mismatch_versus_naive():
     chunk = chunk + 0.2 * torch.randn(B, H, A)
     prev = torch.cat([chunk[:, s:], chunk[:, -1:].expand(B, s, A)], dim=1)  # aligned: Y[i] = old[i + s]
     td = TensorDict(
-        {keys.OBS_MINUS: obs, keys.PREFIX: prev[:, :d], keys.DELAY: torch.full((B,), d), keys.PREV_CHUNK: prev},
+        {keys.OBS_MINUS: obs, keys.PREFIX: prev[:, :d], keys.DELAY: torch.full((B,), d), keys.PREV_CHUNK: prev,
+         keys.PREV_VALID: torch.ones(B, H, dtype=torch.bool)},
         batch_size=[B],
     )
-    rtc = RTCProposer(policy, RTCConfig(execution_horizon=s), num_samples=K, generator=torch.Generator().manual_seed(1))
+    rtc = RTCProposer(policy, RTCConfig(s=s), num_samples=K, generator=torch.Generator().manual_seed(1))
     naive = NaiveAsyncProposer(policy, num_samples=K, generator=torch.Generator().manual_seed(1))
     P = td[keys.PREFIX].unsqueeze(1)
     err_rtc = (rtc(td.clone())[keys.PROPOSALS][:, :, :d] - P).abs().mean()
@@ -291,7 +229,7 @@ def test_rtc_reduces_prefix_mismatch_versus_naive():
 def test_rtc_ignores_obs_plus():
     policy = random_mixer()
     td = handoff(policy)
-    prop = RTCProposer(policy, RTCConfig(execution_horizon=3), num_samples=2, num_steps=3)
+    prop = RTCProposer(policy, RTCConfig(s=3), num_samples=2, num_steps=3)
     assert keys.OBS_PLUS not in prop.in_keys
     prop.generator = torch.Generator().manual_seed(5)
     a = prop(td.clone())[keys.PROPOSALS]
@@ -305,8 +243,104 @@ def test_zero_delay_and_zeros_schedule_is_unguided_for_untargeted_positions():
     # With w = 0 everywhere (zeros schedule, d = 0) RTC reduces to plain sampling.
     policy = random_mixer()
     td = handoff(policy, d=(0, 0))
-    td[keys.PREFIX] = torch.zeros(2, 1, 2)
-    rtc = RTCProposer(policy, RTCConfig(execution_horizon=3, schedule="zeros"), num_samples=2, num_steps=4,
+    td[keys.PREFIX] = torch.zeros(2, 0, 2)
+    rtc = RTCProposer(policy, RTCConfig(s=3, schedule="zeros"), num_samples=2, num_steps=4,
                       generator=torch.Generator().manual_seed(2))
     naive = NaiveAsyncProposer(policy, num_samples=2, num_steps=4, generator=torch.Generator().manual_seed(2))
     torch.testing.assert_close(rtc(td.clone())[keys.PROPOSALS], naive(td.clone())[keys.PROPOSALS], rtol=1e-5, atol=1e-6)
+
+
+# -- through the delay transform, from reset ---------------------------------------------
+
+
+def _delayed_env(strategy, s=3, H=8, n=3, **kw):
+    base = IntegratorEnv(n, 2, max_steps=40, init_scale=1.0, fail_bound=50.0, event_kick=0.0, seed=4, **kw)
+    return TransformedEnv(base, DelayTransform(strategy, s=s, H=H, seed=0))
+
+
+def _mixer2():
+    policy = generic_mixer(scale=0.3, obs_dim=2, action_dim=2, horizon=8, width=16, depth=2, obs_hidden=16)
+    policy.set_action_stats(torch.tensor([0.5, -1.0]), torch.tensor([2.0, 0.5]))
+    return policy
+
+
+def test_first_chunk_after_reset_is_unguided():
+    """At reset Y is the neutral action with no previous plan: RTC must equal unguided sampling.
+
+    Before ``PREV_VALID`` existed, the EXP weights of positions ``0 .. H-s`` were near 1 at
+    reset and pulled the first chunk towards zero actions; forcing the mask on reproduces
+    that bias, so the test would catch its return.
+    """
+    policy, env = _mixer2(), _delayed_env(2)
+    td = env.reset()
+    assert not td[keys.PREV_VALID].any()
+    rtc = RTCProposer(policy, RTCConfig(s=3), num_samples=4, generator=torch.Generator().manual_seed(7))
+    naive = NaiveAsyncProposer(policy, num_samples=4, generator=torch.Generator().manual_seed(7))
+    got = rtc(td.clone())[keys.PROPOSALS]
+    torch.testing.assert_close(got, naive(td.clone())[keys.PROPOSALS], rtol=1e-5, atol=1e-5)
+    forced = td.clone().set(keys.PREV_VALID, torch.ones_like(td[keys.PREV_VALID]))
+    rtc.generator.manual_seed(7)
+    biased = rtc(forced)[keys.PROPOSALS]
+    guided = slice(0, 8 - 3)  # positions with nonzero weights, guided towards the neutral Y = 0
+    assert biased[..., guided, :].abs().mean() < 0.5 * got[..., guided, :].abs().mean()
+
+
+def test_padded_positions_of_a_shrinking_delay_are_never_guided():
+    """With ``d = 3`` then ``d' = 0``, ``Y[2:]`` lies past the previous chunk's end: padding.
+
+    Changing ``Y`` there must not change RTC's proposals at all; changing it on a valid,
+    guided position must.
+    """
+    policy, env = _mixer2(), _delayed_env(TraceDelay([3, 0]))
+    td = env.reset()
+    td[keys.ACTION_CHUNK] = torch.randn(3, 8, 2)
+    td = env.step_mdp(env.step(td))  # d = 3 announced
+    td[keys.ACTION_CHUNK] = torch.randn(3, 8, 2)
+    td = env.step_mdp(env.step(td))  # executed with d = 3, d' = 0 announced
+    valid = td[keys.PREV_VALID]
+    assert td[keys.DELAY].tolist() == [0, 0, 0] and valid[:, :2].all() and not valid[:, 2:].any()
+    rtc = RTCProposer(policy, RTCConfig(s=3), num_samples=2, generator=torch.Generator())
+
+    def propose(prev):
+        rtc.generator.manual_seed(3)
+        return rtc(td.clone().set(keys.PREV_CHUNK, prev))[keys.PROPOSALS]
+
+    ref = propose(td[keys.PREV_CHUNK])
+    padded = td[keys.PREV_CHUNK].clone()
+    padded[:, 2:] = 1e3
+    torch.testing.assert_close(propose(padded), ref, rtol=0, atol=0)
+    real = td[keys.PREV_CHUNK].clone()
+    real[:, 1] += 5.0  # position 1 < H - s is valid and weighted
+    assert (propose(real) - ref).abs().max() > 1e-2
+
+
+def test_closed_loop_rtc_from_reset():
+    """A user's loop: RTC (K = 1) through the delay transform for several handoffs from reset.
+
+    The first chunk equals an unguided sample from the same noise; every later chunk
+    continues the committed prefix far more closely than naive sampling does.
+    """
+    torch.manual_seed(0)
+    H, s, d = 16, 4, 4
+    frac = torch.linspace(0, 1, H)
+    means = 0.3 * torch.stack([torch.stack([frac, -frac], -1), torch.stack([-frac, frac], -1)])
+    policy = MixturePolicy(means, sigma=0.2)
+    env = _delayed_env(d, s=s, H=H, n=8)
+    rtc = RTCProposer(policy, RTCConfig(s=s), num_samples=1, generator=torch.Generator().manual_seed(1))
+    naive = NaiveAsyncProposer(policy, num_samples=1, generator=torch.Generator().manual_seed(1))
+    actor = ProposeResolveActor(rtc, None, segment=s)
+    inputs = []
+
+    def recording_actor(td):
+        inputs.append(td.clone())
+        return actor(td)
+
+    roll = env.rollout(5, recording_actor, break_when_any_done=False)
+    first = naive(inputs[0].clone())[keys.PROPOSALS][:, 0]
+    torch.testing.assert_close(roll[keys.ACTION_CHUNK][:, 0], first, rtol=1e-5, atol=1e-5)
+    err_rtc, err_naive = [], []
+    for m in range(1, 5):
+        P = inputs[m][keys.PREFIX]
+        err_rtc.append((roll[keys.ACTION_CHUNK][:, m, :d] - P).abs().mean())
+        err_naive.append((naive(inputs[m].clone())[keys.PROPOSALS][:, 0, :d] - P).abs().mean())
+    assert torch.stack(err_naive).mean() > 3 * torch.stack(err_rtc).mean(), (err_naive, err_rtc)

@@ -16,12 +16,15 @@ Outputs (observation entries of the handoff-level env), all per env:
 * :data:`keys.OBS_MINUS`, :data:`keys.OBS_PLUS`: copies of the base observation key(s)
   at ``t - d'`` and at ``t`` (a tensor for one key, a sub-tensordict mirroring the key
   paths for several); the base keys themselves stay at root and equal ``o+``;
-* :data:`keys.PREFIX` ``[*B, max(d_max, 1), A]``: ``P'`` at positions ``0:d'``, padded
+* :data:`keys.PREFIX` ``[*B, d_max, A]``: ``P'`` at positions ``0:d'``, padded
   with the last action of the continuation ``U[s-1]`` (never zeros);
-* :data:`keys.DELAY` ``[*B]`` long: ``d'``;
+* :data:`keys.DELAY` ``[*B]`` long, bounded in ``0..d_max``: ``d'``;
 * :data:`keys.PREV_CHUNK` ``[*B, H, A]``: the previous plan aligned to the next chunk's
   positions, ``Y[i] = B~[d + s - d' + i]`` (``= B~[s + i]`` when ``d = d'``), padded with
   ``B~[H-1]`` past the end; ``Y[0:d'] = P'``;
+* :data:`keys.PREV_VALID` ``[*B, H]`` bool: where ``Y`` is a real plan,
+  ``d + s - d' + i <= H - 1``; all ``False`` after a reset (the first chunk of an episode
+  has no previous plan, so RTC samples it unguided);
 * :data:`EXECUTED_STEPS` ``[*B]`` long: control steps executed in this macro-step;
 * ``("handoff", "window", name)`` for every boolean ``("info", name)`` entry of the base
   env: whether it fired between ``o-`` and ``o+`` (:func:`window_key`), e.g. a hazard
@@ -38,7 +41,7 @@ from typing import Mapping
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Binary, Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from rfd_torchrl import keys
@@ -109,11 +112,13 @@ class DelayTransform(Transform):
         aggregation: ``{key: mode}`` overriding :func:`default_aggregation` for
             observation, reward or done entries; modes in :data:`AGGREGATIONS`.
         neutral_action: ``[A]`` action used for ``PREFIX``/``PREV_CHUNK`` at reset
-            (default zeros; only ever seen at the first handoff, where ``d = 0``).
+            (default zeros; only ever seen at the first handoff, where ``d = 0`` and
+            :data:`keys.PREV_VALID` is ``False`` everywhere).
         seed: seed of the transform's delay generator (see :meth:`set_seed`).
 
-    Subclasses may override :meth:`form_prefix` (how ``P'`` is formed) and
-    :meth:`form_prev_chunk` (how ``Y`` is formed).
+    Subclasses may override :meth:`form_prefix` (how ``P'`` is formed),
+    :meth:`form_prev_chunk` (how ``Y`` is formed) and :meth:`prev_chunk_valid` (where it
+    is real).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -131,6 +136,8 @@ class DelayTransform(Transform):
         ([1.0, 1.0], [[2.0], [2.0]])
         >>> out[keys.PREV_CHUNK][0].squeeze(-1).tolist()  # Y[i] = B~[0 + 2 - 1 + i]
         [2.0, 3.0, 4.0, 4.0]
+        >>> out[keys.PREV_VALID][0].tolist(), td[keys.PREV_VALID][0].tolist()  # B~ ends at position 3
+        ([True, True, True, False], [False, False, False, False])
     """
 
     def __init__(
@@ -169,7 +176,6 @@ class DelayTransform(Transform):
                 raise ValueError(f"neutral_action must be a vector [A], got shape {tuple(neutral_action.shape)}")
         self.strategy = delay
         self.s, self.H, self.d_max = s, H, d_max
-        self.prefix_width = max(d_max, 1)
         self.chunk_key = unravel_key(chunk_key)
         self._action_key = None if action_key is None else unravel_key(action_key)
         self._obs_keys = None if obs_keys is None else [unravel_key(k) for k in obs_keys]
@@ -186,7 +192,7 @@ class DelayTransform(Transform):
         """The committed prefix ``P' = U[s-d' : s]`` aligned to chunk positions ``0:d'``.
 
         ``continuation`` is ``U [*B, s, A]``, ``delay`` is ``d' [*B]``. Returns
-        ``[*B, max(d_max, 1), A]``: position ``j < d'`` holds ``U[s - d' + j]``, positions
+        ``[*B, d_max, A]``: position ``j < d'`` holds ``U[s - d' + j]``, positions
         ``j >= d'`` repeat ``U[s-1]`` (the last action of the continuation).
 
         Example:
@@ -195,7 +201,7 @@ class DelayTransform(Transform):
             >>> t.form_prefix(U, torch.tensor([1])).squeeze(-1).tolist()
             [[3.0, 3.0]]
         """
-        j = torch.arange(self.prefix_width, device=continuation.device)
+        j = torch.arange(self.d_max, device=continuation.device)
         index = (self.s - delay.unsqueeze(-1) + j).clamp(max=self.s - 1)  # [*B, W]
         index = index.unsqueeze(-1).expand(*index.shape, continuation.shape[-1])
         return continuation.gather(-2, index)
@@ -216,6 +222,20 @@ class DelayTransform(Transform):
         index = (delay.unsqueeze(-1) + self.s - next_delay.unsqueeze(-1) + i).clamp(max=self.H - 1)
         index = index.unsqueeze(-1).expand(*index.shape, chunk.shape[-1])
         return chunk.gather(-2, index)
+
+    def prev_chunk_valid(self, delay: torch.Tensor, next_delay: torch.Tensor) -> torch.Tensor:
+        """Where :meth:`form_prev_chunk`'s ``Y`` is real ``[*B, H]``: ``d + s - d' + i <= H - 1``.
+
+        Past that the current chunk has no position for the next chunk's time, and ``Y``
+        holds padding. Positions ``i < d'`` (the prefix) are always valid.
+
+        Example:
+            >>> t = DelayTransform(2, s=2, H=6)
+            >>> t.prev_chunk_valid(torch.tensor([2]), torch.tensor([0])).tolist()  # d > d': 4 + i <= 5
+            [[True, True, False, False, False, False]]
+        """
+        i = torch.arange(self.H, device=delay.device)
+        return (delay.unsqueeze(-1) + self.s - next_delay.unsqueeze(-1) + i) <= self.H - 1
 
     def set_seed(self, seed: int) -> None:
         """Reseeds the generator the delay strategy draws from.
@@ -296,11 +316,22 @@ class DelayTransform(Transform):
         input_spec["full_action_spec"] = action_spec
         return input_spec
 
+    def _action_leaf_spec(self):
+        """The base env's one-step action spec ``[*B, A]`` (bounds and dtype reused for chunks)."""
+        plan = self._plan()
+        return self.parent.full_action_spec[plan["action_key"]]
+
+    @staticmethod
+    def _positions_spec(leaf, batch: torch.Size, width: int):
+        """The action spec ``[*B, A]`` widened to ``width`` chunk positions ``[*B, width, A]``."""
+        n = len(batch)
+        return leaf.clone().unsqueeze(n).expand(*batch, width, *leaf.shape[n:])
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         plan = self._plan()
         batch = observation_spec.shape
-        a = plan["action_dim"]
         obs_keys = plan["obs_keys"]
+        leaf = self._action_leaf_spec()
         if len(obs_keys) == 1:
             obs = observation_spec[obs_keys[0]].clone()
             obs_plus = obs.clone()
@@ -316,10 +347,11 @@ class DelayTransform(Transform):
             window=window,
             obs_minus=obs,
             obs_plus=obs_plus,
-            prefix=Unbounded((*batch, self.prefix_width, a)),
-            delay=Unbounded(batch, dtype=torch.long),
-            prev_chunk=Unbounded((*batch, self.H, a)),
-            executed_steps=Unbounded(batch, dtype=torch.long),
+            prefix=self._positions_spec(leaf, batch, self.d_max),
+            delay=Bounded(0, self.d_max, shape=batch, dtype=torch.long, device=observation_spec.device),
+            prev_chunk=self._positions_spec(leaf, batch, self.H),
+            prev_valid=Binary(shape=(*batch, self.H), dtype=torch.bool, device=observation_spec.device),
+            executed_steps=Bounded(0, self.s, shape=batch, dtype=torch.long, device=observation_spec.device),
             shape=batch,
         )
         return observation_spec
@@ -342,8 +374,9 @@ class DelayTransform(Transform):
         values = {k: tensordict_reset.get(k) for k in plan["obs_keys"]}
         tensordict_reset.set(keys.OBS_MINUS, self._pack_obs(values, batch))
         tensordict_reset.set(keys.OBS_PLUS, self._pack_obs(values, batch))
-        tensordict_reset.set(keys.PREFIX, neutral.expand(*batch, self.prefix_width, -1).clone())
+        tensordict_reset.set(keys.PREFIX, neutral.expand(*batch, self.d_max, -1).clone())
         tensordict_reset.set(keys.PREV_CHUNK, neutral.expand(*batch, self.H, -1).clone())
+        tensordict_reset.set(keys.PREV_VALID, torch.zeros(*batch, self.H, dtype=torch.bool, device=device))
         tensordict_reset.set(keys.DELAY, zeros.clone())
         tensordict_reset.set(EXECUTED_STEPS, zeros.clone())
         for k in plan["window_keys"]:
@@ -449,6 +482,7 @@ class DelayTransform(Transform):
         out.set(keys.PREFIX, self.form_prefix(state["continuation"], state["next_delay"]))
         out.set(keys.DELAY, state["next_delay"].clone())
         out.set(keys.PREV_CHUNK, self.form_prev_chunk(state["chunk"], state["delay"], state["next_delay"]))
+        out.set(keys.PREV_VALID, self.prev_chunk_valid(state["delay"], state["next_delay"]))
         out.set(EXECUTED_STEPS, count.clone())
         for k, value in state["window"].items():
             out.set(window_key(k), value)

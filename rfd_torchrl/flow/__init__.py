@@ -1,8 +1,14 @@
 """Pure functions of the flow-matching core: path, flow times, Euler integration.
 
 Flow time runs from ``1`` (noise) to ``0`` (data): ``z = tau * eps + (1 - tau) * B``.
+The samplers of the baselines live here too, as pure functions of a velocity field:
+RTC's guided sampling (:mod:`.guidance`) and PAINT's inversion and repainting
+(:mod:`.repaint`); the proposer modules in :mod:`rfd_torchrl.modules.proposers` are thin
+wrappers around them.
 """
+from .guidance import RTC_SCHEDULES, rtc_guidance_weight, rtc_guided_velocity, rtc_prefix_weights, rtc_sample
 from .path import expand_time, interpolate, predicted_endpoint, velocity_target
+from .repaint import paint_sample
 from .prefix import behind_prefix, segment_at, shift_right
 from .solver import VelocityFn, align_prefix, euler_integrate, euler_invert, time_grid
 from .times import (
@@ -16,6 +22,12 @@ from .times import (
 )
 
 __all__ = [
+    "RTC_SCHEDULES",
+    "rtc_guidance_weight",
+    "rtc_guided_velocity",
+    "rtc_prefix_weights",
+    "rtc_sample",
+    "paint_sample",
     "expand_time",
     "interpolate",
     "predicted_endpoint",

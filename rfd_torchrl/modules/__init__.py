@@ -1,5 +1,11 @@
-"""TensorDict modules: samplers, proposers (sync, naive, RTC, TT-RTC, PAINT, RFD), the resolver, the PR actor."""
-from .propose_resolve import ProposeResolveActor, select_proposals
+"""TensorDict modules: samplers, proposers (sync, naive, RTC, TT-RTC, PAINT, RFD), the resolver, the PR actor.
+
+The pure samplers the proposers wrap (RTC's guidance, PAINT's repainting) live in
+:mod:`rfd_torchrl.flow`. Every module here configures its keys the same way: a frozen
+keys dataclass passed as ``tensor_keys=`` or renamed with ``set_keys`` (:class:`KeyedModule`).
+"""
+from .keyed import KeyedModule
+from .propose_resolve import ActorKeys, ProposeResolveActor, TakeProposal, select_proposals
 from .proposers import (
     Conditioning,
     NaiveAsyncProposer,
@@ -7,13 +13,12 @@ from .proposers import (
     Proposer,
     ProposerKeys,
     RFDProposer,
+    RTCConfig,
+    RTCProposer,
     SynchronousProposer,
-    TakeProposal,
     TTRTCProposer,
-    paint_sample,
 )
-from .resolver import GaussianHead, Resolver, gaussian_log_density, standardized_distance
-from .rtc import RTCConfig, RTCProposer, rtc_guidance_weight, rtc_prefix_weights, rtc_sample
+from .resolver import GaussianHead, Resolver, ResolverKeys, gaussian_log_density, standardized_distance
 from .sampler import ChunkSampler, sample_chunks
 
 __all__ = [
@@ -27,17 +32,16 @@ __all__ = [
     "TTRTCProposer",
     "RFDProposer",
     "PAINTProposer",
-    "paint_sample",
     "TakeProposal",
     "RTCConfig",
     "RTCProposer",
-    "rtc_prefix_weights",
-    "rtc_guidance_weight",
-    "rtc_sample",
     "GaussianHead",
     "Resolver",
     "gaussian_log_density",
     "standardized_distance",
+    "ResolverKeys",
+    "ActorKeys",
+    "KeyedModule",
     "ProposeResolveActor",
     "select_proposals",
 ]

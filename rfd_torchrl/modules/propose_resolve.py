@@ -13,6 +13,8 @@ robot.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -21,9 +23,33 @@ from torch import Tensor
 
 from .. import keys
 from ..flow import segment_at
+from .keyed import KeyedModule
 from .resolver import Resolver, gaussian_log_density
 
-__all__ = ["ProposeResolveActor", "select_proposals"]
+__all__ = ["ActorKeys", "ProposeResolveActor", "TakeProposal", "select_proposals"]
+
+
+@dataclass(frozen=True)
+class ActorKeys:
+    """Tensordict keys of the executing actors (defaults: :mod:`rfd_torchrl.keys`).
+
+    Attributes:
+        proposals: the proposer's ``K`` chunks ``[*B, K, H, A]``.
+        delay: ``d`` ``[*B]``, where the executed segment ``B~[d:d+s]`` starts.
+        chunk: output, the chunk to execute ``[*B, H, A]``.
+        scores: output, each proposal's score ``[*B, K]``.
+        index: output, the executed proposal ``[*B]``.
+
+    Example:
+        >>> ActorKeys().chunk
+        ('vla_action', 'chunk')
+    """
+
+    proposals: NestedKey = keys.PROPOSALS
+    delay: NestedKey = keys.DELAY
+    chunk: NestedKey = keys.ACTION_CHUNK
+    scores: NestedKey = keys.RESOLVER_SCORES
+    index: NestedKey = keys.RESOLVER_INDEX
 
 
 def select_proposals(proposals: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
@@ -56,7 +82,7 @@ def select_proposals(proposals: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]
     return torch.gather(proposals, -3, gather).squeeze(-3), index
 
 
-class ProposeResolveActor(TensorDictModuleBase):
+class ProposeResolveActor(KeyedModule):
     """Composes any proposer with a :class:`Resolver` into an executing actor.
 
     The proposer writes ``("proposals", "chunks")`` ``[*B, K, H, A]`` from what it may
@@ -70,6 +96,7 @@ class ProposeResolveActor(TensorDictModuleBase):
         proposer: a module writing ``proposals_key``.
         resolver: the trained resolver (``None`` executes proposal 0; ``K`` must be 1).
         segment: ``s``, the number of actions executed from position ``d``.
+        tensor_keys: an :class:`ActorKeys` (or rename later with ``set_keys``).
 
     Example:
         >>> from tensordict import TensorDict
@@ -92,11 +119,7 @@ class ProposeResolveActor(TensorDictModuleBase):
         resolver: Resolver | None,
         *,
         segment: int,
-        proposals_key: NestedKey = keys.PROPOSALS,
-        delay_key: NestedKey = keys.DELAY,
-        chunk_key: NestedKey = keys.ACTION_CHUNK,
-        scores_key: NestedKey = keys.RESOLVER_SCORES,
-        index_key: NestedKey = keys.RESOLVER_INDEX,
+        tensor_keys: ActorKeys | None = None,
     ):
         super().__init__()
         if int(segment) != segment or segment < 1:
@@ -106,15 +129,20 @@ class ProposeResolveActor(TensorDictModuleBase):
         self.proposer = proposer
         self.resolver = resolver
         self.segment = int(segment)
-        self.proposals_key, self.delay_key = proposals_key, delay_key
-        self.chunk_key, self.scores_key, self.index_key = chunk_key, scores_key, index_key
-        resolver_in = [] if resolver is None else list(resolver.in_keys)
-        self.in_keys = list(dict.fromkeys([*proposer.in_keys, delay_key, *resolver_in]))
-        self.out_keys = [chunk_key, scores_key, index_key, proposals_key]
+        self._init_keys(tensor_keys)
+
+    default_keys = ActorKeys()
+
+    def _set_io_keys(self) -> None:
+        k = self.tensor_keys
+        resolver_in = [] if self.resolver is None else list(self.resolver.in_keys)
+        self.in_keys = list(dict.fromkeys([*self.proposer.in_keys, k.delay, *resolver_in]))
+        self.out_keys = [k.chunk, k.scores, k.index, k.proposals]
 
     def resolve(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Scores ``tensordict``'s proposals with the resolver at ``o+`` and writes the choice."""
-        proposals = tensordict.get(self.proposals_key)
+        k = self.tensor_keys
+        proposals = tensordict.get(k.proposals)
         K = proposals.shape[-3]
         if K == 1 or self.resolver is None:
             if K != 1:
@@ -125,17 +153,54 @@ class ProposeResolveActor(TensorDictModuleBase):
                 self.resolver(tensordict)
                 loc = tensordict.get(self.resolver.out_keys[0])
                 log_scale = tensordict.get(self.resolver.out_keys[1])
-                d = tensordict.get(self.delay_key)
+                d = tensordict.get(k.delay)
                 segments = self.resolver.normalize(segment_at(proposals, d, self.segment))
                 scores = gaussian_log_density(torch.nan_to_num(segments, nan=0.0, posinf=0.0, neginf=0.0), loc, log_scale)
                 finite = torch.isfinite(proposals).flatten(-2).all(-1)
                 scores = scores.masked_fill(~finite, -torch.inf)
         chunk, index = select_proposals(proposals, scores)
-        tensordict.set(self.chunk_key, chunk)
-        tensordict.set(self.scores_key, scores)
-        tensordict.set(self.index_key, index)
+        tensordict.set(k.chunk, chunk)
+        tensordict.set(k.scores, scores)
+        tensordict.set(k.index, index)
         return tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.proposer(tensordict)
         return self.resolve(tensordict)
+
+
+class TakeProposal(KeyedModule):
+    """Writes proposal ``index`` ``[*B, H, A]`` of ``[*B, K, H, A]`` as the chunk to execute.
+
+    ``K = 1`` execution without a resolver: ``chunk = proposals[..., index, :, :]``.
+    Chain it after a proposer (e.g. in a ``TensorDictSequential``). Keys: the
+    ``proposals`` and ``chunk`` fields of :class:`ActorKeys`.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({keys.PROPOSALS: torch.randn(3, 2, 5, 4)}, batch_size=[3])
+        >>> TakeProposal(1)(td)[keys.ACTION_CHUNK].shape
+        torch.Size([3, 5, 4])
+    """
+
+    default_keys = ActorKeys()
+
+    def __init__(self, index: int = 0, *, tensor_keys: ActorKeys | None = None):
+        super().__init__()
+        if isinstance(index, bool) or int(index) != index or index < 0:
+            raise ValueError(f"index must be a non-negative integer, got {index!r}")
+        self.index = int(index)
+        self._init_keys(tensor_keys)
+
+    def _set_io_keys(self) -> None:
+        self.in_keys, self.out_keys = [self.tensor_keys.proposals], [self.tensor_keys.chunk]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        proposals = tensordict.get(self.tensor_keys.proposals)
+        if proposals.dim() < 3 or proposals.shape[-3] <= self.index:
+            raise ValueError(
+                f"proposals at {self.tensor_keys.proposals!r} have shape {tuple(proposals.shape)}; "
+                f"cannot take proposal {self.index} along the K axis (-3)"
+            )
+        tensordict.set(self.tensor_keys.chunk, proposals[..., self.index, :, :])
+        return tensordict

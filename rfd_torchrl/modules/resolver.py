@@ -10,19 +10,20 @@ variance-normalised distance ``sum_j ((U_j - mu_j) / sigma_j)^2`` (smallest firs
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
 from .. import keys
 from ..models.interface import FlowPolicy
 from ..models.layers import ObservationEncoder
+from .keyed import KeyedModule
 
-__all__ = ["GaussianHead", "Resolver", "gaussian_log_density", "standardized_distance"]
+__all__ = ["GaussianHead", "Resolver", "ResolverKeys", "gaussian_log_density", "standardized_distance"]
 
 
 def gaussian_log_density(segments: Tensor, loc: Tensor, log_scale: Tensor) -> Tensor:
@@ -100,7 +101,25 @@ class GaussianHead(nn.Module):
         return loc, log_scale
 
 
-class Resolver(TensorDictModuleBase):
+@dataclass(frozen=True)
+class ResolverKeys:
+    """Tensordict keys of a :class:`Resolver` (defaults: :mod:`rfd_torchrl.keys`).
+
+    Attributes:
+        observation: ``o+``, the observation at handoff.
+        loc, log_scale: outputs, the segment's mean and log-std ``[*B, s, A]``.
+
+    Example:
+        >>> ResolverKeys().observation
+        ('handoff', 'obs_plus')
+    """
+
+    observation: NestedKey = keys.OBS_PLUS
+    loc: NestedKey = keys.RESOLVER_LOC
+    log_scale: NestedKey = keys.RESOLVER_LOG_SCALE
+
+
+class Resolver(KeyedModule):
     """Predicts the VLA's segment Gaussian at ``o+`` and writes ``("resolver", "loc"/"log_scale")``.
 
     Features come from the frozen VLA (``vla.features(vla.encode(o+))``, the paper's
@@ -115,6 +134,8 @@ class Resolver(TensorDictModuleBase):
         segment: ``s``, the executed segment length.
         hidden: MLP widths (paper: 754, 512, 256).
         encoder: optional module ``o+ -> features`` replacing the VLA's features.
+        feature_dim: the encoder's output width (required with ``encoder``).
+        tensor_keys: a :class:`ResolverKeys` (or rename later with ``set_keys``).
 
     Example:
         >>> from tensordict import TensorDict
@@ -134,9 +155,7 @@ class Resolver(TensorDictModuleBase):
         hidden: Sequence[int] = (754, 512, 256),
         encoder: nn.Module | None = None,
         feature_dim: int | None = None,
-        obs_plus_key: NestedKey = keys.OBS_PLUS,
-        loc_key: NestedKey = keys.RESOLVER_LOC,
-        log_scale_key: NestedKey = keys.RESOLVER_LOG_SCALE,
+        tensor_keys: ResolverKeys | None = None,
     ):
         super().__init__()
         if not isinstance(vla, FlowPolicy):
@@ -154,8 +173,14 @@ class Resolver(TensorDictModuleBase):
         self.register_buffer("action_loc", vla.action_loc.detach().clone())
         self.register_buffer("action_scale", vla.action_scale.detach().clone())
         self.segment = int(segment)
-        self.in_keys = [obs_plus_key]
-        self.out_keys = [loc_key, log_scale_key]
+        self._init_keys(tensor_keys)
+
+    default_keys = ResolverKeys()
+
+    def _set_io_keys(self) -> None:
+        k = self.tensor_keys
+        self.in_keys = [k.observation]
+        self.out_keys = [k.loc, k.log_scale]
 
     @classmethod
     def with_observation_encoder(cls, vla: FlowPolicy, obs_dim: int, *, segment: int, width: int = 256, **kwargs):

@@ -1,4 +1,4 @@
-"""Real-Time Chunking (Black, Galliker, Levine 2025): inference-time guidance (method.md, Baselines).
+"""Real-Time Chunking's guided sampling (Black, Galliker, Levine 2025) as pure functions (method.md, Baselines).
 
 RTC samples the base VLA at ``o-`` (uniform flow time) and, at every Euler step, pulls
 the predicted endpoint ``B_hat = z - tau v`` towards the previous plan ``Y``
@@ -12,35 +12,31 @@ vector-Jacobian product through the whole network:
 with prefix weights ``w`` (:func:`rtc_prefix_weights`, ``start = d``, ``end = H - s``)
 and ``gw = beta`` at ``t = 0``. ``z.requires_grad_()`` is set *before* ``v`` is
 computed, so the Jacobian is the network's (LeRobot's RTC computes ``v`` first and
-gets the identity); :attr:`RTCConfig.stop_gradient` reproduces that identity-Jacobian
-variant for comparison.
+gets the identity); ``stop_gradient=True`` reproduces that identity-Jacobian variant
+for comparison. Positions where the previous plan is not real (the first chunk of an
+episode, positions past the previous chunk's end) must get ``w = 0``: multiply the
+weights by the validity mask (:data:`~rfd_torchrl.keys.PREV_VALID`), as
+:class:`~rfd_torchrl.modules.proposers.RTCProposer` does.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..flow import VelocityFn, as_delay, predicted_endpoint, time_grid
-from .proposers import Proposer
+from .path import predicted_endpoint
+from .solver import VelocityFn, time_grid
+from .times import as_delay
 
-__all__ = [
-    "RTC_SCHEDULES",
-    "RTCConfig",
-    "rtc_prefix_weights",
-    "rtc_guidance_weight",
-    "rtc_guided_velocity",
-    "rtc_sample",
-    "RTCProposer",
-]
+__all__ = ["RTC_SCHEDULES", "rtc_prefix_weights", "rtc_guidance_weight", "rtc_guided_velocity", "rtc_sample"]
+
 
 #: Prefix-weight schedules of the reference implementation.
 RTC_SCHEDULES = ("exp", "linear", "ones", "zeros")
 
 
-def rtc_prefix_weights(d, horizon: int, execution_horizon: int, schedule: str = "exp") -> Tensor:
+def rtc_prefix_weights(d, H: int, s: int, schedule: str = "exp") -> Tensor:
     """RTC's per-position guidance weights ``w`` ``[*B, H]`` (method.md, Baselines).
 
     With ``start = min(d, end)`` and ``end = H - s``:
@@ -54,7 +50,7 @@ def rtc_prefix_weights(d, horizon: int, execution_horizon: int, schedule: str = 
 
     Args:
         d: delay, an int or a long tensor ``[*B]`` (a delay per batch element).
-        horizon: ``H``. execution_horizon: ``s`` (``1 <= s <= H``).
+        H: chunk length. s: execution horizon (``1 <= s <= H``).
         schedule: one of :data:`RTC_SCHEDULES`.
 
     Example:
@@ -65,13 +61,13 @@ def rtc_prefix_weights(d, horizon: int, execution_horizon: int, schedule: str = 
     """
     if schedule not in RTC_SCHEDULES:
         raise ValueError(f"unknown RTC prefix-weight schedule {schedule!r}; expected one of {list(RTC_SCHEDULES)}")
-    if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"horizon H must be a positive integer, got {horizon!r}")
-    if isinstance(execution_horizon, bool) or int(execution_horizon) != execution_horizon or not 1 <= execution_horizon <= horizon:
-        raise ValueError(f"execution horizon s must be an integer in [1, H={horizon}], got {execution_horizon!r}")
+    if isinstance(H, bool) or int(H) != H or H < 1:
+        raise ValueError(f"chunk length H must be a positive integer, got {H!r}")
+    if isinstance(s, bool) or int(s) != s or not 1 <= s <= H:
+        raise ValueError(f"execution horizon s must be an integer in [1, H={H}], got {s!r}")
     dd = as_delay(d, d.shape if isinstance(d, Tensor) else ())
-    end = int(horizon) - int(execution_horizon)
-    i = torch.arange(int(horizon), device=dd.device, dtype=torch.float32)
+    end = int(H) - int(s)
+    i = torch.arange(int(H), device=dd.device, dtype=torch.float32)
     start = dd.clamp(max=end).to(torch.float32).unsqueeze(-1)
     if schedule == "ones":
         w = torch.ones_like(i).expand(start.shape[:-1] + i.shape)
@@ -183,97 +179,3 @@ def rtc_sample(
         )
         z = z - v / num_steps
     return z
-
-
-@dataclass(frozen=True)
-class RTCConfig:
-    """RTC's settings (paper App. settings: EXP schedule, ``beta = 10``, full Jacobian).
-
-    Attributes:
-        execution_horizon: ``s``; the guidance horizon is ``end = H - s``.
-        schedule: prefix-weight schedule, one of :data:`RTC_SCHEDULES`.
-        max_guidance_weight: ``beta`` (the Kinetix reference uses 5).
-        stop_gradient: identity Jacobian (LeRobot's variant), for comparison only.
-
-    Example:
-        >>> RTCConfig(execution_horizon=10).schedule
-        'exp'
-    """
-
-    execution_horizon: int
-    schedule: str = "exp"
-    max_guidance_weight: float = 10.0
-    stop_gradient: bool = False
-
-    def __post_init__(self):
-        s = self.execution_horizon
-        if isinstance(s, bool) or int(s) != s or s < 1:
-            raise ValueError(f"execution horizon s must be a positive integer, got {s!r}")
-        if self.schedule not in RTC_SCHEDULES:
-            raise ValueError(f"unknown RTC prefix-weight schedule {self.schedule!r}; expected one of {list(RTC_SCHEDULES)}")
-        if not self.max_guidance_weight > 0:
-            raise ValueError(f"max guidance weight beta must be > 0, got {self.max_guidance_weight!r}")
-
-
-class RTCProposer(Proposer):
-    """RTC as a proposer: ``K`` guided samples of the base VLA at ``o-`` (see :func:`rtc_sample`).
-
-    Reads ``o-``, ``P``, ``d`` and the previous plan ``Y`` (``P`` is written into
-    ``Y[0:d]``). The ``K`` samples share one encoding; the vector-Jacobian products
-    are batched over ``B x K``. Gradients are enabled inside sampling even when the
-    caller runs under ``torch.no_grad``; under ``torch.inference_mode`` the proposer
-    leaves inference mode for the call (its outputs are ordinary tensors). Delays must
-    satisfy ``0 <= d <= min(d_max, s, H - s)``.
-
-    Args:
-        policy: the base VLA. config: an :class:`RTCConfig` (``s``, schedule, ``beta``).
-        num_samples, num_steps, tensor_keys, generator: as :class:`Proposer`.
-
-    Example:
-        >>> from tensordict import TensorDict
-        >>> from rfd_torchrl import keys
-        >>> from rfd_torchrl.models import MixerFlowPolicy
-        >>> policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
-        >>> td = TensorDict({keys.OBS_MINUS: torch.randn(2, 3), keys.PREFIX: torch.randn(2, 3, 2),
-        ...                  keys.DELAY: torch.tensor([1, 3]), keys.PREV_CHUNK: torch.randn(2, 8, 2)}, [2])
-        >>> with torch.no_grad():
-        ...     out = RTCProposer(policy, RTCConfig(execution_horizon=3), num_samples=4)(td)
-        >>> out[keys.PROPOSALS].shape
-        torch.Size([2, 4, 8, 2])
-    """
-
-    reads = ("prefix", "delay", "prev_chunk")
-
-    def __init__(self, policy, config: RTCConfig, **kwargs):
-        if not isinstance(config, RTCConfig):
-            raise TypeError(f"config must be an RTCConfig, got {type(config).__name__}")
-        super().__init__(policy, **kwargs)
-        if config.execution_horizon > self.policy.horizon:
-            raise ValueError(
-                f"execution horizon s={config.execution_horizon} exceeds the policy horizon H={self.policy.horizon}"
-            )
-        self.config = config
-
-    def _needs_grad(self) -> bool:
-        return not self.config.stop_gradient
-
-    def _max_delay(self, prefix_length: int) -> int:
-        s, H = self.config.execution_horizon, self.policy.horizon
-        return min(prefix_length, s, H - s)
-
-    def _propose(self, context, noise, cond):
-        cfg, policy = self.config, self.policy
-        weights = rtc_prefix_weights(cond.delay, policy.horizon, cfg.execution_horizon, cfg.schedule)
-
-        def velocity(z: Tensor, tau: Tensor) -> Tensor:
-            return policy.velocity(z, tau, context)
-
-        return rtc_sample(
-            velocity,
-            noise,
-            self.num_steps,
-            target=cond.prev_chunk_norm,
-            weights=weights,
-            max_guidance_weight=cfg.max_guidance_weight,
-            stop_gradient=cfg.stop_gradient,
-        )
