@@ -101,7 +101,7 @@ def main(cfg: DictConfig) -> dict:
     # 8. Latency of proposal (K = 1 .. 32) and of resolution.
     latency = stage_latency(store, task, policies, resolver, trained, demos, method=cfg.methods.latency,
                             ks=cfg.latency.ks, delay=max(cfg.closed_loop.delays), s=s, horizon=H,
-                            repeats=cfg.latency.repeats, seed=seed)
+                            repeats=cfg.latency.repeats, warmup=cfg.latency.warmup, seed=seed)
 
     # The report: paper-style tables, plots, and every claim marked reproduced or not.
     # Peak memory of the runs that computed the stages (this process only reloaded the cached ones).

@@ -2,31 +2,34 @@
 
 :func:`evaluate` builds one batch of ``E`` control-rate envs seeded with ``seed``, wraps
 it in a :class:`~rfd_torchrl.envs.delay.DelayTransform` at delay ``d`` (also seeded with
-``seed``), and collects macro-steps with TorchRL's :class:`~torchrl.collectors.Collector`
-until every env has finished exactly one episode (later episodes of an env are ignored).
-Because the envs draw their initial states and event sequences from their own seeded
-generator at reset, every method, every delay and the synchronous reference (``d = 0``,
-an actor reading :data:`keys.OBS_PLUS`) face the same initial states and events.
+``seed``) and TorchRL's :class:`~torchrl.envs.transforms.RewardSum`, and collects
+macro-steps with TorchRL's :class:`~torchrl.collectors.Collector` until every env has
+finished exactly one episode (later episodes of an env are ignored). That collection
+path is :class:`DelayedRollout`, shared with the rollout states of the distribution
+alignment (:func:`rfd_torchrl.eval.alignment.rollout_states`). Because the envs draw
+their initial states and event sequences from their own seeded generator at reset,
+every method, every delay and the synchronous reference (``d = 0``, an actor reading
+:data:`keys.OBS_PLUS`) face the same initial states and events.
 
 Reported per run (:class:`EvalResult`): success rate (an episode succeeds if
-``"success"`` fired at any executed step) with its 95% Wilson interval, mean return (sum
-of rewards), mean episode length in control steps, seam statistics per handoff (the
-``("info", "seam")`` summed over a macro-step, i.e. the jump at the switch: mean, max,
-violation rate from ``("info", "seam_violation")``) and counts of every other
-``("info", *)`` entry, summed over the first episodes, plus the number of handoffs
-whose window between ``o-`` and ``o+`` saw a boolean info entry fire
-(``"handoff/window/<name>"``, e.g. hazards that appeared after inference started:
-reactions no proposer could foresee).
+``"success"`` fired at any executed step) with its 95% Wilson interval, mean return
+(the episode's sum of rewards over the env's ``reward_keys``), mean episode length in
+control steps, seam statistics per handoff (the ``("info", "seam")`` summed over a
+macro-step, i.e. the jump at the switch: mean, max, violation rate from
+``("info", "seam_violation")``) and counts of every other ``("info", *)`` entry, summed
+over the first episodes, plus the number of handoffs whose window between ``o-`` and
+``o+`` saw a boolean info entry fire (``"handoff/window/<name>"``, e.g. hazards that
+appeared after inference started: reactions no proposer could foresee).
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, RewardSum, TransformedEnv
 from tqdm.auto import tqdm
 
 from rfd_torchrl import keys
@@ -34,7 +37,7 @@ from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl.envs.latency import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
 
-__all__ = ["EvalResult", "evaluate"]
+__all__ = ["EvalResult", "DelayedRollout", "evaluate"]
 
 SEAM, SEAM_VIOLATION = ("info", "seam"), ("info", "seam_violation")
 
@@ -67,6 +70,98 @@ def _flat(value: torch.Tensor, n: int) -> torch.Tensor:
     return value.reshape(n, -1)
 
 
+class DelayedRollout:
+    """``E`` control-rate envs behind the delay transform, collected one macro-step at a time.
+
+    The one collection path of the package (closed-loop evaluation, :func:`evaluate`,
+    and the rollout states of the distribution alignment): the base env (``E`` envs,
+    seeded with ``seed``) is wrapped in a :class:`~rfd_torchrl.envs.delay.DelayTransform`
+    at delay ``d`` (seeded with ``seed``) and a TorchRL
+    :class:`~torchrl.envs.transforms.RewardSum` over the env's ``reward_keys``; the
+    actor runs through TorchRL's :class:`~torchrl.collectors.Collector`, which resets
+    finished envs on its own. One collected batch is one macro-step (a handoff followed
+    by the ``s`` executed actions, method.md "Execution timeline").
+
+    Args:
+        env: a control-rate env with ``batch_size [num_envs]``, or a factory
+            ``num_envs -> env``.
+
+    Keyword Args:
+        num_envs: ``E``.
+        delay, s, H: passed to the :class:`DelayTransform` (a constant ``d`` or a
+            :class:`~rfd_torchrl.envs.latency.DelayStrategy`).
+        seed: seeds the env and the transform's delay generator.
+        transform_kwargs: extra :class:`DelayTransform` keyword arguments.
+
+    Example:
+        >>> from rfd_torchrl.envs.testing import IntegratorEnv
+        >>> make = lambda n: IntegratorEnv(n, 1, max_steps=4, success_tol=0.0, fail_bound=10.0)
+        >>> rollout = DelayedRollout(make, num_envs=2, delay=1, s=2, H=4)
+        >>> still = lambda td: td.set(keys.ACTION_CHUNK, torch.zeros(2, 4, 1))
+        >>> [rollout.done(nxt).tolist() for nxt in rollout.steps(still, max_macro_steps=2)]
+        [[False, False], [True, True]]
+    """
+
+    def __init__(
+        self,
+        env: EnvBase | Callable[[int], EnvBase],
+        *,
+        num_envs: int,
+        delay: int | DelayStrategy,
+        s: int,
+        H: int,
+        seed: int = 0,
+        transform_kwargs: dict | None = None,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        base = env if isinstance(env, EnvBase) else env(num_envs)
+        if not isinstance(base, EnvBase):
+            raise TypeError(f"env must be an EnvBase or a factory returning one, got {base!r}")
+        if tuple(base.batch_size) != (num_envs,):
+            raise ValueError(f"the env batch must be [num_envs]=[{num_envs}], got {tuple(base.batch_size)}")
+        base.set_seed(seed)
+        self.num_envs = num_envs
+        self.env = TransformedEnv(base, DelayTransform(delay, s=s, H=H, seed=seed, **(transform_kwargs or {})))
+        returns = RewardSum(in_keys=list(self.env.reward_keys))
+        self.env.append_transform(returns)
+        #: Where the episode returns accumulate (one per reward key).
+        self.return_keys = list(returns.out_keys)
+        #: The env's done entries (an episode ends when any of them is set).
+        self.done_keys = list(self.env.done_keys)
+
+    def steps(self, actor: Callable[[TensorDictBase], TensorDictBase], *, max_macro_steps: int
+              ) -> Iterator[TensorDictBase]:
+        """The ``"next"`` entries ``[E]`` of each macro-step, for at most ``max_macro_steps`` macro-steps.
+
+        ``actor`` writes :data:`keys.ACTION_CHUNK` ``[E, H, A]`` from the handoff entries.
+        The collector is shut down when the iterator ends or is closed.
+        """
+        if isinstance(max_macro_steps, bool) or not isinstance(max_macro_steps, int) or max_macro_steps < 1:
+            raise ValueError(f"max_macro_steps must be an integer >= 1, got {max_macro_steps!r}")
+        # The actor is used as given (it maps handoff tensordicts to chunks; the delay transform keeps the
+        # state between handoffs), so no auto-wrapping and no policy transforms are added.
+        collector = Collector(self.env, actor, frames_per_batch=self.num_envs, total_frames=-1, trust_policy=True,
+                              auto_register_policy_transforms=False)
+        try:
+            for step, batch in enumerate(collector):
+                yield batch.get("next").reshape(self.num_envs)
+                if step + 1 >= max_macro_steps:
+                    return
+        finally:
+            collector.shutdown()
+
+    def done(self, nxt: TensorDictBase) -> torch.Tensor:
+        """``[E]`` bool: the episode ended in this macro-step (any of :attr:`done_keys`)."""
+        E = self.num_envs
+        return torch.stack([_flat(nxt.get(k), E).any(-1) for k in self.done_keys]).any(0)
+
+    def episode_return(self, nxt: TensorDictBase) -> torch.Tensor:
+        """``[E]``: the current episode's return so far (:class:`RewardSum`, summed over the reward keys)."""
+        E = self.num_envs
+        return torch.stack([_flat(nxt.get(k), E).sum(-1) for k in self.return_keys]).sum(0)
+
+
 def evaluate(
     env: EnvBase | Callable[[int], EnvBase],
     actor: Callable[[TensorDictBase], TensorDictBase],
@@ -96,6 +191,11 @@ def evaluate(
         progress: show a tqdm bar over finished episodes.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
 
+    The episodes are collected by :class:`DelayedRollout` (TorchRL's ``Collector``);
+    the return is the env's own :class:`~torchrl.envs.transforms.RewardSum` at the
+    episode's last macro-step and the end of an episode is read from the env's
+    ``done_keys``.
+
     Example:
         >>> from rfd_torchrl import keys
         >>> from rfd_torchrl.envs.testing import IntegratorEnv
@@ -110,15 +210,8 @@ def evaluate(
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     if isinstance(max_macro_steps, bool) or not isinstance(max_macro_steps, int) or max_macro_steps < 1:
         raise ValueError(f"max_macro_steps must be an integer >= 1, got {max_macro_steps!r}")
-    base = env if isinstance(env, EnvBase) else env(episodes)
-    if not isinstance(base, EnvBase):
-        raise TypeError(f"env must be an EnvBase or a factory returning one, got {base!r}")
-    if tuple(base.batch_size) != (episodes,):
-        raise ValueError(f"the env batch must be [episodes]=[{episodes}], got {tuple(base.batch_size)}")
-    base.set_seed(seed)
-    transform = DelayTransform(delay, s=s, H=H, seed=seed, **(transform_kwargs or {}))
-    tenv = TransformedEnv(base, transform)
-    spec_keys = set(tenv.full_observation_spec.keys(True, True))
+    rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed, transform_kwargs=transform_kwargs)
+    spec_keys = set(rollout.env.full_observation_spec.keys(True, True))
     info_keys = [k for k in spec_keys if isinstance(k, tuple) and k[0] == "info" and k not in (SEAM, SEAM_VIOLATION)]
     # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)
     info_keys += sorted(k for k in spec_keys if isinstance(k, tuple) and k[:2] == (keys.HANDOFF, "window"))
@@ -130,14 +223,10 @@ def evaluate(
     seam_sum, seam_max, violations = torch.zeros(E), torch.zeros(E), torch.zeros(E)
     events = {k: torch.zeros(E) for k in info_keys}
 
-    collector = Collector(tenv, actor, frames_per_batch=E, total_frames=-1)
-    bar = tqdm(total=E, disable=not progress, desc=f"eval d={delay}")
-    steps = 0
-    try:
-        for batch in collector:
-            nxt = batch["next"].reshape(-1)  # one macro-step per batch: [E]
+    with tqdm(total=E, disable=not progress, desc=f"eval d={delay}") as bar:
+        for nxt in rollout.steps(actor, max_macro_steps=max_macro_steps):
             live = ~finished
-            ret += torch.where(live, _flat(nxt["reward"], E).sum(-1), 0.0)
+            ret = torch.where(live, rollout.episode_return(nxt), ret)
             length += torch.where(live, nxt[EXECUTED_STEPS].reshape(E), 0)
             handoffs += live.long()
             if "success" in spec_keys:
@@ -150,16 +239,11 @@ def evaluate(
                 violations += (live & _flat(nxt[SEAM_VIOLATION], E).any(-1)).float()
             for k in info_keys:
                 events[k] += torch.where(live, _flat(nxt[k], E).float().sum(-1), 0.0)
-            done = _flat(nxt["done"], E).any(-1)
-            newly = live & done
+            newly = live & rollout.done(nxt)
             finished |= newly
             bar.update(int(newly.sum()))
-            steps += 1
-            if bool(finished.all()) or steps >= max_macro_steps:
+            if bool(finished.all()):
                 break
-    finally:
-        bar.close()
-        collector.shutdown()
 
     n_handoffs = handoffs.clamp_min(1).float()
     k = int(success.sum())

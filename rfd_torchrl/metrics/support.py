@@ -39,6 +39,7 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
+from rfd_torchrl.eval.stats import mean_confidence_interval  # the interval math lives with the other statistics
 from rfd_torchrl.flow import segment_at
 
 __all__ = [
@@ -326,38 +327,11 @@ def executed_segments(chunks: Tensor, delay: Union[Tensor, int], s: int, normali
     return normalize(segment_at(chunks, start, s))
 
 
-def mean_confidence_interval(values: Tensor, *, level: float = 0.95) -> TensorDict:
-    """Mean across states and its normal-approximation confidence interval ``mean +- z * std / sqrt(N)``.
-
-    ``std`` is the unbiased sample standard deviation over the ``N`` entries of
-    ``values`` (all dimensions pooled) and ``z`` the two-sided normal quantile of
-    ``level`` (1.96 for 95 %), appropriate for the hundreds of states of the paper's
-    histograms. Non-finite values (e.g. relative metrics at zero self-coverage)
-    propagate.
-
-    Returns:
-        A :class:`TensorDict` with scalar entries ``mean``, ``half_width``, ``low``, ``high``.
-
-    Example:
-        >>> ci = mean_confidence_interval(torch.tensor([0.0, 1.0, 2.0, 3.0]))
-        >>> ci["mean"], round(ci["half_width"].item(), 4)
-        (tensor(1.5000), 1.2652)
-    """
-    if not isinstance(values, Tensor) or not values.is_floating_point():
-        raise TypeError(f"values must be a floating-point tensor, got {values!r}")
-    if values.numel() < 2:
-        raise ValueError(f"a confidence interval needs at least 2 states, got shape {tuple(values.shape)}")
-    if not isinstance(level, float) or not 0.0 < level < 1.0:
-        raise ValueError(f"level must be a float in (0, 1), got {level!r}")
-    flat = values.reshape(-1)
-    z = torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(0.5 + level / 2, dtype=torch.float64)).item()
-    mean = flat.mean()
-    half = z * flat.std(correction=1) / math.sqrt(flat.numel())
-    return TensorDict({"mean": mean, "half_width": half, "low": mean - half, "high": mean + half}, batch_size=[])
-
-
 def summarize_support(metrics: Mapping[str, Tensor], *, level: float = 0.95) -> TensorDict:
     """Mean and confidence interval across states of every quantity of :func:`support_precision_recall`.
+
+    Each entry is :func:`rfd_torchrl.eval.stats.mean_confidence_interval` of the per-state
+    values (``mean ± z std / sqrt(N)``, computed on their device).
 
     Returns:
         A :class:`TensorDict` ``{name: {mean, half_width, low, high}}`` over

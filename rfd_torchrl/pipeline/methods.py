@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import torch
+
 from ..models.interface import FlowPolicy
 from ..modules import (
     NaiveAsyncProposer,
@@ -43,8 +45,12 @@ ASYNC_METHODS = ("naive", "rtc", "ttrtc", "paint", "tss", "rfd")
 _NETWORK = {"sync": "vla", "naive": "vla", "rtc": "vla", "paint": "vla", "ttrtc": "ttrtc", "tss": "tss", "rfd": "rfd"}
 
 
-def make_proposer(method: str, policies: Mapping[str, FlowPolicy], *, num_samples: int, s: int, num_steps: int = 10) -> Proposer:
+def make_proposer(method: str, policies: Mapping[str, FlowPolicy], *, num_samples: int, s: int, num_steps: int = 10,
+                  generator: torch.Generator | None = None) -> Proposer:
     """The proposer of ``method`` with ``K = num_samples``; ``policies`` maps ``vla``/``ttrtc``/``tss``/``rfd``.
+
+    ``generator`` (on the policy's device) draws the proposals' noise; without one they
+    come from the global torch generator.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -58,13 +64,13 @@ def make_proposer(method: str, policies: Mapping[str, FlowPolicy], *, num_sample
     if network not in policies:
         raise KeyError(f"method {method!r} needs the {network!r} policy; have {sorted(policies)}")
     policy = policies[network]
-    kw = dict(num_samples=num_samples, num_steps=num_steps)
+    kw = dict(num_samples=num_samples, num_steps=num_steps, generator=generator)
     if method == "sync":
         return SynchronousProposer(policy, **kw)
     if method == "naive":
         return NaiveAsyncProposer(policy, **kw)
     if method == "rtc":
-        return RTCProposer(policy, RTCConfig(execution_horizon=s), **kw)
+        return RTCProposer(policy, RTCConfig(s=s), **kw)
     if method == "paint":
         return PAINTProposer(policy, **kw)
     if method == "rfd":
@@ -80,8 +86,11 @@ def make_actor(
     s: int,
     resolver: Resolver | None = None,
     num_steps: int = 10,
+    generator: torch.Generator | None = None,
 ) -> ProposeResolveActor:
     """An executing actor: ``K = 1`` runs the proposal, ``K > 1`` is Propose–Resolve.
+
+    ``generator`` draws the proposals' noise (:func:`make_proposer`).
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -91,5 +100,6 @@ def make_actor(
     """
     if num_samples > 1 and resolver is None:
         raise ValueError(f"K={num_samples} proposals need a resolver (Propose-Resolve)")
-    proposer = make_proposer(method, policies, num_samples=num_samples, s=s, num_steps=num_steps)
+    proposer = make_proposer(method, policies, num_samples=num_samples, s=s, num_steps=num_steps,
+                             generator=generator)
     return ProposeResolveActor(proposer, resolver if num_samples > 1 else None, segment=s)

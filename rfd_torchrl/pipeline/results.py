@@ -1,18 +1,26 @@
-"""Gathering the stages' outputs into the report's ``results`` and ``arrays`` (schema in :mod:`.report`)."""
+"""Gathering the stages' outputs into typed :class:`~.schema.Results` and :class:`~.schema.ReportArrays`.
+
+Nothing is computed here: summaries are the stages' own, per-state alignment values come
+from each alignment stage's ``alignment.pt`` and per-episode successes from each
+closed-loop stage's ``per_episode.pt``; the report's statistics are applied later
+(:mod:`.claims`, :mod:`rfd_torchrl.eval.stats`).
+"""
 from __future__ import annotations
 
-import json
+import warnings
 from pathlib import Path
 from typing import Mapping
 
 import torch
 
+from .schema import VARIANTS, ReportArrays, Results, SchemaError
 from .store import Stage, StageStore
 
 __all__ = ["variant_name", "assemble_results", "load_control_results", "VARIANTS"]
 
-#: Env switches of the default run and of the two control experiments.
-VARIANTS = {"default": (True, True), "markovian": (False, True), "no_events": (True, False)}
+_COMMANDS = {"markovian": "python recipes/rfd_pr.py env.non_markovian=false",
+             "no_events": "python recipes/rfd_pr.py env.events=false",
+             "default": "python recipes/rfd_pr.py"}
 
 
 def variant_name(env: Mapping) -> str:
@@ -30,6 +38,10 @@ def variant_name(env: Mapping) -> str:
     return "custom"
 
 
+def _tolist(x) -> list:
+    return x.detach().cpu().tolist() if isinstance(x, torch.Tensor) else list(x)
+
+
 def assemble_results(
     *,
     cfg: dict,
@@ -41,15 +53,35 @@ def assemble_results(
     latency: Stage | None,
     wall_seconds: float,
     peak_memory_mb: float,
-) -> tuple[dict, dict]:
-    """Builds ``(results, arrays)`` for :func:`~rfd_torchrl.pipeline.report.write_report`.
+) -> tuple[Results, ReportArrays]:
+    """Builds ``(results, arrays)`` for :func:`~rfd_torchrl.pipeline.report.write_report` from finished stages.
 
-    ``results`` is JSON-serialisable (summaries, CIs, timings); ``arrays`` holds the
-    per-state alignment values of every split and delay and one handoff's normalised
-    segments (the largest delay's first demonstration state) for the PCA figure.
+    ``alignment`` maps ``(split, d)`` and ``closed_loop`` maps ``(method, d, K)`` to their
+    stages. ``results`` (:class:`Results`) holds every summary with the per-state and
+    per-episode values paired tests need (``results.to_dict()`` is ``results.json``);
+    ``arrays`` (:class:`ReportArrays`) one handoff's normalised segments (the largest
+    delay's first demonstration state) for the PCA figure. A stage summary with a field
+    the schema does not know, or without one it needs, raises :class:`SchemaError`.
     """
     delays = sorted({d for (_, d) in alignment} | {d for (_, d, _) in closed_loop if d > 0})
-    results: dict = {
+    aligned: dict = {}
+    handoff: dict = {}
+    largest = max((d for (_, d) in alignment), default=None)
+    for (split, d), stage in alignment.items():
+        saved = torch.load(stage.path / "alignment.pt", weights_only=False)
+        per_state = saved["per_state"]
+        aligned.setdefault(split, {})[d] = {
+            method: {name: {**stats, "per_state": _tolist(per_state[method][name])} for name, stats in metrics.items()}
+            for method, metrics in stage.summary.items()
+        }
+        if split == "demo" and d == largest and saved["samples"]:
+            handoff = {name: seg[0].flatten(-2) for name, seg in saved["samples"].items()}
+    closed: dict = {}
+    for (method, d, K), stage in closed_loop.items():
+        per_episode = torch.load(stage.path / "per_episode.pt", weights_only=False)
+        closed.setdefault(method, {}).setdefault(d, {})[K] = {**stage.summary,
+                                                             "episode_success": _tolist(per_episode["success"])}
+    results = Results.from_dict({
         "seed": cfg.get("seed"),
         "config": cfg,
         "variant": variant,
@@ -60,28 +92,32 @@ def assemble_results(
         "timings": store.stage_seconds(),
         "wall_seconds": wall_seconds,
         "peak_memory_mb": peak_memory_mb,
-        "alignment": {},
-        "closed_loop": {},
+        "alignment": aligned,
+        "closed_loop": closed,
         "latency": None if latency is None else latency.summary,
-    }
-    arrays: dict = {"alignment_per_state": {}, "pca": {}}
-    largest = max((d for (_, d) in alignment), default=None)
-    for (split, d), stage in alignment.items():
-        results["alignment"].setdefault(split, {})[str(d)] = stage.summary
-        saved = torch.load(stage.path / "alignment.pt", weights_only=False)
-        arrays["alignment_per_state"].setdefault(split, {})[str(d)] = saved["per_state"]
-        if split == "demo" and d == largest and saved["samples"]:
-            arrays["pca"] = {name: seg[0].flatten(-2) for name, seg in saved["samples"].items()}
-    for (method, d, K), stage in closed_loop.items():
-        results["closed_loop"].setdefault(method, {}).setdefault(str(d), {})[f"K{K}"] = stage.summary
-    return results, arrays
+    })
+    return results, ReportArrays(handoff)
 
 
-def load_control_results(out_root: Path, variant: str) -> dict[str, dict]:
-    """Results of the other variants' runs under ``out_root`` (for the control-experiment section)."""
+def load_control_results(out_root: str | Path, variant: str) -> dict[str, Results]:
+    """The other variants' :class:`Results` found under ``out_root/<variant>/results.json`` (for the controls).
+
+    A file that does not match the schema (written by an older version) is skipped with a
+    warning naming the command that rewrites it, so the report marks that control as not
+    measured rather than stopping at the end of a run.
+
+    Example:
+        >>> import tempfile
+        >>> load_control_results(tempfile.mkdtemp(), "default")
+        {}
+    """
     controls = {}
     for name in VARIANTS:
         path = Path(out_root) / name / "results.json"
-        if name != variant and path.exists():
-            controls[name] = json.loads(path.read_text())
+        if name == variant or not path.exists():
+            continue
+        try:
+            controls[name] = Results.load(path)
+        except SchemaError as err:
+            warnings.warn(f"ignoring the {name} control: {err}; rerun `{_COMMANDS[name]}` to rewrite it", stacklevel=2)
     return controls

@@ -5,11 +5,17 @@ banks, (4) TT-RTC / TSS / RFD students, (5) resolver, (6) distribution alignment
 (7) closed-loop success, (8) latency. Every stage takes a :class:`Task` (any env and
 policy), its settings and its upstream stages, writes its outputs atomically into its
 own folder and returns the :class:`Stage`; ``load_*`` functions read them back.
+
+A stage's outputs are a function of its settings and inputs only: the store runs each
+stage with the global torch generators seeded from the stage's own key
+(:meth:`StageStore.run`), and the stages that draw noise at evaluation time (rollouts,
+proposals, VLA banks) draw it from their own ``torch.Generator`` seeded with
+:func:`~rfd_torchrl.pipeline.store.derive_seed` of the stage's seed and name. The
+computations themselves live in :mod:`rfd_torchrl.eval` (closed loop, alignment,
+latency) and :mod:`.training`; this module wires them to the cache.
 """
 from __future__ import annotations
 
-import copy
-import statistics
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -21,14 +27,15 @@ from .. import keys
 from ..data.demos import Demonstrations, record_demonstrations
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
+from ..eval.alignment import demonstration_states, rollout_states, support_alignment
 from ..eval.closed_loop import evaluate
+from ..eval.latency import measure_latency
 from ..metrics import summarize_support
 from ..models.interface import FlowPolicy
 from ..modules import Resolver
 from ..utils.io import atomic_save
-from .alignment import demonstration_states, rollout_states, support_alignment
 from .methods import make_actor, make_proposer
-from .store import Stage, StageStore
+from .store import Stage, StageStore, derive_seed
 from .task import Task
 from .training import TrainSettings, fit_base_policy, fit_resolver, fit_student
 
@@ -43,6 +50,11 @@ __all__ = [
 
 def _settings(cfg: Mapping) -> TrainSettings:
     return TrainSettings(**{k: v for k, v in dict(cfg).items() if k in TrainSettings.__dataclass_fields__})
+
+
+def _generator(policy: FlowPolicy, seed: int, *labels) -> torch.Generator:
+    """A generator on ``policy``'s device seeded with ``derive_seed(seed, *labels)``."""
+    return torch.Generator(device=policy.action_loc.device).manual_seed(derive_seed(seed, *labels))
 
 
 # (1) ---------------------------------------------------------------------------------
@@ -180,15 +192,19 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
     if split not in ("demo", "rollout"):
         raise ValueError(f"split must be 'demo' or 'rollout', got {split!r}")
 
+    name = f"alignment_{split}_d{delay}"
+
     def run(path: Path) -> dict:
         vla = policies["vla"]
         if split == "demo":
             states = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon,
                                           num_states=num_states, seed=seed)
         else:
-            states = rollout_states(task.make_env, vla, delay=delay, s=s, horizon=horizon, num_states=num_states,
-                                    seed=seed)
-        proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s) for m in methods}
+            states = rollout_states(lambda n: task.make_env(n, seed), vla, delay=delay, s=s, horizon=horizon,
+                                    num_states=num_states, seed=seed)
+        # One generator per method: a method's proposals do not depend on which others are listed.
+        proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
+                                      generator=_generator(vla, seed, name, m)) for m in methods}
         out = support_alignment(proposers, vla, states, s=s, num_vla_samples=num_samples, k=k, seed=seed,
                                 progress=progress, keep_samples=keep_samples)
         samples = out.pop("_samples", {})
@@ -199,7 +215,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
             summary[m] = {name: {key: float(v) for key, v in stats.items()} for name, stats in summarize_support(out[m]).items()}
         return summary
 
-    return store.run(f"alignment_{split}_d{delay}",
+    return store.run(name,
                      {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
                       "seed": seed, "delay": delay, "s": s}, run, deps=list(deps))
 
@@ -208,12 +224,18 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
 def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver | None,
                       deps: Sequence[Stage], *, method: str, delay: int, num_samples: int, episodes: int, s: int,
                       horizon: int, seed: int, progress: bool = True) -> Stage:
-    """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``."""
+    """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``.
+
+    The proposals' noise comes from a generator of this stage alone (seeded with ``seed``
+    and the stage's name).
+    """
+    name = f"closed_loop_{method}_d{delay}_K{num_samples}"
 
     def run(path: Path) -> dict:
-        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver)
+        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
+                           generator=_generator(policies["vla"], seed, name))
         with torch.no_grad():
-            result = evaluate(task.make_env, actor, episodes=episodes, delay=delay, s=s, H=horizon, seed=seed,
+            result = evaluate(lambda n: task.make_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon, seed=seed,
                               progress=progress)
         out = result.as_dict()
         out.pop("per_episode", None)
@@ -221,44 +243,39 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
-    return store.run(f"closed_loop_{method}_d{delay}_K{num_samples}",
+    return store.run(name,
                      {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method},
                      run, deps=list(deps))
 
 
 # (8) ---------------------------------------------------------------------------------
-def _time(fn, repeats: int, warmup: int = 3) -> dict:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - t0))
-    times.sort()
-    return {"mean_ms": statistics.mean(times), "p99_ms": times[min(len(times) - 1, int(0.99 * len(times)))]}
-
-
 def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver,
                   deps: Sequence[Stage], demos: Stage, *, method: str, ks: Sequence[int], delay: int, s: int,
-                  horizon: int, repeats: int, seed: int) -> Stage:
-    """Mean and p99 latency of one proposal (each ``K``) and of one resolution, after warm-up.
+                  horizon: int, repeats: int, seed: int, warmup: int = 3) -> Stage:
+    """Mean and p99 latency of one proposal (each ``K``) and of one resolution (paper App. D.4).
 
-    Both include the handoff tensordict's preparation from one demonstration state
-    (preprocessing) and run on the policies' device with a host read of the result.
+    Timed by :func:`~rfd_torchrl.eval.latency.measure_latency` after ``warmup`` calls:
+    each call starts from the handoff tensordict of one demonstration state (a copy:
+    preprocessing) and ends with a host read of the result (the proposals, or the
+    resolved chunk), on the policies' device.
     """
 
     def run(path: Path) -> dict:
+        vla = policies["vla"]
         state = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon, num_states=1, seed=seed)
-        out: dict = {"propose": {}, "device": str(policies["vla"].action_loc.device), "method": method}
+        out: dict = {"propose": {}, "device": str(vla.action_loc.device), "method": method}
         with torch.no_grad():
             for K in ks:
-                proposer = make_proposer(method, policies, num_samples=K, s=s)
-                out["propose"][str(K)] = _time(lambda: proposer(state.copy()).get(keys.PROPOSALS).cpu(), repeats)
-            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver)
+                proposer = make_proposer(method, policies, num_samples=K, s=s, generator=_generator(vla, seed, "latency", K))
+                out["propose"][str(K)] = measure_latency(lambda: proposer(state.copy()).get(keys.PROPOSALS),
+                                                         repeats=repeats, warmup=warmup).as_dict()
+            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver,
+                               generator=_generator(vla, seed, "latency", "resolve"))
             proposed = actor.proposer(state.copy())
-            out["resolve"] = _time(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK).cpu(), repeats)
+            out["resolve"] = measure_latency(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK),
+                                             repeats=repeats, warmup=warmup).as_dict()
         return out
 
-    return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats, "seed": seed},
+    return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats, "warmup": warmup,
+                                 "seed": seed},
                      run, deps=list(deps))

@@ -5,9 +5,19 @@ stages it depends on, so changing one stage's settings reruns that stage and
 everything downstream, and nothing else. A stage is finished when its ``stage.json``
 exists; that file is written atomically after all the stage's outputs, so an
 interrupted run resumes at the first unfinished stage.
+
+A cached result is only correct if it is a function of the stage's settings and
+inputs, whichever stages ran before it in the same process. The store therefore runs
+every stage inside :func:`seeded` with the stage's own seed (:attr:`Stage.seed`, from
+its key): the global torch generators (CPU and CUDA) start from that seed and are
+restored afterwards, so a stage neither sees nor leaves behind another stage's draws.
+Stages that draw noise should still pass their own ``torch.Generator`` down
+(:func:`derive_seed`); the global seeding covers whatever is left (weight
+initialisation, library code without a ``generator`` argument).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import resource
@@ -15,11 +25,13 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
+
+import torch
 
 from ..utils.io import atomic_write_json
 
-__all__ = ["Stage", "StageStore"]
+__all__ = ["Stage", "StageStore", "derive_seed", "seeded"]
 
 
 def _canonical(obj: Any) -> Any:
@@ -30,6 +42,47 @@ def _canonical(obj: Any) -> Any:
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
     return repr(obj)
+
+
+def derive_seed(seed: int, *labels: Any) -> int:
+    """A seed in ``[0, 2**63)`` derived from ``seed`` and ``labels`` (SHA-256 of their canonical JSON).
+
+    Distinct labels give independent streams (one per stage, method, ``K``...) that do
+    not depend on the order in which they are drawn.
+
+    Example:
+        >>> derive_seed(0, "closed_loop_rfd_d10_K32") == derive_seed(0, "closed_loop_rfd_d10_K32")
+        True
+        >>> derive_seed(0, "rfd") != derive_seed(1, "rfd") != derive_seed(0, "rtc")
+        True
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an int, got {seed!r}")
+    payload = json.dumps([seed, *_canonical(list(labels))], sort_keys=True).encode()
+    return int.from_bytes(hashlib.sha256(payload).digest()[:8], "big") >> 1
+
+
+@contextlib.contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Runs a block with the global torch generators seeded with ``seed``, restoring them afterwards.
+
+    ``torch.random.fork_rng`` saves the CPU generator (and every CUDA device's, when
+    CUDA is available); ``torch.manual_seed(seed)`` seeds them all. Draws inside the
+    block are then the same whatever ran before it, and draws after it are unaffected.
+
+    Example:
+        >>> with seeded(3):
+        ...     a = torch.rand(2)
+        >>> before = torch.random.get_rng_state()
+        >>> with seeded(3):
+        ...     b = torch.rand(2)
+        >>> torch.equal(a, b), torch.equal(before, torch.random.get_rng_state())
+        (True, True)
+    """
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed)
+        yield
 
 
 @dataclass
@@ -44,7 +97,13 @@ class Stage:
 
     @property
     def done(self) -> bool:
+        """Whether the stage finished (its ``stage.json`` exists)."""
         return (self.path / "stage.json").exists()
+
+    @property
+    def seed(self) -> int:
+        """The stage's own seed, from its key: a function of its name, settings and upstream stages."""
+        return int(self.key, 16)
 
     @property
     def summary(self) -> dict:
@@ -92,9 +151,11 @@ class StageStore:
     def run(self, name: str, config: Mapping, fn: Callable[[Path], dict], deps: Sequence[Stage] = ()) -> Stage:
         """Runs ``fn(path) -> summary`` unless the stage is finished; returns the stage.
 
-        A folder left by an interrupted run of the same stage is cleared first, since
-        its outputs may be partial (stages that resume internally, such as teacher
-        banks, keep their own resumable files outside it or handle this themselves).
+        ``fn`` runs inside :func:`seeded` with :attr:`Stage.seed`, so its results do not
+        depend on the stages run before it in this process. A folder left by an
+        interrupted run of the same stage is reused: outputs are written atomically
+        (complete or absent) and a rerun overwrites them; stages that resume
+        internally (teacher banks: per-batch completion flags) keep their finished parts.
         """
         stage = self.stage(name, config, deps)
         self.stages[name] = stage
@@ -105,7 +166,8 @@ class StageStore:
         stage.path.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         self.log(f"[{name}] running -> {stage.path.name}")
-        summary = fn(stage.path)
+        with seeded(stage.seed):
+            summary = fn(stage.path)
         seconds = time.perf_counter() - start
         atomic_write_json(stage.path / "stage.json", {
             "name": name, "config": stage.config, "deps": stage.deps, "summary": _canonical(summary or {}),

@@ -7,4 +7,4 @@ banks: {rfd_samples: 8, resolver_samples: 32, resolver_observations: 4096, batch
 resolver: {steps: 1500, batch_size: 256, lr: 3.0e-4, warmup_steps: 100, hidden: [754, 512, 256]}
 alignment: {delays: [5, 10], states: 64, rollout_states: 64, samples: 128, k: 5}
 closed_loop: {delays: [5, 10], episodes: 400, K: 32, pr_every_delay: [rfd]}
-latency: {ks: [1, 8, 16, 32], repeats: 30}
+latency: {ks: [1, 8, 16, 32], repeats: 30, warmup: 3}

@@ -7,4 +7,4 @@ banks: {rfd_samples: 4, resolver_samples: 8, resolver_observations: 256, batch_s
 resolver: {steps: 100, batch_size: 64, lr: 3.0e-4, warmup_steps: 10, hidden: [64, 64]}
 alignment: {delays: [10], states: 8, rollout_states: 8, samples: 32, k: 5}
 closed_loop: {delays: [10], episodes: 24, K: 32, pr_every_delay: [rfd]}
-latency: {ks: [1, 8], repeats: 5}
+latency: {ks: [1, 8], repeats: 5, warmup: 3}
