@@ -22,8 +22,7 @@ from tensordict import TensorDict
 
 from rfd_torchrl import keys
 from rfd_torchrl.models import MixerFlowPolicy
-from rfd_torchrl.modules.proposers import NaiveAsyncProposer, PAINTProposer, TTRTCProposer
-from rfd_torchrl.modules.rtc import RTCConfig, RTCProposer
+from rfd_torchrl.modules.proposers import NaiveAsyncProposer, PAINTProposer, RTCConfig, RTCProposer, TTRTCProposer
 
 
 def make_handoff(batch: int, obs_dim: int, horizon: int, action_dim: int, d: int, device) -> TensorDict:
@@ -33,6 +32,7 @@ def make_handoff(batch: int, obs_dim: int, horizon: int, action_dim: int, d: int
             keys.PREFIX: torch.randn(batch, d, action_dim),
             keys.DELAY: torch.full((batch,), d),
             keys.PREV_CHUNK: torch.randn(batch, horizon, action_dim),
+            keys.PREV_VALID: torch.ones(batch, horizon, dtype=torch.bool),
         },
         batch_size=[batch],
     ).to(device)
@@ -67,7 +67,7 @@ def main(argv=None) -> None:
     ap.add_argument("--depth", type=int, default=4)
     ap.add_argument("--steps", type=int, default=10, help="Euler steps N")
     ap.add_argument("--delay", type=int, default=10)
-    ap.add_argument("--execution-horizon", type=int, default=25)
+    ap.add_argument("--s", type=int, default=25)
     ap.add_argument("--batch", type=int, default=1, help="handoffs per call (B)")
     ap.add_argument("--ks", type=int, nargs="+", default=[1, 32])
     ap.add_argument("--warmup", type=int, default=5)
@@ -81,12 +81,12 @@ def main(argv=None) -> None:
         obs_dim=args.obs_dim, action_dim=args.action_dim, horizon=args.horizon, width=args.width, depth=args.depth
     ).to(args.device).eval()
     td = make_handoff(args.batch, args.obs_dim, args.horizon, args.action_dim, args.delay, args.device)
-    rtc_cfg = RTCConfig(execution_horizon=args.execution_horizon)
+    rtc_cfg = RTCConfig(s=args.s)
     methods = {
         "plain": lambda K: NaiveAsyncProposer(policy, num_samples=K, num_steps=args.steps),
         "RTC": lambda K: RTCProposer(policy, rtc_cfg, num_samples=K, num_steps=args.steps),
         "RTC (stop-grad)": lambda K: RTCProposer(
-            policy, RTCConfig(execution_horizon=args.execution_horizon, stop_gradient=True), num_samples=K,
+            policy, RTCConfig(s=args.s, stop_gradient=True), num_samples=K,
             num_steps=args.steps,
         ),
         "TT-RTC": lambda K: TTRTCProposer(policy, num_samples=K, num_steps=args.steps),
@@ -94,7 +94,7 @@ def main(argv=None) -> None:
     }
     print(
         f"device={args.device} threads={torch.get_num_threads()} H={args.horizon} A={args.action_dim} "
-        f"width={args.width} depth={args.depth} N={args.steps} d={args.delay} s={args.execution_horizon} "
+        f"width={args.width} depth={args.depth} N={args.steps} d={args.delay} s={args.s} "
         f"B={args.batch} repeats={args.repeats}"
     )
     print(f"{'method':<16}{'K':>4}{'mean ms':>10}{'p99 ms':>10}{'x plain':>9}")
