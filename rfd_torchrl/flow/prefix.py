@@ -38,7 +38,7 @@ def behind_prefix(x: Tensor, prefix: Tensor, d: Tensor) -> tuple[Tensor, Tensor]
 
     Args:
         x: chunks ``[*B, H, A]``.
-        prefix: committed actions ``[*B, D, A]`` (``D <= H``, read on positions ``< d``).
+        prefix: committed actions ``[*B, d_max, A]`` (``d_max <= H``, read on positions ``< d``).
         d: delay per example ``[*B]`` (long).
 
     Example:

@@ -35,9 +35,9 @@ def time_grid(num_steps: int) -> list[float]:
 
 
 def align_prefix(prefix: Tensor, horizon: int) -> Tensor:
-    """Pads a prefix ``[..., D, A]`` (``D <= H``) to chunk length ``[..., H, A]``.
+    """Pads a prefix ``[..., d_max, A]`` (``d_max <= H``) to chunk length ``[..., H, A]``.
 
-    Positions past ``D`` repeat the last prefix action; a prefix mask decides which
+    Positions past ``d_max`` repeat the last prefix action; a prefix mask decides which
     positions are read, so these values only keep the tensor finite.
 
     Example:
@@ -95,7 +95,7 @@ def euler_integrate(
         noise: the starting point ``eps`` at ``tau = 1``, ``[..., H, A]``.
         num_steps: ``N``.
         prefix: committed actions aligned with the chunk, ``[..., H, A]`` or
-            ``[..., D, A]`` with ``D <= H`` (broadcastable to ``noise``).
+            ``[..., d_max, A]`` with ``d_max <= H`` (broadcastable to ``noise``).
         mask: ``[..., H]`` boolean, broadcastable to ``noise.shape[:-1]``.
 
     Example:

@@ -19,10 +19,11 @@ from .proposers import (
     TTRTCProposer,
 )
 from .resolver import GaussianHead, Resolver, ResolverKeys, gaussian_log_density, standardized_distance
-from .sampler import ChunkSampler, sample_chunks
+from .sampler import ChunkSampler, ChunkSamplerKeys, sample_chunks
 
 __all__ = [
     "ChunkSampler",
+    "ChunkSamplerKeys",
     "sample_chunks",
     "Proposer",
     "ProposerKeys",

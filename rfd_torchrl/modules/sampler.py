@@ -7,17 +7,19 @@ optionally clamping a committed prefix at flow time 0 (TT-RTC's inference).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
 from .. import keys
 from ..flow import euler_integrate, time_grid
 from ..models.interface import FlowPolicy
+from .keyed import KeyedModule
 
-__all__ = ["sample_chunks", "ChunkSampler"]
+__all__ = ["sample_chunks", "ChunkSampler", "ChunkSamplerKeys"]
 
 
 def sample_chunks(
@@ -61,7 +63,20 @@ def sample_chunks(
     return euler_integrate(velocity, noise, num_steps, prefix=prefix, mask=mask)
 
 
-class ChunkSampler(TensorDictModuleBase):
+@dataclass(frozen=True)
+class ChunkSamplerKeys:
+    """Tensordict keys of a :class:`ChunkSampler`: the observation read and the chunk written.
+
+    Example:
+        >>> ChunkSamplerKeys().chunk
+        ('vla_action', 'chunk')
+    """
+
+    observation: NestedKey = keys.OBSERVATION
+    chunk: NestedKey = keys.ACTION_CHUNK
+
+
+class ChunkSampler(KeyedModule):
     """Writes chunks sampled from a flow policy at an observation (synchronous sampling).
 
     Reads ``observation_key``, encodes it once, draws ``num_samples`` chunks that share
@@ -84,8 +99,7 @@ class ChunkSampler(TensorDictModuleBase):
         *,
         num_steps: int = 10,
         num_samples: int | None = None,
-        observation_key: NestedKey = keys.OBSERVATION,
-        chunk_key: NestedKey = keys.ACTION_CHUNK,
+        tensor_keys: ChunkSamplerKeys | None = None,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -98,8 +112,12 @@ class ChunkSampler(TensorDictModuleBase):
         self.num_steps = int(num_steps)
         self.num_samples = None if num_samples is None else int(num_samples)
         self.generator = generator
-        self.in_keys = [observation_key]
-        self.out_keys = [chunk_key]
+        self._init_keys(tensor_keys)
+
+    default_keys = ChunkSamplerKeys()
+
+    def _set_io_keys(self) -> None:
+        self.in_keys, self.out_keys = [self.tensor_keys.observation], [self.tensor_keys.chunk]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
