@@ -109,10 +109,10 @@ def main(cfg: DictConfig) -> dict:
     results, arrays = assemble_results(cfg=OmegaConf.to_container(cfg, resolve=True), variant=variant, store=store,
                                        demos=demos, alignment=alignment, closed_loop=closed, latency=latency,
                                        wall_seconds=time.perf_counter() - start, peak_memory_mb=peak_mb)
-    atomic_write_json(out_dir / "results.json", results)
+    atomic_write_json(out_dir / "results.json", results.to_dict())
     report = write_report(results, arrays, out_dir, controls=load_control_results(Path(cfg.out_root), variant))
-    print(f"report: {report}  ({results['wall_seconds']:.0f} s, peak {peak_mb:.0f} MiB)")
-    return results
+    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {peak_mb:.0f} MiB)")
+    return results.to_dict()
 
 
 def _logger(out_dir: Path, variant: str):

@@ -2,7 +2,8 @@
 
 Runs ``python recipes/rfd_pr.py size=smoke`` (every stage, two minutes or so on two
 cores), then checks that the report's numbers are computed from the stages' outputs,
-and that a second run reuses every finished stage.
+and that a second run reuses every finished stage. The latency stage's timer is pinned
+first with a fake clock (known durations, known mean and p99).
 """
 from __future__ import annotations
 
@@ -16,12 +17,16 @@ from pathlib import Path
 import pytest
 import torch
 
+from rfd_torchrl.eval import latency
+from rfd_torchrl.eval.latency import LatencyStats, measure_latency
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(out_root: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="1")
-    cmd = [sys.executable, "recipes/rfd_pr.py", "size=smoke", f"out_root={out_root}", "progress=false",
+    # One thread: on cores shared with other jobs, two threads per process can be several times slower.
+    cmd = [sys.executable, "recipes/rfd_pr.py", "size=smoke", "threads=1", f"out_root={out_root}", "progress=false",
            f"hydra.run.dir={out_root}/hydra"]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -73,10 +78,12 @@ def test_report_numbers_are_computed_from_stage_outputs(smoke_run):
         assert r["success_rate"] == pytest.approx(float(per_episode["success"].float().mean()))
         assert r["episodes"] == 24 and r["success_ci"][0] <= r["success_rate"] <= r["success_ci"][1]
         assert f"{100 * r['success_rate']:.1f}" in report
-    # Latency: proposals of K = 8 cost at least as much as... nothing hard-coded: just consistent.
+    # Latency: every K of the config, timed by the shared timer with the configured counts
+    # (the timer itself is pinned below with a controlled clock).
     lat = results["latency"]
-    assert set(lat["propose"]) == {"1", "8"} and lat["resolve"]["mean_ms"] > 0
-    assert all(v["p99_ms"] >= v["mean_ms"] * 0.5 for v in lat["propose"].values())
+    assert set(lat["propose"]) == {"1", "8"}
+    for stats in (*lat["propose"].values(), lat["resolve"]):
+        assert stats["repeats"] == 5 and stats["warmup"] == 3 and 0 < stats["mean_ms"] <= stats["p99_ms"]
     # Every stage's wall time is recorded and shown.
     assert {"demonstrations", "base_policy", "teacher_banks", "student_rfd", "resolver", "latency"} <= set(results["timings"])
     assert re.search(r"peak", report, flags=re.I)
@@ -89,3 +96,72 @@ def test_second_run_reuses_every_stage(smoke_run):
     reused = re.findall(r"\[(\w+)\] reusing", second.stdout)
     assert ran == [] and len(reused) >= 15, second.stdout[-2000:]
     assert re.findall(r"\[(\w+)\] running", first.stdout)
+
+
+# -- the latency timer (eval/latency.py) with controlled durations ---------------------------
+class FakeClock:
+    """A clock that only moves when a timed call or a host read says so (durations in ms)."""
+
+    def __init__(self, host_read_ms: float = 0.0):
+        self.now, self.host_read_ms, self.host_reads = 0.0, host_read_ms, 0
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, ms: float) -> None:
+        self.now += ms / 1e3
+
+    def host_read(self, value):
+        self.host_reads += 1
+        self.advance(self.host_read_ms)
+        return value
+
+
+def timed_calls(clock, durations_ms):
+    calls = iter(durations_ms)
+
+    def fn():
+        clock.advance(next(calls))
+        return torch.zeros(1)
+
+    return fn
+
+
+def test_latency_timer_mean_p99_warmup_and_host_read(monkeypatch):
+    clock = FakeClock(host_read_ms=0.5)
+    monkeypatch.setattr(latency, "host_read", clock.host_read)  # each host read of a result costs 0.5 ms
+    # 2 warm-up calls of 100 ms (not timed), then 99 calls of 1 ms and one of 50 ms.
+    durations = [100.0, 100.0] + [1.0] * 60 + [50.0] + [1.0] * 39
+    stats = measure_latency(timed_calls(clock, durations), repeats=100, warmup=2, clock=clock)
+    assert clock.host_reads == 102  # warm-up calls read their result too
+    assert stats.repeats == 100 and stats.warmup == 2
+    # a timed call's latency includes its host read
+    assert stats.mean_ms == pytest.approx((99 * 1.5 + 50.5) / 100, abs=1e-9)
+    assert stats.p99_ms == pytest.approx(1.5, abs=1e-9)  # nearest rank: the 99th of 100 sorted latencies
+    # two slow calls: the 99th is slow
+    clock = FakeClock(host_read_ms=0.5)
+    monkeypatch.setattr(latency, "host_read", clock.host_read)
+    durations = [1.0] * 98 + [50.0, 70.0]
+    stats = measure_latency(timed_calls(clock, durations), repeats=100, warmup=0, clock=clock)
+    assert stats.p99_ms == pytest.approx(50.5, abs=1e-9)
+    assert stats.mean_ms == pytest.approx((98 * 1.5 + 50.5 + 70.5) / 100, abs=1e-9)
+
+
+def test_latency_timer_small_samples_and_validation():
+    clock = FakeClock()
+    stats = measure_latency(timed_calls(clock, [3.0, 1.0, 2.0, 8.0]), repeats=3, warmup=1, clock=clock)
+    assert (stats.mean_ms, stats.p99_ms) == (pytest.approx(11.0 / 3), pytest.approx(8.0))  # n < 100: the slowest
+    assert LatencyStats.from_times([4.0], warmup=0).as_dict() == {"mean_ms": 4.0, "p99_ms": 4.0, "repeats": 1,
+                                                                  "warmup": 0}
+    for bad in (dict(repeats=0), dict(repeats=2, warmup=-1), dict(repeats=1.5)):
+        with pytest.raises(ValueError, match=repr(list(bad.values())[-1])):
+            measure_latency(lambda: None, **bad)
+
+
+def test_latency_timer_real_clock():
+    """With the real clock, a call that sleeps ``t`` takes at least ``t``; the slowest call sets p99."""
+    import time
+
+    sleeps = iter([0.0] + [0.002] * 4 + [0.03])
+    stats = measure_latency(lambda: time.sleep(next(sleeps)), repeats=5, warmup=1)
+    assert stats.p99_ms >= 30.0 and stats.mean_ms >= (4 * 2.0 + 30.0) / 5

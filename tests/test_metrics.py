@@ -14,7 +14,6 @@ from rfd_torchrl.metrics.support import (
     SUPPORT_METRICS,
     executed_segments,
     knn_radii,
-    mean_confidence_interval,
     segment_distance,
     summarize_support,
     support_coverage,
@@ -227,26 +226,16 @@ def test_executed_segments_slice_and_normalise(point_mass_policy):
     torch.testing.assert_close(vla, policy.normalize_action(chunks[..., :3, :]))
 
 
-def test_mean_confidence_interval_against_stdlib():
-    values = torch.tensor([0.2, 0.9, 0.4, 0.75, 0.6, 1.3], dtype=torch.float64)
-    ci = mean_confidence_interval(values)
-    v = values.tolist()
-    half = statistics.NormalDist().inv_cdf(0.975) * statistics.stdev(v) / math.sqrt(len(v))
-    assert ci["mean"].item() == pytest.approx(statistics.fmean(v))
-    assert ci["half_width"].item() == pytest.approx(half)
-    assert ci["low"].item() == pytest.approx(statistics.fmean(v) - half)
-    assert ci["high"].item() == pytest.approx(statistics.fmean(v) + half)
-    wide = mean_confidence_interval(values, level=0.99)
-    assert wide["half_width"] > ci["half_width"]
-
-
 def test_summarize_support_covers_every_metric():
     g = torch.Generator().manual_seed(12)
     sup, query, prop = torch.randn(3, 10, 16, 2, 2, generator=g)
     metrics = support_precision_recall(prop, sup, query, k=3)
     summary = summarize_support(metrics)
     for name in SUPPORT_METRICS:
+        v = metrics[name].double().tolist()
+        half = statistics.NormalDist().inv_cdf(0.975) * statistics.stdev(v) / math.sqrt(len(v))
         torch.testing.assert_close(summary[name, "mean"], metrics[name].mean())
+        assert summary[name, "half_width"].item() == pytest.approx(half, rel=1e-5)
         assert summary[name, "low"] <= summary[name, "mean"] <= summary[name, "high"]
     with pytest.raises(KeyError, match="recall"):
         summarize_support({"precision": metrics["precision"]})
@@ -279,8 +268,6 @@ def test_validation_errors_quote_the_bad_value():
         executed_segments(chunks, torch.tensor([0.0, 1.0]), 2, lambda a: a)
     with pytest.raises(TypeError, match="str"):
         executed_segments(chunks, 0, 2, "policy")
-    with pytest.raises(ValueError, match=r"\(1,\)"):
-        mean_confidence_interval(torch.tensor([0.0]))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device to check device placement and host syncs")

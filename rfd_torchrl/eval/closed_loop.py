@@ -70,6 +70,12 @@ def _flat(value: torch.Tensor, n: int) -> torch.Tensor:
     return value.reshape(n, -1)
 
 
+def _positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return value
+
+
 class DelayedRollout:
     """``E`` control-rate envs behind the delay transform, collected one macro-step at a time.
 
@@ -113,8 +119,7 @@ class DelayedRollout:
         seed: int = 0,
         transform_kwargs: dict | None = None,
     ):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        _positive_int("num_envs", num_envs)
         base = env if isinstance(env, EnvBase) else env(num_envs)
         if not isinstance(base, EnvBase):
             raise TypeError(f"env must be an EnvBase or a factory returning one, got {base!r}")
@@ -134,15 +139,20 @@ class DelayedRollout:
               ) -> Iterator[TensorDictBase]:
         """The ``"next"`` entries ``[E]`` of each macro-step, for at most ``max_macro_steps`` macro-steps.
 
-        ``actor`` writes :data:`keys.ACTION_CHUNK` ``[E, H, A]`` from the handoff entries.
-        The collector is shut down when the iterator ends or is closed.
+        ``actor`` writes :data:`keys.ACTION_CHUNK` ``[E, H, A]`` from the handoff entries; it
+        is called once per macro-step (an actor without ``out_keys`` also once on the reset
+        state, for TorchRL to find its outputs). The collector is shut down when the
+        iterator ends or is closed.
         """
-        if isinstance(max_macro_steps, bool) or not isinstance(max_macro_steps, int) or max_macro_steps < 1:
-            raise ValueError(f"max_macro_steps must be an integer >= 1, got {max_macro_steps!r}")
+        return self._collect(actor, _positive_int("max_macro_steps", max_macro_steps))
+
+    def _collect(self, actor, max_macro_steps: int) -> Iterator[TensorDictBase]:
         # The actor is used as given (it maps handoff tensordicts to chunks; the delay transform keeps the
-        # state between handoffs), so no auto-wrapping and no policy transforms are added.
+        # state between handoffs): no auto-wrapping, no policy transforms. Without preallocated buffers
+        # the collector takes an actor's out_keys as they are instead of calling it once on the reset
+        # state to find them, so the actor's first call (and first noise draw) is the first handoff.
         collector = Collector(self.env, actor, frames_per_batch=self.num_envs, total_frames=-1, trust_policy=True,
-                              auto_register_policy_transforms=False)
+                              auto_register_policy_transforms=False, use_buffers=False)
         try:
             for step, batch in enumerate(collector):
                 yield batch.get("next").reshape(self.num_envs)
@@ -206,11 +216,10 @@ def evaluate(
         >>> res.mean_length, res.success_rate
         (5.0, 0.0)
     """
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if isinstance(max_macro_steps, bool) or not isinstance(max_macro_steps, int) or max_macro_steps < 1:
-        raise ValueError(f"max_macro_steps must be an integer >= 1, got {max_macro_steps!r}")
-    rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed, transform_kwargs=transform_kwargs)
+    _positive_int("episodes", episodes)
+    _positive_int("max_macro_steps", max_macro_steps)
+    rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed,
+                             transform_kwargs=transform_kwargs)
     spec_keys = set(rollout.env.full_observation_spec.keys(True, True))
     info_keys = [k for k in spec_keys if isinstance(k, tuple) and k[0] == "info" and k not in (SEAM, SEAM_VIOLATION)]
     # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)

@@ -114,7 +114,12 @@ class Interval:
 
 @dataclass(frozen=True)
 class McNemarResult:
-    """The exact McNemar test of two paired binary outcomes (see :func:`mcnemar_exact`)."""
+    """The exact McNemar test of two paired binary outcomes (see :func:`mcnemar_exact`).
+
+    Example:
+        >>> mcnemar_exact([1, 1, 0], [1, 0, 0])
+        McNemarResult(only_a=1, only_b=0, p_value=1.0)
+    """
 
     only_a: int
     only_b: int
@@ -123,7 +128,13 @@ class McNemarResult:
 
 @dataclass(frozen=True)
 class SuccessComparison:
-    """Two methods' success on the same episodes: rates, ``p_a - p_b`` (Newcombe) and McNemar's test."""
+    """Two methods' success on the same episodes: rates, ``p_a - p_b`` (Newcombe) and McNemar's test.
+
+    Example:
+        >>> c = compare_success([1, 1, 0, 0], [1, 0, 0, 0])
+        >>> c.episodes, c.rate_a, c.rate_b, c.difference.method
+        (4, 0.5, 0.25, 'newcombe')
+    """
 
     episodes: int
     rate_a: float

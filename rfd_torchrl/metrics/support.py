@@ -39,7 +39,6 @@ import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from rfd_torchrl.eval.stats import mean_confidence_interval  # the interval math lives with the other statistics
 from rfd_torchrl.flow import segment_at
 
 __all__ = [
@@ -325,6 +324,22 @@ def executed_segments(chunks: Tensor, delay: Union[Tensor, int], s: int, normali
     else:
         raise TypeError(f"delay must be an int or a long tensor [*S], got {type(delay).__name__}")
     return normalize(segment_at(chunks, start, s))
+
+
+def mean_confidence_interval(values: Tensor, *, level: float = 0.95) -> TensorDict:
+    """Mean across states ``± z std / sqrt(N)``: :func:`rfd_torchrl.eval.stats.mean_confidence_interval`.
+
+    The interval math lives with every other statistic in :mod:`rfd_torchrl.eval.stats`;
+    this name keeps ``rfd_torchrl.metrics.mean_confidence_interval`` working. The import
+    is deferred because :mod:`rfd_torchrl.eval` itself builds on this package.
+
+    Example:
+        >>> mean_confidence_interval(torch.tensor([0.0, 1.0, 2.0, 3.0]))["mean"]
+        tensor(1.5000)
+    """
+    from rfd_torchrl.eval.stats import mean_confidence_interval as interval
+
+    return interval(values, level=level)
 
 
 def summarize_support(metrics: Mapping[str, Tensor], *, level: float = 0.95) -> TensorDict:

@@ -62,6 +62,17 @@ def assemble_results(
     ``arrays`` (:class:`ReportArrays`) one handoff's normalised segments (the largest
     delay's first demonstration state) for the PCA figure. A stage summary with a field
     the schema does not know, or without one it needs, raises :class:`SchemaError`.
+
+    Example:
+        >>> import tempfile
+        >>> store = StageStore(tempfile.mkdtemp(), log=lambda msg: None)
+        >>> demos = store.run("demonstrations", {}, lambda path: {"episodes": 4, "steps": 80, "mean_length": 20.0,
+        ...                                                       "demonstrator_success_rate": 1.0, "seed": 0, "extra": 1})
+        >>> assemble_results(cfg={"seed": 0, "env": {}, "chunk": {"H": 8, "s": 2}}, variant="default", store=store,
+        ...                  demos=demos, alignment={}, closed_loop={}, latency=None, wall_seconds=1.0, peak_memory_mb=1.0)
+        Traceback (most recent call last):
+        ...
+        rfd_torchrl.pipeline.schema.SchemaError: Results.demonstrations: DemoSummary got unknown field(s) ['extra'] and lacks []; expected exactly ['episodes', 'steps', 'mean_length', 'demonstrator_success_rate', 'seed']
     """
     delays = sorted({d for (_, d) in alignment} | {d for (_, d, _) in closed_loop if d > 0})
     aligned: dict = {}

@@ -192,7 +192,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
     if split not in ("demo", "rollout"):
         raise ValueError(f"split must be 'demo' or 'rollout', got {split!r}")
 
-    name = f"alignment_{split}_d{delay}"
+    stage_name = f"alignment_{split}_d{delay}"
 
     def run(path: Path) -> dict:
         vla = policies["vla"]
@@ -204,7 +204,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
                                     num_states=num_states, seed=seed)
         # One generator per method: a method's proposals do not depend on which others are listed.
         proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
-                                      generator=_generator(vla, seed, name, m)) for m in methods}
+                                      generator=_generator(vla, seed, stage_name, m)) for m in methods}
         out = support_alignment(proposers, vla, states, s=s, num_vla_samples=num_samples, k=k, seed=seed,
                                 progress=progress, keep_samples=keep_samples)
         samples = out.pop("_samples", {})
@@ -215,7 +215,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
             summary[m] = {name: {key: float(v) for key, v in stats.items()} for name, stats in summarize_support(out[m]).items()}
         return summary
 
-    return store.run(name,
+    return store.run(stage_name,
                      {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
                       "seed": seed, "delay": delay, "s": s}, run, deps=list(deps))
 
@@ -229,21 +229,21 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
     The proposals' noise comes from a generator of this stage alone (seeded with ``seed``
     and the stage's name).
     """
-    name = f"closed_loop_{method}_d{delay}_K{num_samples}"
+    stage_name = f"closed_loop_{method}_d{delay}_K{num_samples}"
 
     def run(path: Path) -> dict:
         actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
-                           generator=_generator(policies["vla"], seed, name))
+                           generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
-            result = evaluate(lambda n: task.make_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon, seed=seed,
-                              progress=progress)
+            result = evaluate(lambda n: task.make_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon,
+                              seed=seed, progress=progress)
         out = result.as_dict()
         out.pop("per_episode", None)
         out["handoffs"] = int(result.per_episode["handoffs"].sum())
         atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
-    return store.run(name,
+    return store.run(stage_name,
                      {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method},
                      run, deps=list(deps))
 
@@ -266,7 +266,8 @@ def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPoli
         out: dict = {"propose": {}, "device": str(vla.action_loc.device), "method": method}
         with torch.no_grad():
             for K in ks:
-                proposer = make_proposer(method, policies, num_samples=K, s=s, generator=_generator(vla, seed, "latency", K))
+                proposer = make_proposer(method, policies, num_samples=K, s=s,
+                                         generator=_generator(vla, seed, "latency", K))
                 out["propose"][str(K)] = measure_latency(lambda: proposer(state.copy()).get(keys.PROPOSALS),
                                                          repeats=repeats, warmup=warmup).as_dict()
             actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver,
@@ -276,6 +277,5 @@ def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPoli
                                              repeats=repeats, warmup=warmup).as_dict()
         return out
 
-    return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats, "warmup": warmup,
-                                 "seed": seed},
-                     run, deps=list(deps))
+    return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats,
+                                 "warmup": warmup, "seed": seed}, run, deps=list(deps))

@@ -1,8 +1,8 @@
 """Resumable, cached stages: a stage runs once per (settings, upstream stages) and is then reused.
 
-A stage's folder is named after a hash of its name, its settings and the keys of the
-stages it depends on, so changing one stage's settings reruns that stage and
-everything downstream, and nothing else. A stage is finished when its ``stage.json``
+A stage's folder is named after a hash of its name, its settings, the keys of the
+stages it depends on and :data:`CACHE_VERSION`, so changing one stage's settings reruns
+that stage and everything downstream, and nothing else. A stage is finished when its ``stage.json``
 exists; that file is written atomically after all the stage's outputs, so an
 interrupted run resumes at the first unfinished stage.
 
@@ -31,7 +31,11 @@ import torch
 
 from ..utils.io import atomic_write_json
 
-__all__ = ["Stage", "StageStore", "derive_seed", "seeded"]
+__all__ = ["Stage", "StageStore", "derive_seed", "seeded", "CACHE_VERSION"]
+
+#: Part of every stage key: bump it when a change of the code alters what stages compute, so
+#: that caches written by the old code are not reused (2: every stage seeds its own randomness).
+CACHE_VERSION = 2
 
 
 def _canonical(obj: Any) -> Any:
@@ -144,7 +148,8 @@ class StageStore:
         """The stage ``name`` for these settings and upstream stages (finished or not)."""
         cfg = _canonical(config)
         dep_keys = [d.key for d in deps]
-        digest = hashlib.sha256(json.dumps({"name": name, "config": cfg, "deps": dep_keys}, sort_keys=True).encode())
+        payload = {"name": name, "config": cfg, "deps": dep_keys, "version": CACHE_VERSION}
+        digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
         key = digest.hexdigest()[:12]
         return Stage(name=name, key=key, path=self.root / f"{name}-{key}", config=cfg, deps=dep_keys)
 

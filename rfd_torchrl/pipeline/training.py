@@ -3,8 +3,8 @@
 Each function takes demonstrations, a policy (any :class:`~rfd_torchrl.models.FlowPolicy`)
 and plain settings, and returns the trained module; the recipes wrap them in cached
 stages (:mod:`rfd_torchrl.pipeline.store`). The data flow follows the paper's method
-section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``; TT-RTC,
-TSS and RFD students start from a copy of it and train on handoff tuples with delays
+section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``
+(:class:`~rfd_torchrl.data.handoff.BaseBatchSampler`); TT-RTC, TSS and RFD students start from a copy of it and train on handoff tuples with delays
 drawn per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ from tensordict import TensorDict
 
 from .. import keys
 from ..data.demos import Demonstrations
-from ..data.handoff import HandoffSampler
+from ..data.handoff import BaseBatchSampler, HandoffSampler
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
 from ..models.interface import FlowPolicy
@@ -35,6 +35,11 @@ STUDENT_KINDS = ("ttrtc", "tss", "rfd")
 class TrainSettings:
     """Steps, batch size and optimiser of one training stage.
 
+    The optimiser fields are :class:`~rfd_torchrl.utils.training.OptimConfig`'s (AdamW
+    (0.9, 0.95), warm-up, cosine decay to ``final_lr_fraction * lr``); the defaults are
+    the embedded backbone's, compared with the paper's SmolVLA settings in
+    :class:`~rfd_torchrl.utils.training.OptimConfig` (``benchmarks/bench_optim.py``).
+
     Example:
         >>> TrainSettings(steps=10).optim.lr
         0.001
@@ -46,11 +51,14 @@ class TrainSettings:
     warmup_steps: int = 100
     weight_decay: float = 1e-4
     grad_clip: float = 5.0
+    final_lr_fraction: float = 0.1
     time_sampler: str = "beta"
 
     @property
     def optim(self) -> OptimConfig:
-        return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay, grad_clip=self.grad_clip)
+        """The stage's :class:`~rfd_torchrl.utils.training.OptimConfig`."""
+        return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay,
+                           grad_clip=self.grad_clip, final_lr_fraction=self.final_lr_fraction)
 
 
 def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:
@@ -74,7 +82,7 @@ def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:
 def fit_base_policy(
     policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None
 ) -> tuple[FlowPolicy, list[dict]]:
-    """Flow matching of the base policy on ``(o_t, B_D = a_{t:t+H})`` (padding masked).
+    """Flow matching of the base policy on ``(o_t, a_{t:t+H})`` (padding masked), batches from :class:`BaseBatchSampler`.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -87,8 +95,7 @@ def fit_base_policy(
     """
     torch.manual_seed(seed)
     set_normalization(policy, demos)
-    sampler = HandoffSampler(demos, horizon=policy.horizon, delays=DelayDistribution.fixed(0),
-                             batch_size=settings.batch_size, seed=seed)
+    sampler = BaseBatchSampler(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed)
     loss = FlowMatchingLoss(policy, time_sampler=settings.time_sampler)
     history = train(loss, lambda step: sampler.sample(), steps=settings.steps, config=settings.optim,
                     desc="base policy", progress=progress, logger=logger)
@@ -109,7 +116,8 @@ def fit_student(
 ) -> tuple[FlowPolicy, list[dict]]:
     """Trains an asynchronous student initialised from a copy of the VLA.
 
-    ``kind``: ``"ttrtc"`` (demonstrated continuations, :class:`TTRTCLoss`), ``"tss"``
+    ``kind``: ``"ttrtc"`` (demonstrated continuations ``B_D`` at :data:`~rfd_torchrl.keys.DEMO_CHUNK`,
+    :class:`TTRTCLoss`), ``"tss"``
     (teacher samples from ``bank`` at ``o+``, :class:`TeacherSampleLoss`) or ``"rfd"``
     (the VLA's field at ``o+`` on bank chunks, :class:`RFDLoss`). Delays are drawn per
     example from ``delays``.

@@ -1,0 +1,228 @@
+"""Distribution alignment (paper Sec. 5.1, Fig. 3 and 4): support precision / recall per state.
+
+For every handoff state ``(o-, P, o+)`` at delay ``d``: ``K`` = 128 continuations from
+each asynchronous method at ``(o-, P)``, and two independent banks of 128 VLA chunks at
+``o+`` (support and query). Executed segments are ``B~[d:d+s]`` for proposals and
+``B[0:s]`` for the VLA, compared in the VLA's normalised action space
+(:func:`~rfd_torchrl.metrics.support_precision_recall`).
+
+States come from demonstrations (:func:`demonstration_states`, with RTC's previous
+plan taken as the demonstrated chunk, which starts with ``P``) or from closed-loop VLA
+rollouts through the delay transform (:func:`rollout_states`, collected by the same
+:class:`~rfd_torchrl.eval.closed_loop.DelayedRollout` as the closed-loop evaluation).
+
+Every random draw comes from a ``torch.Generator`` seeded with the ``seed`` argument
+(the rollout's VLA noise, the two VLA banks, the choice of states), never from the
+global torch generator, so the results depend on the arguments only.
+"""
+from __future__ import annotations
+
+from typing import Callable, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
+
+from .. import keys
+from ..data.demos import Demonstrations
+from ..data.handoff import HandoffSampler
+from ..delays import DelayDistribution
+from ..flow import behind_prefix
+from ..models.interface import FlowPolicy
+from ..modules.proposers import Proposer, SynchronousProposer
+from .closed_loop import DelayedRollout
+
+__all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment"]
+
+#: The entries of a handoff state used by proposers and the VLA reference.
+HANDOFF_KEYS = (keys.OBS_MINUS, keys.OBS_PLUS, keys.PREFIX, keys.DELAY, keys.PREV_CHUNK, keys.PREV_VALID)
+
+
+def _generator(seed: int, device: torch.device) -> torch.Generator:
+    return torch.Generator(device=device).manual_seed(int(seed))
+
+
+def demonstration_states(demos: Demonstrations, *, delay: int, horizon: int, num_states: int, seed: int = 0
+                         ) -> TensorDict:
+    """``num_states`` handoff tuples at delay ``d`` drawn uniformly from the demonstrations.
+
+    The tuples are :class:`~rfd_torchrl.data.handoff.HandoffSampler`'s (seeded with
+    ``seed``). RTC's previous plan ``Y`` (:data:`keys.PREV_CHUNK`) is the demonstrated
+    chunk ``B_D = a_{t-d : t-d+H}`` (:data:`keys.DEMO_CHUNK`), whose first ``d`` actions
+    are ``P``: the plan the demonstrator was executing; it is valid
+    (:data:`keys.PREV_VALID`) where it is not padding (:data:`keys.DEMO_IS_PAD`).
+
+    Example:
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": torch.randn(30, 3),
+        ...     "action": torch.randn(30, 2)}, [30])])
+        >>> td = demonstration_states(demos, delay=2, horizon=8, num_states=5)
+        >>> td[keys.PREV_CHUNK].shape, td[keys.DELAY].tolist()
+        (torch.Size([5, 8, 2]), [2, 2, 2, 2, 2])
+        >>> bool((td[keys.PREV_VALID] == ~td[keys.DEMO_IS_PAD]).all())
+        True
+    """
+    sampler = HandoffSampler(demos, horizon=horizon, delays=DelayDistribution.fixed(delay), batch_size=num_states,
+                             seed=seed)
+    td = sampler.sample()
+    td.set(keys.PREV_CHUNK, td.get(keys.DEMO_CHUNK).clone())
+    td.set(keys.PREV_VALID, ~td.get(keys.DEMO_IS_PAD))
+    return td
+
+
+class VLAPlanActor(TensorDictModuleBase):
+    """Executes the VLA's own plan from ``o+`` through a delay transform at delay ``d``.
+
+    Writes ``[P; B_VLA(o+)[0:H-d]]`` (:func:`~rfd_torchrl.flow.behind_prefix`) so that
+    the executed continuation ``B~[d:d+s]`` is the VLA's synchronous segment
+    ``B_VLA[0:s]``: VLA rollouts whose handoff tuples ``(o-, P, o+)`` are recorded by the
+    transform (used for rollout-state alignment).
+
+    Args:
+        vla: the base policy.
+
+    Keyword Args:
+        num_steps: Euler steps ``N``.
+        generator: the ``torch.Generator`` of the VLA's noise (on the VLA's device).
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=6, width=8, depth=1)
+        >>> td = TensorDict({keys.OBS_PLUS: torch.randn(4, 3), keys.PREFIX: torch.ones(4, 2, 2),
+        ...                  keys.DELAY: torch.tensor([0, 1, 2, 2])}, [4])
+        >>> chunk = VLAPlanActor(vla)(td)[keys.ACTION_CHUNK]
+        >>> chunk.shape, chunk[3, :2].tolist()
+        (torch.Size([4, 6, 2]), [[1.0, 1.0], [1.0, 1.0]])
+    """
+
+    def __init__(self, vla: FlowPolicy, *, num_steps: int = 10, generator: torch.Generator | None = None):
+        super().__init__()
+        self.sync = SynchronousProposer(vla, num_samples=1, num_steps=num_steps, generator=generator)
+        self.in_keys = [*self.sync.in_keys, keys.PREFIX, keys.DELAY]
+        self.out_keys = [keys.ACTION_CHUNK]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunk = self.sync(tensordict.copy()).get(keys.PROPOSALS)[..., 0, :, :]
+        shifted, _ = behind_prefix(chunk, tensordict.get(keys.PREFIX), tensordict.get(keys.DELAY))
+        tensordict.set(keys.ACTION_CHUNK, shifted)
+        return tensordict
+
+
+def rollout_states(
+    env_factory: Callable[[int], EnvBase],
+    vla: FlowPolicy,
+    *,
+    delay: int,
+    s: int,
+    horizon: int,
+    num_states: int,
+    num_envs: int = 64,
+    seed: int = 0,
+    max_handoffs: int = 200,
+) -> TensorDict:
+    """Handoff states at delay ``d`` visited by VLA rollouts (:class:`VLAPlanActor`).
+
+    Runs ``num_envs`` envs through :class:`~rfd_torchrl.eval.closed_loop.DelayedRollout`
+    (TorchRL's ``Collector``, finished envs reset automatically; env, delay transform and
+    the VLA's noise seeded with ``seed``) and keeps every ``(o-, P, o+, d, Y)`` of an env
+    whose episode goes on after the macro-step (the env's ``done_keys``), until at least
+    ``num_states`` are collected (or ``max_handoffs`` macro-steps ran). Returns
+    ``num_states`` of them, chosen at random with ``seed``: a tensordict
+    ``[num_states]`` with :data:`HANDOFF_KEYS`.
+
+    Example:
+        >>> from rfd_torchrl.envs.testing import IntegratorEnv
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=6, width=8, depth=1)
+        >>> states = rollout_states(lambda n: IntegratorEnv(n, 1, max_steps=12), vla, delay=2, s=3, horizon=6,
+        ...                         num_states=5, num_envs=4)
+        >>> states.batch_size, states[keys.DELAY].tolist()
+        (torch.Size([5]), [2, 2, 2, 2, 2])
+    """
+    if isinstance(num_states, bool) or not isinstance(num_states, int) or num_states < 1:
+        raise ValueError(f"num_states must be an integer >= 1, got {num_states!r}")
+    rollout = DelayedRollout(env_factory, num_envs=num_envs, delay=delay, s=s, H=horizon, seed=seed)
+    actor = VLAPlanActor(vla, generator=_generator(seed, vla.action_loc.device))
+    collected: list[TensorDict] = []
+    total = 0
+    with torch.no_grad():
+        for nxt in rollout.steps(actor, max_macro_steps=max_handoffs):
+            keep = ~rollout.done(nxt)
+            if bool(keep.any()):
+                collected.append(nxt.select(*HANDOFF_KEYS)[keep].clone())
+                total += int(keep.sum())
+            if total >= num_states:
+                break
+    if total == 0:
+        raise RuntimeError(f"no live handoff state was collected from {max_handoffs} macro-steps of the rollouts")
+    states = torch.cat(collected)
+    pick = torch.randperm(len(states), generator=torch.Generator().manual_seed(seed))[:num_states]
+    return states[pick]
+
+
+def support_alignment(
+    proposers: Mapping[str, Proposer],
+    vla: FlowPolicy,
+    states: TensorDictBase,
+    *,
+    s: int,
+    num_vla_samples: int = 128,
+    k: int = 5,
+    block: int = 16,
+    seed: int = 0,
+    progress: bool = True,
+    keep_samples: int = 0,
+) -> dict[str, TensorDict]:
+    """Per-state support precision / recall of each proposer against the VLA at ``o+`` (paper Sec. 5.1).
+
+    ``proposers`` map names to :class:`Proposer` modules built with ``num_samples`` =
+    the number of proposals per state (the paper: 128); give each its own seeded
+    ``generator`` for reproducible results. The VLA's support and query banks
+    (``num_vla_samples`` chunks each at ``o+``) draw from generators seeded with
+    ``seed`` and ``seed + 1``. Returns, per name, a tensordict ``[num_states]`` with
+    ``precision``, ``recall``, ``self_coverage``, ``relative_precision``,
+    ``relative_recall`` (:func:`~rfd_torchrl.metrics.support_precision_recall`). With
+    ``keep_samples = n`` the first ``n`` states' normalised segments are also returned
+    under ``"_samples"`` (for the PCA figure).
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> from rfd_torchrl.modules.proposers import NaiveAsyncProposer
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=8, depth=1)
+        >>> states = TensorDict({keys.OBS_MINUS: torch.randn(3, 3), keys.OBS_PLUS: torch.randn(3, 3),
+        ...                      keys.DELAY: torch.full((3,), 2)}, [3])
+        >>> out = support_alignment({"naive": NaiveAsyncProposer(vla, num_samples=16)}, vla, states, s=3,
+        ...                         num_vla_samples=16, progress=False)
+        >>> out["naive"]["precision"].shape
+        torch.Size([3])
+    """
+    # Imported here: rfd_torchrl.metrics imports rfd_torchrl.eval.stats, so a module-level import
+    # would make `import rfd_torchrl.metrics` circular whenever rfd_torchrl.eval exports this module.
+    from ..metrics import executed_segments, support_precision_recall
+
+    n = len(states)
+    device = vla.action_loc.device
+    support = SynchronousProposer(vla, num_samples=num_vla_samples, generator=_generator(seed, device))
+    query = SynchronousProposer(vla, num_samples=num_vla_samples, generator=_generator(seed + 1, device))
+    results: dict[str, list[TensorDict]] = {name: [] for name in proposers}
+    samples: dict[str, list[torch.Tensor]] = {name: [] for name in [*proposers, "vla"]}
+    bar = tqdm(range(0, n, block), desc="alignment", disable=not progress, mininterval=1.0)
+    with torch.no_grad():
+        for lo in bar:
+            td = states[lo : lo + block]
+            delay = td.get(keys.DELAY)
+            vla_support = executed_segments(support(td.copy()).get(keys.PROPOSALS), 0, s, vla)
+            vla_query = executed_segments(query(td.copy()).get(keys.PROPOSALS), 0, s, vla)
+            if lo < keep_samples:
+                samples["vla"].append(vla_support[: keep_samples - lo])
+            for name, proposer in proposers.items():
+                chunks = proposer(td.copy()).get(keys.PROPOSALS)
+                segs = executed_segments(chunks, delay, s, vla)
+                results[name].append(support_precision_recall(segs, vla_support, vla_query, k=k))
+                if lo < keep_samples:
+                    samples[name].append(segs[: keep_samples - lo])
+    out = {name: torch.cat(parts) for name, parts in results.items()}
+    if keep_samples:
+        out["_samples"] = {name: torch.cat(parts) for name, parts in samples.items() if parts}
+    return out
