@@ -15,10 +15,10 @@ from rfd_torchrl.metrics.support import (
     executed_segments,
     knn_radii,
     segment_distance,
-    summarize_support,
     support_coverage,
     support_precision_recall,
 )
+from rfd_torchrl.eval.alignment import summarize_support
 
 
 def _features(x: torch.Tensor) -> np.ndarray:

@@ -22,6 +22,7 @@ from typing import Callable, Mapping
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import Tensor
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
@@ -30,11 +31,13 @@ from ..data.demos import Demonstrations
 from ..data.handoff import HandoffSampler
 from ..delays import DelayDistribution
 from ..flow import behind_prefix
+from ..metrics import SUPPORT_METRICS, executed_segments, support_precision_recall
 from ..models.interface import FlowPolicy
 from ..modules.proposers import Proposer, SynchronousProposer
 from .closed_loop import DelayedRollout
+from .stats import mean_confidence_interval
 
-__all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment"]
+__all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment", "summarize_support"]
 
 #: The entries of a handoff state used by proposers and the VLA reference.
 HANDOFF_KEYS = (keys.OBS_MINUS, keys.OBS_PLUS, keys.PREFIX, keys.DELAY, keys.PREV_CHUNK, keys.PREV_VALID)
@@ -197,9 +200,6 @@ def support_alignment(
         >>> out["naive"]["precision"].shape
         torch.Size([3])
     """
-    # Imported here: rfd_torchrl.metrics imports rfd_torchrl.eval.stats, so a module-level import
-    # would make `import rfd_torchrl.metrics` circular whenever rfd_torchrl.eval exports this module.
-    from ..metrics import executed_segments, support_precision_recall
 
     n = len(states)
     device = vla.action_loc.device
@@ -226,3 +226,30 @@ def support_alignment(
     if keep_samples:
         out["_samples"] = {name: torch.cat(parts) for name, parts in samples.items() if parts}
     return out
+
+
+def summarize_support(metrics: Mapping[str, Tensor], *, level: float = 0.95) -> TensorDict:
+    """Mean and confidence interval across states of every quantity of :func:`support_precision_recall`.
+
+    Each entry is :func:`rfd_torchrl.eval.stats.mean_confidence_interval` of the per-state
+    values (``mean ± z std / sqrt(N)``, computed on their device): the numbers the
+    alignment stage records and the report's alignment tables show.
+
+    Returns:
+        A :class:`TensorDict` ``{name: {mean, half_width, low, high}}`` over
+        :data:`~rfd_torchrl.metrics.SUPPORT_METRICS` (entries missing from ``metrics`` raise).
+
+    Example:
+        >>> from rfd_torchrl.metrics import support_precision_recall
+        >>> g = torch.Generator().manual_seed(0)
+        >>> sup, query = torch.randn(2, 8, 64, 3, 2, generator=g)
+        >>> summary = summarize_support(support_precision_recall(query, sup, query))
+        >>> summary["recall", "mean"], summary["relative_precision", "mean"]
+        (tensor(1.), tensor(1.))
+    """
+    missing = [name for name in SUPPORT_METRICS if name not in metrics.keys()]
+    if missing:
+        raise KeyError(f"metrics lack the entries {missing}; expected {list(SUPPORT_METRICS)}")
+    return TensorDict(
+        {name: mean_confidence_interval(metrics[name], level=level) for name in SUPPORT_METRICS}, batch_size=[]
+    )

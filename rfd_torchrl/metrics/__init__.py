@@ -1,11 +1,13 @@
-"""Metrics: support precision / recall (paper Sec. 5.1), success statistics."""
+"""Metrics: support precision / recall per state (paper Sec. 5.1).
+
+Intervals and tests over states or episodes live in :mod:`rfd_torchrl.eval.stats`; this
+package imports nothing from :mod:`rfd_torchrl.eval`.
+"""
 from .support import (
     SUPPORT_METRICS,
     executed_segments,
     knn_radii,
-    mean_confidence_interval,
     segment_distance,
-    summarize_support,
     support_coverage,
     support_precision_recall,
 )
@@ -14,9 +16,7 @@ __all__ = [
     "SUPPORT_METRICS",
     "executed_segments",
     "knn_radii",
-    "mean_confidence_interval",
     "segment_distance",
-    "summarize_support",
     "support_coverage",
     "support_precision_recall",
 ]

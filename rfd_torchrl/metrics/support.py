@@ -48,8 +48,6 @@ __all__ = [
     "support_coverage",
     "support_precision_recall",
     "executed_segments",
-    "mean_confidence_interval",
-    "summarize_support",
 ]
 
 #: Names of the per-state entries returned by :func:`support_precision_recall`.
@@ -324,44 +322,3 @@ def executed_segments(chunks: Tensor, delay: Union[Tensor, int], s: int, normali
     else:
         raise TypeError(f"delay must be an int or a long tensor [*S], got {type(delay).__name__}")
     return normalize(segment_at(chunks, start, s))
-
-
-def mean_confidence_interval(values: Tensor, *, level: float = 0.95) -> TensorDict:
-    """Mean across states ``± z std / sqrt(N)``: :func:`rfd_torchrl.eval.stats.mean_confidence_interval`.
-
-    The interval math lives with every other statistic in :mod:`rfd_torchrl.eval.stats`;
-    this name keeps ``rfd_torchrl.metrics.mean_confidence_interval`` working. The import
-    is deferred because :mod:`rfd_torchrl.eval` itself builds on this package.
-
-    Example:
-        >>> mean_confidence_interval(torch.tensor([0.0, 1.0, 2.0, 3.0]))["mean"]
-        tensor(1.5000)
-    """
-    from rfd_torchrl.eval.stats import mean_confidence_interval as interval
-
-    return interval(values, level=level)
-
-
-def summarize_support(metrics: Mapping[str, Tensor], *, level: float = 0.95) -> TensorDict:
-    """Mean and confidence interval across states of every quantity of :func:`support_precision_recall`.
-
-    Each entry is :func:`rfd_torchrl.eval.stats.mean_confidence_interval` of the per-state
-    values (``mean ± z std / sqrt(N)``, computed on their device).
-
-    Returns:
-        A :class:`TensorDict` ``{name: {mean, half_width, low, high}}`` over
-        :data:`SUPPORT_METRICS` (entries missing from ``metrics`` raise).
-
-    Example:
-        >>> g = torch.Generator().manual_seed(0)
-        >>> sup, query = torch.randn(2, 8, 64, 3, 2, generator=g)
-        >>> summary = summarize_support(support_precision_recall(query, sup, query))
-        >>> summary["recall", "mean"], summary["relative_precision", "mean"]
-        (tensor(1.), tensor(1.))
-    """
-    missing = [name for name in SUPPORT_METRICS if name not in metrics.keys()]
-    if missing:
-        raise KeyError(f"metrics lack the entries {missing}; expected {list(SUPPORT_METRICS)}")
-    return TensorDict(
-        {name: mean_confidence_interval(metrics[name], level=level) for name in SUPPORT_METRICS}, batch_size=[]
-    )

@@ -247,7 +247,7 @@ class _Record:
 class StateSummary(_Record):
     """One alignment metric across states: ``mean ± half_width`` (``[low, high]``, Sec. 5.1), per-state values.
 
-    The summary is the alignment stage's (:func:`~rfd_torchrl.metrics.summarize_support`);
+    The summary is the alignment stage's (:func:`~rfd_torchrl.eval.alignment.summarize_support`);
     ``per_state`` are the values it summarises, in the stage's state order (shared by all
     methods of the stage, hence paired). The mean must match them.
 

@@ -27,10 +27,9 @@ from .. import keys
 from ..data.demos import Demonstrations, record_demonstrations
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
-from ..eval.alignment import demonstration_states, rollout_states, support_alignment
+from ..eval.alignment import demonstration_states, rollout_states, summarize_support, support_alignment
 from ..eval.closed_loop import evaluate
 from ..eval.latency import measure_latency
-from ..metrics import summarize_support
 from ..models.interface import FlowPolicy
 from ..modules import Resolver
 from ..utils.io import atomic_save
