@@ -85,12 +85,14 @@ def main() -> None:
     # 2. Training steps.
     B = args.batch
     g = torch.Generator().manual_seed(1)
-    batch = TensorDict({
-        keys.OBSERVATION: torch.randn(B, OBS, generator=g), keys.OBS_MINUS: torch.randn(B, OBS, generator=g),
-        keys.OBS_PLUS: torch.randn(B, OBS, generator=g), keys.PREFIX: torch.randn(B, D, A, generator=g),
-        keys.DELAY: torch.randint(0, D + 1, (B,), generator=g), keys.ACTION_CHUNK: torch.randn(B, H, A, generator=g),
-        keys.TEACHER_CHUNK: torch.randn(B, H, A, generator=g),
+    # A handoff batch (o-, P, d, o+, B_D at DEMO_CHUNK, B_V) and a base-policy batch (o_t, a_{t:t+H}).
+    handoff = TensorDict({
+        keys.OBS_MINUS: torch.randn(B, OBS, generator=g), keys.OBS_PLUS: torch.randn(B, OBS, generator=g),
+        keys.PREFIX: torch.randn(B, D, A, generator=g), keys.DELAY: torch.randint(0, D + 1, (B,), generator=g),
+        keys.DEMO_CHUNK: torch.randn(B, H, A, generator=g), keys.TEACHER_CHUNK: torch.randn(B, H, A, generator=g),
     }, [B])
+    base = TensorDict({keys.OBSERVATION: torch.randn(B, OBS, generator=g),
+                       keys.ACTION_CHUNK: torch.randn(B, H, A, generator=g)}, [B])
     losses = {
         "flow matching (base policy)": FlowMatchingLoss(_policy()),
         "TT-RTC": TTRTCLoss(_policy()),
@@ -101,7 +103,7 @@ def main() -> None:
               for name, loss in losses.items()}
 
     def step(name):
-        out = losses[name](batch)
+        out = losses[name](base if name.startswith("flow matching") else handoff)
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
         optims[name].zero_grad()
         total.backward()

@@ -80,7 +80,7 @@ DEMO_IS_PAD = (HANDOFF, "demo_is_pad")
 
 #: A teacher (VLA) chunk ``B_V ~ pi_VLA(. | o+)`` for RFD / TSS ``[*B, H, A]``.
 TEACHER_CHUNK = ("teacher", "chunk")
-#: Optional padding of the student's positions in RFD / TSS ``[*B, H]`` (absent: no padding).
+#: Optional ``[*B, H]`` mask of *student* positions to drop from the RFD / TSS loss (position ``i`` holds teacher position ``i - d``); nothing writes it: absent, all of ``d:H`` count.
 TEACHER_IS_PAD = ("teacher", "action_is_pad")
 
 #: Resolver output: mean of the executed segment ``[*B, s, A]`` (VLA-normalised units).

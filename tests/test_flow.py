@@ -127,25 +127,38 @@ def test_prefix_requires_mask_and_valid_steps():
         align_prefix(torch.zeros(5, 2), 4)
 
 
-def test_beta_time_matches_its_cdf():
-    # Beta(1.5, 1) has CDF u^1.5; with the affine map tau = 0.999 b + 0.001.
-    n = 20000
-    t = BetaTime()((n,), generator=torch.Generator().manual_seed(5))
+def _ks(samples: torch.Tensor, cdf) -> float:
+    """Kolmogorov-Smirnov distance of ``samples`` to an analytic CDF."""
+    x = samples.double().sort().values
+    n = x.numel()
+    upper = torch.arange(1, n + 1, dtype=torch.float64) / n
+    F = cdf(x)
+    return float(torch.maximum(upper - F, F - (upper - 1.0 / n)).abs().max())
+
+
+@pytest.mark.parametrize(
+    "alpha, beta, cdf",
+    [
+        (1.5, 1.0, lambda x: x.pow(1.5)),  # SmolVLA's law: inverse CDF u^(1/1.5)
+        (1.0, 3.0, lambda x: 1 - (1 - x).pow(3)),  # inverse CDF 1 - u^(1/3)
+        (2.0, 3.0, lambda x: 6 * x**2 - 8 * x**3 + 3 * x**4),  # Gamma-quantile ratio
+        (0.5, 0.5, lambda x: 2 / math.pi * torch.asin(x.sqrt())),  # arcsine law, shapes < 1
+    ],
+)
+def test_beta_time_matches_the_analytic_cdf_with_and_without_a_generator(alpha, beta, cdf, monkeypatch):
+    # Only public API: the private Gamma sampler must not be reached.
+    monkeypatch.setattr(torch, "_standard_gamma", lambda *a, **k: pytest.fail("torch._standard_gamma called"))
+    n, bound = 20000, 1.63 / math.sqrt(20000)  # KS critical value at the 1% level
+    sampler = BetaTime(alpha=alpha, beta=beta)
+    t = sampler((n,), generator=torch.Generator().manual_seed(5))
     assert float(t.min()) >= 0.001 and float(t.max()) <= 1.0
-    b = ((t - 0.001) / 0.999).sort().values.double()
-    empirical = torch.arange(1, n + 1, dtype=torch.float64) / n
-    ks = float((empirical - b.pow(1.5)).abs().max())
-    assert ks < 1.36 / math.sqrt(n)  # Kolmogorov-Smirnov at the 5% level
-    # The generator-free path (Gamma ratio) has the same law: compare means.
+    b = (t - 0.001) / 0.999
+    assert _ks(b, cdf) < bound
+    assert abs(float(b.double().mean()) - alpha / (alpha + beta)) < 4 * 0.5 / math.sqrt(n)
+    # The same generator state gives the same draws; the global RNG path has the same law.
+    torch.testing.assert_close(sampler((n,), generator=torch.Generator().manual_seed(5)), t, rtol=0, atol=0)
     torch.manual_seed(0)
-    t2 = BetaTime()((n,))
-    assert abs(float(t2.mean()) - (0.6 * 0.999 + 0.001)) < 4 * 0.2 / math.sqrt(n)
-    # General beta with a generator is reproducible.
-    s = BetaTime(alpha=2.0, beta=3.0)
-    a1 = s((100,), generator=torch.Generator().manual_seed(7))
-    a2 = s((100,), generator=torch.Generator().manual_seed(7))
-    assert torch.equal(a1, a2)
-    assert abs(float(s((n,), generator=torch.Generator().manual_seed(8)).mean()) - (0.4 * 0.999 + 0.001)) < 0.01
+    assert _ks((sampler((n,)) - 0.001) / 0.999, cdf) < bound
 
 
 def test_uniform_time_and_factory():

@@ -130,3 +130,57 @@ def test_trained_policy_reproduces_both_modes_in_proportion():
     assert float((mean_x < 0.3).float().mean()) < 0.03
     # The second coordinate follows the observation at the first position.
     assert float((samples[..., 0, 1] - obs).abs().median()) < 0.15
+
+
+def test_handoff_batch_is_refused_with_the_key_and_the_loss_to_use():
+    from rfd_torchrl.data.demos import Demonstrations
+    from rfd_torchrl.data.handoff import HandoffSampler
+    from rfd_torchrl.delays import DelayDistribution
+
+    eps = [TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2)}, [n]) for n in (8, 9)]
+    handoff = HandoffSampler(Demonstrations.from_episodes(eps), horizon=6, delays=DelayDistribution.uniform(3),
+                             batch_size=4, seed=0).sample()
+    loss_fn = FlowMatchingLoss(_policy())
+    # Even with the root keys filled in, the handoff entries mark a batch whose chunk starts at t - d.
+    handoff[keys.OBSERVATION] = handoff[keys.OBS_PLUS]
+    handoff[keys.ACTION_CHUNK] = handoff[keys.DEMO_CHUNK]
+    with pytest.raises(ValueError, match=r"\('handoff', '\w+'\).*TTRTCLoss.*BaseBatchSampler"):
+        loss_fn(handoff)
+    with pytest.raises(ValueError, match="'delay'"):
+        loss_fn(_batch().update({keys.DELAY: torch.zeros(8, dtype=torch.long)}))
+
+
+def test_every_loss_declares_its_in_and_out_keys():
+    import copy
+
+    from rfd_torchrl.modules.resolver import Resolver
+    from rfd_torchrl.objectives import ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss
+
+    policy = _policy()
+    g = torch.Generator().manual_seed(0)
+    handoff = TensorDict({keys.OBS_MINUS: torch.randn(4, 3, generator=g), keys.OBS_PLUS: torch.randn(4, 3, generator=g),
+                          keys.PREFIX: torch.randn(4, 2, 2, generator=g), keys.DELAY: torch.tensor([0, 1, 2, 2]),
+                          keys.DEMO_CHUNK: torch.randn(4, 6, 2, generator=g),
+                          keys.TEACHER_CHUNK: torch.randn(4, 6, 2, generator=g)}, [4])
+    resolver_td = TensorDict({keys.OBS_PLUS: torch.randn(4, 3), keys.RESOLVER_TARGET_LOC: torch.zeros(4, 3, 2),
+                              keys.RESOLVER_TARGET_SCALE: torch.ones(4, 3, 2)}, [4])
+    cases = [
+        (FlowMatchingLoss(policy), _batch(), ["loss_flow"]),
+        (TTRTCLoss(policy), handoff, ["loss_ttrtc", "delay_mean"]),
+        (TeacherSampleLoss(policy), handoff, ["loss_tss", "delay_mean"]),
+        (RFDLoss(policy, copy.deepcopy(policy)), handoff, ["loss_rfd", "teacher_target_norm"]),
+        (ResolverLoss(Resolver(policy, segment=3, hidden=(8,))), resolver_td, ["loss_loc", "loss_log_scale"]),
+    ]
+    for loss_fn, td, out in cases:
+        assert loss_fn.out_keys == out, type(loss_fn).__name__
+        result = loss_fn(td)
+        assert list(result.keys()) == out and result.batch_size == torch.Size([])
+        # in_keys: exactly the renamable keys; the entries the loss needs are among them.
+        assert loss_fn.in_keys == [getattr(loss_fn.tensor_keys, f) for f in loss_fn.tensor_keys.__dataclass_fields__]
+        assert set(loss_fn.in_keys) & set(td.keys(True, True))
+        loss_fn.set_keys(**{next(iter(loss_fn.tensor_keys.__dataclass_fields__)): "renamed"})
+        assert "renamed" in loss_fn.in_keys
+    # TT-RTC reads the demonstrated chunk of a handoff tuple, TSS / RFD do not.
+    assert keys.DEMO_CHUNK in TTRTCLoss(policy).in_keys
+    assert keys.DEMO_CHUNK not in TeacherSampleLoss(policy).in_keys
+    assert keys.DEMO_CHUNK not in RFDLoss(policy, copy.deepcopy(policy)).in_keys

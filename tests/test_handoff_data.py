@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
-from rfd_torchrl.data.handoff import HandoffSampler
+from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, make_handoff_buffer
 from rfd_torchrl.delays import DelayDistribution
 
 
@@ -268,38 +268,39 @@ def test_gather_matches_reference_for_every_handoff(memmap, tmp_path):
         batches = list(sampler.all_handoffs(d, batch_size=4))
         assert [b.shape[0] for b in batches] == [4] * (len(pairs) // 4) + ([len(pairs) % 4] if len(pairs) % 4 else [])
         td = torch.cat(batches, 0)
+        # B_D starts at o-'s time: no root observation/chunk a base loss could pair wrongly.
+        assert keys.OBSERVATION not in td.keys() and keys.ACTION_CHUNK not in td.keys(True)
         assert td[keys.PREFIX].shape == (len(pairs), d_max, 2)
-        assert td[keys.ACTION_CHUNK].shape == (len(pairs), H, 2)
-        assert td[keys.ACTION_IS_PAD].dtype == torch.bool and td[keys.DELAY].dtype == torch.long
+        assert td[keys.DEMO_CHUNK].shape == (len(pairs), H, 2)
+        assert td[keys.DEMO_IS_PAD].dtype == torch.bool and td[keys.DELAY].dtype == torch.long
         for row, (e, t) in enumerate(pairs):
             o_minus, o_plus, prefix, chunk, pad = reference_handoff(LENGTHS, e, t, d, H, d_max)
             assert td[keys.OBS_MINUS][row].tolist() == o_minus
             assert td[keys.OBS_PLUS][row].tolist() == o_plus
-            assert td[keys.OBSERVATION][row].tolist() == o_plus
             assert td[keys.PREFIX][row].tolist() == prefix
-            assert td[keys.ACTION_CHUNK][row].tolist() == chunk
-            assert td[keys.ACTION_IS_PAD][row].tolist() == pad
+            assert td[keys.DEMO_CHUNK][row].tolist() == chunk
+            assert td[keys.DEMO_IS_PAD][row].tolist() == pad
             assert (int(td["episode"][row]), int(td["step"][row]), int(td[keys.DELAY][row])) == (e, t, d)
         # B_D[0:d] == P and padding repeats the last real action.
-        assert torch.equal(td[keys.ACTION_CHUNK][:, :d], td[keys.PREFIX][:, :d])
-        assert not (td[keys.ACTION_CHUNK] == 0).any() and not (td[keys.PREFIX] == 0).any()
+        assert torch.equal(td[keys.DEMO_CHUNK][:, :d], td[keys.PREFIX][:, :d])
+        assert not (td[keys.DEMO_CHUNK] == 0).any() and not (td[keys.PREFIX] == 0).any()
 
 
 def test_padding_at_episode_end_hand_example():
     demos = make_demos([3])
     sampler = HandoffSampler(demos, horizon=4, delays=DelayDistribution.fixed(1), batch_size=1, seed=0)
     td = sampler.gather(torch.tensor([0]), torch.tensor([2]), 1)
-    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [2.0, 3.0, 3.0, 3.0]  # a_1, a_2, then a_2 repeated
-    assert td[keys.ACTION_IS_PAD][0].tolist() == [False, False, True, True]
+    assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [2.0, 3.0, 3.0, 3.0]  # a_1, a_2, then a_2 repeated
+    assert td[keys.DEMO_IS_PAD][0].tolist() == [False, False, True, True]
     assert td[keys.PREFIX][0, :, 0].tolist() == [2.0]
     # A single-step episode: everything after position 0 is padding with a_0 (not zeros).
     demos = make_demos([1, 3])
     sampler = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(0), batch_size=1, seed=0)
     td = sampler.gather(torch.tensor([0]), torch.tensor([0]), 0)
-    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [1.0, 1.0, 1.0]
-    assert td[keys.ACTION_IS_PAD][0].tolist() == [False, True, True]
+    assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [1.0, 1.0, 1.0]
+    assert td[keys.DEMO_IS_PAD][0].tolist() == [False, True, True]
     td = sampler.gather(torch.tensor([1]), torch.tensor([2]), 0)
-    assert td[keys.ACTION_CHUNK][0, :, 0].tolist() == [103.0, 103.0, 103.0]
+    assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [103.0, 103.0, 103.0]
     assert td[keys.PREFIX].shape == (1, 0, 2)
 
 
@@ -327,7 +328,7 @@ def test_sample_is_valid_and_matches_gather():
     assert ((t >= d) & (t < lengths[e])).all()
     assert (td[keys.OBS_PLUS][:, 0] == e).all() and (td[keys.OBS_PLUS][:, 1] == t).all()
     assert (td[keys.OBS_MINUS][:, 1] == t - d).all()
-    assert torch.equal(td[keys.ACTION_CHUNK][:, 0, 0], 100.0 * e + (t - d) + 1)
+    assert torch.equal(td[keys.DEMO_CHUNK][:, 0, 0], 100.0 * e + (t - d) + 1)
     again = sampler.gather(e, t, d)
     assert (again == td).all()
 
@@ -372,18 +373,60 @@ def test_fixed_seed_determinism():
     assert (x == y).all()
 
 
-def test_base_policy_batches_feed_flow_matching_loss():
+def test_base_policy_batches_are_aligned_and_feed_flow_matching_loss():
     from rfd_torchrl.models import MixerFlowPolicy
     from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss
 
-    sampler = HandoffSampler(make_demos(), horizon=H, delays=DelayDistribution.fixed(0), batch_size=16, seed=0)
-    td = sampler.sample()
-    assert (td[keys.DELAY] == 0).all()
-    assert torch.equal(td[keys.OBS_MINUS], td[keys.OBS_PLUS])
-    assert torch.equal(td[keys.ACTION_CHUNK][:, 0, 0], 100.0 * td["episode"] + td["step"] + 1)
+    demos = make_demos()
+    td = BaseBatchSampler(demos, horizon=H, batch_size=64, seed=0).sample()
+    assert keys.HANDOFF not in td.keys()
+    e, t = td["episode"], td["step"]
+    # o_t = [e, t, 1] and the chunk starts at a_t (code 100 e + t + 1), padding past the end.
+    assert torch.equal(td[keys.OBSERVATION][:, :2], torch.stack([e, t], -1).float())
+    lengths = torch.tensor(LENGTHS)[e]
+    for i in range(H):
+        step = torch.minimum(t + i, lengths - 1)
+        assert torch.equal(td[keys.ACTION_CHUNK][:, i, 0], 100.0 * e + step + 1)
+        assert torch.equal(td[keys.ACTION_IS_PAD][:, i], t + i >= lengths)
+    # The d = 0 law: uniform over every stored step, and the same draws as a d = 0 handoff sampler.
+    again = HandoffSampler(demos, horizon=H, delays=DelayDistribution.fixed(0), batch_size=64, seed=0).sample()
+    assert torch.equal(again["step"], t) and torch.equal(again[keys.DEMO_CHUNK], td[keys.ACTION_CHUNK])
     policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=H, width=16, depth=1)
-    loss = FlowMatchingLoss(policy)(td)["loss_flow"]
-    assert torch.isfinite(loss)
+    assert torch.isfinite(FlowMatchingLoss(policy)(td)["loss_flow"])
+
+
+@pytest.mark.parametrize("memmap", [False, True])
+def test_replay_buffer_route_gives_the_same_batches(memmap, tmp_path):
+    from torchrl.data import ReplayBuffer
+
+    demos = make_demos(storage_dir=tmp_path / "m" if memmap else None)
+    kw = dict(horizon=H, delays=DelayDistribution(torch.tensor([0.1, 0.2, 0.3, 0.4])), batch_size=128)
+    direct = HandoffSampler(demos, seed=4, **kw)
+    buffer = make_handoff_buffer(demos, seed=4, **kw)
+    assert isinstance(buffer, ReplayBuffer) and isinstance(buffer.sampler, HandoffIndexSampler)
+    for _ in range(3):
+        a, b = direct.sample(), buffer.sample()
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        assert (a == b).all()
+    # A different seed gives different draws; the buffer's own generator overrides the sampler's.
+    assert not torch.equal(make_handoff_buffer(demos, seed=5, **kw).sample()["step"], a["step"])
+
+
+def test_demonstrated_chunk_equals_torchrl_action_chunk_transform():
+    """B_D and its padding equal TorchRL's ActionChunkTransform over each episode (independent windowing)."""
+    from torchrl.envs.transforms import ActionChunkTransform
+
+    demos = make_demos()
+    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(3), batch_size=8, seed=0)
+    chunker = ActionChunkTransform(chunk_size=H)
+    for e in range(demos.num_episodes):
+        ep = demos.episode(e)
+        ref = chunker(TensorDict({"action": ep["action"][None]}, [1, ep.shape[0]]))
+        for d in range(min(4, ep.shape[0])):
+            t = torch.arange(d, ep.shape[0])
+            td = sampler.gather(torch.full_like(t, e), t, d)
+            assert torch.equal(td[keys.DEMO_CHUNK], ref["vla_action", "chunk"][0, t - d])
+            assert torch.equal(td[keys.DEMO_IS_PAD], ref["action_is_pad"][0, t - d])
 
 
 def test_sub_tensordict_observation_and_obs_key():
@@ -398,6 +441,9 @@ def test_sub_tensordict_observation_and_obs_key():
     assert td[keys.OBS_MINUS, "state"].tolist() == [[1.0]] and td[keys.OBS_PLUS, "pixels"].shape == (1, 2, 2)
     other = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0, obs_key="other")
     assert other.gather(torch.tensor([1]), torch.tensor([2]), 1)[keys.OBS_MINUS].tolist() == [[51.0]]
+    # The replay-buffer route serves a sub-tensordict observation too, with the same batches.
+    buffer = make_handoff_buffer(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0)
+    assert (buffer.sample() == sampler.sample()).all()
 
 
 def test_sampler_rejects_bad_configuration():
@@ -428,11 +474,18 @@ def test_sampling_is_fast_on_memmap_storage(tmp_path):
     demos = Demonstrations.from_episodes(eps, storage_dir=tmp_path / "big")
     assert demos.is_memmap
     sampler = HandoffSampler(demos, horizon=50, delays=DelayDistribution.uniform(10), batch_size=256, seed=0)
-    for _ in range(3):
-        sampler.sample()
-    start = time.perf_counter()
-    for _ in range(20):
-        sampler.sample()
-    per_batch = (time.perf_counter() - start) / 20
-    # ~1 ms on an idle core; generous bound for a shared 2-core machine.
+    # One intra-op thread: the gathers are tiny, and on a loaded 2-core machine a second
+    # thread only adds contention (torch.searchsorted took 8 ms instead of 40 us here).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(3):
+            sampler.sample()
+        start = time.perf_counter()
+        for _ in range(20):
+            sampler.sample()
+        per_batch = (time.perf_counter() - start) / 20
+    finally:
+        torch.set_num_threads(before)
+    # ~1.5 ms on one core; generous bound for a shared 2-core machine.
     assert per_batch < 0.03, per_batch

@@ -80,11 +80,36 @@ def test_teacher_is_frozen_and_bit_identical_after_training():
     assert any(not torch.equal(v, student_before[k]) for k, v in student.state_dict().items())
 
 
-def test_online_teacher_samples_when_no_bank_chunk():
-    student, teacher = _pair()
+def test_online_teacher_chunk_and_target_come_from_o_plus():
+    """Without a bank chunk, B_V is sampled from the teacher at o+ (not o-) and T is its field there.
+
+    The teacher is the exact point-mass field of ``B(o) = W o`` (``v = (z - B(o)) / tau``):
+    Euler sampling reaches ``B(o+)`` exactly, and on the path of that chunk the teacher's
+    velocity is exactly the regression target ``eps - B(o+)``. Drawing ``B_V`` at ``o-``
+    instead would move ``z`` by ``(1 - tau) (B(o-) - B(o+))`` and the target by
+    ``(1 - tau) / tau`` times that.
+    """
+    from policies import PointMassPolicy
+
+    teacher = PointMassPolicy(obs_dim=3, action_dim=2, horizon=8)
+    student = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
     td = _handoffs().exclude(keys.TEACHER_CHUNK)
-    out = RFDLoss(student, teacher, teacher_num_steps=3)(td)
-    assert torch.isfinite(out["loss_rfd"]) and out["loss_rfd"].requires_grad
+    td[keys.FLOW_TIME] = 0.1 + 0.8 * td[keys.FLOW_TIME]
+    loss_fn = RFDLoss(student, teacher, teacher_num_steps=4)
+    z, tau, T = loss_fn.teacher_target(td)
+    eps, t = td[keys.FLOW_NOISE], td[keys.FLOW_TIME][:, None, None]
+    at_plus = teacher.encode(td[keys.OBS_PLUS])["target"]
+    at_minus = teacher.encode(td[keys.OBS_MINUS])["target"]
+    torch.testing.assert_close(z, t * eps + (1 - t) * at_plus, atol=1e-5, rtol=1e-5)
+    assert float((z - (t * eps + (1 - t) * at_minus)).abs().max()) > 0.5
+    torch.testing.assert_close(T, eps - at_plus, atol=1e-4, rtol=1e-4)
+    # The loss is the one of a bank chunk B(o+), and not of B(o-).
+    out = loss_fn(td)
+    assert out["loss_rfd"].requires_grad
+    torch.testing.assert_close(out["loss_rfd"], loss_fn(td.update({keys.TEACHER_CHUNK: at_plus}))["loss_rfd"],
+                               atol=1e-5, rtol=1e-5)
+    wrong = loss_fn(td.update({keys.TEACHER_CHUNK: at_minus}))["loss_rfd"]
+    assert not torch.allclose(wrong, out["loss_rfd"], rtol=1e-2)
 
 
 def test_padding_and_set_keys():
@@ -98,6 +123,7 @@ def test_padding_and_set_keys():
     assert not torch.allclose(loss_fn(td_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
     # A demonstration's padding describes the demonstrated chunk and is ignored.
     td_demo_pad = td.clone()
+    td_demo_pad[keys.DEMO_IS_PAD] = pad
     td_demo_pad[keys.ACTION_IS_PAD] = pad
     torch.testing.assert_close(loss_fn(td_demo_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
     renamed = td.clone()

@@ -69,11 +69,11 @@ def _counterexample_data():
     obs = torch.tensor([[-1.0], [0.0], [1.0], [0.0]])
     chunks = torch.tensor([[1.0, 1.0], [1.0, 1.0], [-1.0, -1.0], [-1.0, -1.0]]).unsqueeze(-1)
     base = TensorDict({keys.OBSERVATION: obs, keys.ACTION_CHUNK: chunks}, batch_size=[4])
-    # Handoff examples (o-, P, o+, B_D) with d = 1.
+    # Handoff examples (o-, P, o+, B_D = a_{t-d:t-d+H}) with d = 1.
     handoff = TensorDict(
         {keys.OBS_MINUS: torch.tensor([[-1.0], [1.0]]), keys.OBS_PLUS: torch.tensor([[0.0], [0.0]]),
          keys.PREFIX: torch.tensor([[[1.0]], [[-1.0]]]), keys.DELAY: torch.tensor([1, 1]),
-         keys.ACTION_CHUNK: torch.tensor([[1.0, 1.0], [-1.0, -1.0]]).unsqueeze(-1)},
+         keys.DEMO_CHUNK: torch.tensor([[1.0, 1.0], [-1.0, -1.0]]).unsqueeze(-1)},
         batch_size=[2],
     )
     return H, base, handoff
@@ -83,7 +83,7 @@ def _policy(H):
     return MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=H, width=32, depth=2, time_dim=16)
 
 
-def _continuations(policy, o_minus, prefix, n=600, seed=0):
+def _continuations(policy, o_minus, prefix, n=400, seed=0):
     ctx = policy.expand_context(policy.encode(o_minus), n)
     mask = prefix_mask(torch.ones(1, n, dtype=torch.long), policy.horizon)
     noise = torch.randn(1, n, policy.horizon, 1, generator=torch.Generator().manual_seed(seed))
@@ -92,25 +92,53 @@ def _continuations(policy, o_minus, prefix, n=600, seed=0):
     return out[0, :, 1, 0]  # U = B~[d:d+s] = position 1
 
 
-def test_counterexample_ttrtc_continues_prefix_rfd_gives_both():
+@pytest.fixture
+def one_thread():
+    # Small models on a shared machine: a second intra-op thread only adds contention.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_counterexample_ttrtc_continues_prefix_rfd_gives_both(one_thread):
+    """Appendix A: from (o-, P) both continuations are possible at o+ = 0; TT-RTC keeps one, RFD both.
+
+    The students start from the VLA, which at ``o- = -1`` continues ``+1`` deterministically,
+    so TT-RTC passes by staying put while RFD must move to about 50/50. Sample sizes: 1,024
+    VLA samples and 400 per student and state (binomial s.e. <= 0.025 at p = 1/2); the
+    bands are >= 6 s.e. wide, and four seeds of this setup gave 0.44-0.54 for RFD and
+    >= 0.995 for TT-RTC. The teacher's chunks at ``o+`` come from a bank of VLA samples
+    (the online path of ``RFDLoss`` is pinned in ``tests/test_rfd.py``).
+    """
     torch.manual_seed(0)
     H, base, handoff = _counterexample_data()
-    config = OptimConfig(lr=3e-3, warmup_steps=50)
+    config = OptimConfig(lr=3e-3, warmup_steps=30)
+    batch = 64
 
-    def repeat(td, n=128):
-        return td[torch.arange(n) % len(td)]
+    def repeat(td):
+        return td[torch.arange(batch) % len(td)]
 
     vla = _policy(H)
-    train(FlowMatchingLoss(vla, time_sampler="uniform"), lambda s: repeat(base), steps=700, config=config, progress=False)
+    train(FlowMatchingLoss(vla, time_sampler="uniform"), lambda s: repeat(base), steps=300, config=config,
+          progress=False)
     # The VLA at o+ = 0 is bimodal: both continuations, equally likely.
     with torch.no_grad():
-        vla_u = sample_chunks(vla, vla.expand_context(vla.encode(torch.zeros(1, 1)), 600), num_steps=10)[0, :, 0, 0]
-    assert 0.35 < float((vla_u > 0).float().mean()) < 0.65
+        bank = sample_chunks(vla, vla.expand_context(vla.encode(torch.zeros(1, 1)), 1024), num_steps=10,
+                             noise=torch.randn(1, 1024, H, 1, generator=torch.Generator().manual_seed(1)))[0]
+    assert 0.35 < float((bank[:, 0, 0] > 0).float().mean()) < 0.65
 
     ttrtc = copy.deepcopy(vla)
-    train(TTRTCLoss(ttrtc, time_sampler="uniform"), lambda s: repeat(handoff), steps=500, config=config, progress=False)
+    train(TTRTCLoss(ttrtc, time_sampler="uniform"), lambda s: repeat(handoff), steps=200, config=config, progress=False)
+    g = torch.Generator().manual_seed(2)
+
+    def rfd_batch(step):
+        td = repeat(handoff)
+        td[keys.TEACHER_CHUNK] = vla.unnormalize_action(bank[torch.randint(0, len(bank), (batch,), generator=g)])
+        return td
+
     rfd = copy.deepcopy(vla)
-    train(RFDLoss(rfd, copy.deepcopy(vla), time_sampler="uniform"), lambda s: repeat(handoff), steps=500, config=config, progress=False)
+    train(RFDLoss(rfd, copy.deepcopy(vla), time_sampler="uniform"), rfd_batch, steps=200, config=config, progress=False)
 
     for o_minus, p, sign in ((-1.0, 1.0, 1.0), (1.0, -1.0, -1.0)):
         obs, prefix = torch.tensor([[o_minus]]), torch.tensor([[[p]]]).view(1, 1, 1, 1)

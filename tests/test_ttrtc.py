@@ -33,7 +33,7 @@ def batch(B=5, d=(0, 1, 3, 5, 2), pad=True, seed=1):
         {
             keys.OBS_MINUS: torch.randn(B, 3, generator=g),
             keys.DELAY: torch.tensor(d),
-            keys.ACTION_CHUNK: torch.randn(B, H, A, generator=g),
+            keys.DEMO_CHUNK: torch.randn(B, H, A, generator=g),
             keys.FLOW_NOISE: torch.randn(B, H, A, generator=g),
             keys.FLOW_TIME: torch.rand(B, generator=g),
         },
@@ -43,7 +43,7 @@ def batch(B=5, d=(0, 1, 3, 5, 2), pad=True, seed=1):
         is_pad = torch.zeros(B, H, dtype=torch.bool)
         is_pad[1, 4:] = True
         is_pad[3, 5:] = True  # overlaps nothing of row 3 (d = 5 covers 0:5)
-        td[keys.ACTION_IS_PAD] = is_pad
+        td[keys.DEMO_IS_PAD] = is_pad
     return td
 
 
@@ -52,13 +52,13 @@ def reference_loss(policy, td):
     total, count = 0.0, 0
     for b in range(td.shape[0]):
         d = int(td[keys.DELAY][b])
-        chunk = policy.normalize_action(td[keys.ACTION_CHUNK][b])
+        chunk = policy.normalize_action(td[keys.DEMO_CHUNK][b])
         eps, tau = td[keys.FLOW_NOISE][b], float(td[keys.FLOW_TIME][b])
         z = torch.cat([chunk[:d], tau * eps[d:] + (1 - tau) * chunk[d:]])
         times = torch.tensor([[0.0] * d + [tau] * (H - d)])
         v = policy.velocity(z[None], times, policy.encode(td[keys.OBS_MINUS][b : b + 1]))[0]
         err = (v - (eps - chunk)).pow(2).mean(-1)
-        pad = td.get(keys.ACTION_IS_PAD, torch.zeros(td.shape[0], H, dtype=torch.bool))[b]
+        pad = td.get(keys.DEMO_IS_PAD, torch.zeros(td.shape[0], H, dtype=torch.bool))[b]
         for i in range(d, H):
             if not pad[i]:
                 total, count = total + err[i], count + 1
@@ -87,7 +87,7 @@ def test_network_sees_clean_prefix_at_time_zero():
     policy.velocity = spy
     td = batch()
     TTRTCLoss(policy)(td)
-    chunk = policy.normalize_action(td[keys.ACTION_CHUNK])
+    chunk = policy.normalize_action(td[keys.DEMO_CHUNK])
     for b, d in enumerate(td[keys.DELAY].tolist()):
         assert bool((seen["z"][b, :d] == chunk[b, :d]).all())
         assert bool((seen["tau"][b, :d] == 0).all()) and bool((seen["tau"][b, d:] == td[keys.FLOW_TIME][b]).all())
@@ -107,8 +107,12 @@ def test_zero_delay_is_flow_matching():
     policy = make_policy()
     td = batch(d=(0, 0, 0, 0, 0))
     fm = FlowMatchingLoss(policy)
-    fm.set_keys(observation=keys.OBS_MINUS)
-    torch.testing.assert_close(TTRTCLoss(policy)(td)["loss_ttrtc"], fm(td)["loss_flow"], rtol=1e-6, atol=1e-7)
+    # At d = 0, o- = o+ and B_D starts at o+'s time: the base loss, pointed at these keys, agrees.
+    fm.set_keys(observation=keys.OBS_MINUS, action_chunk=keys.DEMO_CHUNK, action_is_pad=keys.DEMO_IS_PAD)
+    torch.testing.assert_close(TTRTCLoss(policy)(td)["loss_ttrtc"], fm(td.exclude(keys.DELAY))["loss_flow"],
+                               rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="delay"):  # a batch with delays stays a handoff batch
+        fm(td)
 
 
 def test_delay_distribution_is_used_only_without_delay_key():
@@ -165,7 +169,7 @@ def test_brief_fit_learns_prefix_conditioned_modes(one_thread):
     def batches(step):
         idx = torch.randint(0, 4096, (256,), generator=g)
         ex = data[idx]
-        return TensorDict({keys.OBS_MINUS: ex[keys.OBSERVATION], keys.ACTION_CHUNK: ex[keys.ACTION_CHUNK],
+        return TensorDict({keys.OBS_MINUS: ex[keys.OBSERVATION], keys.DEMO_CHUNK: ex[keys.ACTION_CHUNK],
                            keys.DELAY: delays.sample((256,), generator=g)}, [256])
 
     hist = train(TTRTCLoss(policy, time_sampler="uniform"), batches, steps=400,
@@ -178,3 +182,20 @@ def test_brief_fit_learns_prefix_conditioned_modes(one_thread):
     out = TTRTCProposer(policy, num_samples=4, generator=torch.Generator().manual_seed(3))(td)[keys.PROPOSALS]
     agree = (mode_of(out[..., d:, :]) == test["mode"].unsqueeze(-1)).float().mean()
     assert agree > 0.9, (float(agree), hist)
+
+
+def test_reads_demonstrated_chunk_of_a_sampled_handoff_batch():
+    """On a HandoffSampler batch the loss reads B_D = a_{t-d:t-d+H} at DEMO_CHUNK with o- (the reference's inputs)."""
+    from rfd_torchrl.data.demos import Demonstrations
+    from rfd_torchrl.data.handoff import HandoffSampler
+
+    g = torch.Generator().manual_seed(0)
+    eps = [TensorDict({"observation": torch.randn(n, 3, generator=g), "action": torch.randn(n, A, generator=g)}, [n])
+           for n in (5, 7)]
+    td = HandoffSampler(Demonstrations.from_episodes(eps), horizon=H, delays=DelayDistribution.uniform(4),
+                        batch_size=32, seed=0).sample()
+    td[keys.FLOW_NOISE] = torch.randn(32, H, A, generator=g)
+    td[keys.FLOW_TIME] = torch.rand(32, generator=g)
+    assert td[keys.DEMO_IS_PAD].any()  # some chunks run past their episode's end
+    policy = make_policy()
+    torch.testing.assert_close(TTRTCLoss(policy)(td)["loss_ttrtc"], reference_loss(policy, td), rtol=1e-5, atol=1e-6)

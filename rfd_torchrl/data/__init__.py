@@ -1,6 +1,6 @@
-"""Data: demonstrations (memmap replay buffer), handoff tuples, teacher banks, toy data."""
+"""Data: demonstrations (memmap replay buffer), handoff tuples and base-policy batches, teacher banks, toy data."""
 from .demos import EPISODE, STEP, Demonstrations, record_demonstrations
-from .handoff import HandoffSampler
+from .handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer
 from .teacher_bank import TeacherBank, teacher_fingerprint
 from .toy import mode_of, two_mode_chunks
 
@@ -10,6 +10,10 @@ __all__ = [
     "Demonstrations",
     "record_demonstrations",
     "HandoffSampler",
+    "HandoffIndexSampler",
+    "HandoffWindowTransform",
+    "make_handoff_buffer",
+    "BaseBatchSampler",
     "TeacherBank",
     "teacher_fingerprint",
     "two_mode_chunks",

@@ -68,9 +68,10 @@ def _make_generator(seed: int | None, generator: torch.Generator | None) -> torc
     return torch.Generator().manual_seed(_check_int(seed, "seed", 0))
 
 
-def _prefix_columns(d: Tensor, d_max: int) -> Tensor:
-    """Window columns ``1 + min(i, d - 1)`` of ``P[i]``, ``i < d_max`` ``[B, d_max]`` (column 0 for ``d = 0``)."""
-    return 1 + torch.minimum(torch.arange(d_max), (d - 1)[:, None])
+def _prefix_from_window(actions: Tensor, d: Tensor, d_max: int) -> Tensor:
+    """``P[i] = window[1 + min(i, d - 1)]``, ``i < d_max``, from window actions ``[B, >= H + 1, A]`` (column 0 at d = 0)."""
+    columns = 1 + torch.minimum(torch.arange(d_max, device=d.device), (d - 1)[:, None])
+    return torch.gather(actions, 1, columns[..., None].expand(-1, -1, actions.shape[-1]))
 
 
 class HandoffIndexSampler(Sampler):
@@ -214,7 +215,9 @@ class HandoffWindowTransform(Transform):
     and needs a window of ``T >= H`` steps of every entry, while a handoff batch needs one
     chunk per example at a random start; the window above holds exactly those ``H``
     clamped indices, with the same convention (repeat the last in-episode action, flag
-    it in the padding mask). ``tests/test_handoff_data.py`` checks the two agree.
+    it in the padding mask). Chunking gathered ``H``-step windows with it gave 0.08-0.18x
+    the batches/s of :class:`HandoffSampler` for the chunk alone (7-d observations;
+    ``benchmarks/bench_handoff.py``); ``tests/test_handoff_data.py`` checks the two agree.
 
     Keyword Args:
         horizon: ``H``. d_max: width of :data:`~rfd_torchrl.keys.PREFIX`.
@@ -248,8 +251,7 @@ class HandoffWindowTransform(Transform):
         step = tensordict.get(STEP)
         d = step[:, H + 1] - step[:, 1]
         actions = tensordict.get(self.action_key)
-        columns = _prefix_columns(d, self.d_max)
-        prefix = torch.gather(actions, 1, columns[..., None].expand(-1, -1, actions.shape[-1]))
+        prefix = _prefix_from_window(actions, d, self.d_max)
         obs = tensordict.get(self.obs_key)
         return TensorDict(
             {
@@ -258,7 +260,7 @@ class HandoffWindowTransform(Transform):
                 keys.PREFIX: prefix,
                 keys.DELAY: d,
                 keys.DEMO_CHUNK: actions[:, 1 : H + 1],
-                keys.DEMO_IS_PAD: step[:, 1 : H + 1] != step[:, 1:2] + torch.arange(H),
+                keys.DEMO_IS_PAD: step[:, 1 : H + 1] != step[:, 1:2] + torch.arange(H, device=step.device),
                 EPISODE: tensordict.get(EPISODE)[:, 1],
                 STEP: step[:, H + 1],
             },
@@ -317,9 +319,11 @@ class HandoffSampler:
     ``*obs`` is the shape of the stored observation (a sub-tensordict works too). The
     sampler gathers only these entries from the stored tensors (two observation rows and
     ``H + 1`` action rows per example; memmap pages are read on demand). It is the
-    default route because it is the faster one: ``benchmarks/bench_handoff.py`` measured
-    it at 1.6x the batches/s of :func:`make_handoff_buffer` (the replay-buffer route
-    gathers every selected entry over the whole window), for the same batches.
+    default route because it is never slower: ``python benchmarks/bench_handoff.py``
+    measured the replay-buffer route (:func:`make_handoff_buffer`, same batches) at
+    0.69-1.06x its batches/s with the main job's 7-d observations (RAM and memmap, 1 and
+    2 threads) and at 0.03x with ``3 x 64 x 64`` camera images, since a replay buffer's
+    storage gathers every stored entry over the whole ``H + 2`` window.
 
     Args:
         demos: the demonstration set.
@@ -369,9 +373,9 @@ class HandoffSampler:
     ):
         if not isinstance(demos, Demonstrations):
             raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
-        self.index = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=delays, seed=seed,
-                                         generator=generator)
-        self.horizon, self.d_max, self.delays = self.index.horizon, self.index.d_max, delays
+        self.index_sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=delays,
+                                                 seed=seed, generator=generator)
+        self.horizon, self.d_max, self.delays = self.index_sampler.horizon, self.index_sampler.d_max, delays
         self.batch_size = _check_int(batch_size, "batch_size", 1)
         if s is not None:
             s = _check_int(s, "s", 1)
@@ -389,18 +393,18 @@ class HandoffSampler:
     @property
     def generator(self) -> torch.Generator:
         """The generator of every draw."""
-        return self.index.generator
+        return self.index_sampler.generator
 
     @property
     def num_valid(self) -> Tensor:
         """``N_d`` for ``d = 0..d_max`` ``[d_max + 1]``."""
-        return self.index.num_valid
+        return self.index_sampler.num_valid
 
     # -- sampling ---------------------------------------------------------------------
     def sample(self, batch_size: int | None = None) -> TensorDict:
         """Draws a batch of handoff tuples under the sampling law in the class docstring."""
         n = self.batch_size if batch_size is None else _check_int(batch_size, "batch_size", 1)
-        return self._gather(*self.index.draw(n))
+        return self._gather(*self.index_sampler.draw(n))
 
     def __iter__(self) -> Iterator[TensorDict]:
         """Endless stream of :meth:`sample` batches."""
@@ -418,7 +422,7 @@ class HandoffSampler:
             >>> [x.tolist() for x in sampler.valid_pairs(1)]
             [[0, 0], [1, 2]]
         """
-        return self.index.valid_pairs(d)
+        return self.index_sampler.valid_pairs(d)
 
     def all_handoffs(self, d: int, *, batch_size: int | None = None) -> Iterator[TensorDict]:
         """Iterates over every valid handoff for delay ``d`` (order of :meth:`valid_pairs`) in batches.
@@ -455,7 +459,8 @@ class HandoffSampler:
         d = d.expand_as(t).clone() if d.dim() == 0 else d.reshape(-1)
         if not (episode.shape == t.shape == d.shape):
             raise ValueError(
-                f"episode, t and d must have the same length, got {tuple(episode.shape)}, {tuple(t.shape)}, {tuple(d.shape)}"
+                f"episode, t and d must have the same length, got {tuple(episode.shape)}, {tuple(t.shape)}, "
+                f"{tuple(d.shape)}"
             )
         num_episodes = self.demos.num_episodes
         if ((episode < 0) | (episode >= num_episodes)).any():
@@ -472,11 +477,11 @@ class HandoffSampler:
 
     def _gather(self, e: Tensor, t: Tensor, d: Tensor) -> TensorDict:
         n, H = e.numel(), self.horizon
-        window = self.index.window(e, t, d)  # [n, H + 2]: a_{before}, o-/B_D, o+
+        window = self.index_sampler.window(e, t, d)  # [n, H + 2]: a_{before}, o-/B_D, o+
         last = (self.demos.starts[e] + self.demos.lengths[e] - 1)[:, None]
         actions = self.demos.actions
         acts = actions.index_select(0, window[:, : H + 1].flatten()).view(n, H + 1, actions.shape[-1])
-        prefix = torch.gather(acts, 1, _prefix_columns(d, self.d_max)[..., None].expand(-1, -1, acts.shape[-1]))
+        prefix = _prefix_from_window(acts, d, self.d_max)
         obs = self.demos.data.get(self.obs_key)
         out = TensorDict(
             {

@@ -7,7 +7,8 @@ onto ``eps - B`` (method.md, conventions; SmolVLA's objective):
     L = E[ || v(z, tau | o) - (eps - B) ||^2 ]   (mean over valid positions and actions)
 
 Positions flagged in ``action_is_pad`` (a chunk running past its episode's end) are
-excluded from the mean.
+excluded from the mean. The chunk must start at the observation's time: the loss
+refuses handoff tuples, whose demonstrated chunk starts at ``t - d``.
 """
 from __future__ import annotations
 
@@ -17,11 +18,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.objectives import LossModule
 
 from .. import keys
 from ..flow import TimeSampler, interpolate, make_time_sampler, velocity_target
 from ..models.interface import FlowPolicy
+from .common import KeyedLoss, find_handoff_entry, normalized_chunk
 
 __all__ = ["FlowMatchingLoss", "masked_mean", "draw_noise_and_time"]
 
@@ -63,15 +64,24 @@ def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
     return (values * valid).sum() / valid.sum().clamp_min(1.0)
 
 
-class FlowMatchingLoss(LossModule):
+class FlowMatchingLoss(KeyedLoss):
     """Flow-matching loss of a :class:`~rfd_torchrl.models.FlowPolicy` on demonstrated chunks.
 
-    Reads the observation, the chunk ``[*B, H, A]`` in physical units (normalised with
-    the policy's action statistics) and, when present, ``action_is_pad`` ``[*B, H]``.
-    Fixed ``flow_noise`` ``[*B, H, A]`` and ``flow_time`` ``[*B]`` entries are used when
-    the input holds them (reproducible evaluation, tests); otherwise they are drawn,
-    the times from ``time_sampler`` (SmolVLA's ``Beta(1.5, 1) * 0.999 + 0.001`` by
-    default, or ``"uniform"``).
+    Reads the observation ``o_t``, the chunk ``B = a_{t:t+H}`` ``[*B, H, A]`` that starts
+    at the observation's own time, in physical units (normalised with the policy's
+    action statistics) and, when present, ``action_is_pad`` ``[*B, H]``. Fixed
+    ``flow_noise`` ``[*B, H, A]`` and ``flow_time`` ``[*B]`` entries are used when the
+    input holds them (reproducible evaluation, tests); otherwise they are drawn, the
+    times from ``time_sampler`` (SmolVLA's ``Beta(1.5, 1) * 0.999 + 0.001`` by default,
+    or ``"uniform"``). Base-policy batches come from
+    :class:`~rfd_torchrl.data.BaseBatchSampler`.
+
+    A handoff batch (any entry under :data:`~rfd_torchrl.keys.HANDOFF` that is not one
+    of this loss's own keys, e.g. :data:`~rfd_torchrl.keys.DELAY`) is refused with a
+    ``ValueError``: its demonstrated chunk starts at ``t - d``, so pairing it with any
+    observation but ``o-`` trains on misaligned pairs; prefix-conditioned students use
+    :class:`~rfd_torchrl.objectives.TTRTCLoss`, :class:`~rfd_torchrl.objectives.TeacherSampleLoss`
+    or :class:`~rfd_torchrl.objectives.RFDLoss`.
 
     Returns a tensordict with no batch dimension holding ``loss_flow``.
 
@@ -84,8 +94,8 @@ class FlowMatchingLoss(LossModule):
         >>> loss_fn = FlowMatchingLoss(policy)
         >>> td = TensorDict({"observation": torch.randn(8, 3),
         ...                  ("vla_action", "chunk"): torch.randn(8, 4, 2)}, batch_size=[8])
-        >>> loss_fn(td)["loss_flow"].shape
-        torch.Size([])
+        >>> loss_fn(td)["loss_flow"].shape, loss_fn.out_keys
+        (torch.Size([]), ['loss_flow'])
         >>> loss_fn.set_keys(observation="state")
         >>> loss_fn.tensor_keys.observation
         'state'
@@ -111,6 +121,7 @@ class FlowMatchingLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    out_keys = ["loss_flow"]
 
     def __init__(self, policy: FlowPolicy, *, time_sampler: str | TimeSampler = "beta"):
         super().__init__()
@@ -119,32 +130,22 @@ class FlowMatchingLoss(LossModule):
         self.policy = policy
         self.time_sampler = make_time_sampler(time_sampler)
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        k = self.tensor_keys
-        return [k.observation, k.action_chunk, k.action_is_pad, k.noise, k.flow_time]
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
     def draw_noise_and_time(self, tensordict: TensorDictBase, chunk: Tensor) -> tuple[Tensor, Tensor]:
         """Returns ``(eps, tau)``: the input's fixed entries when present, fresh draws otherwise."""
-        return draw_noise_and_time(tensordict, chunk, self.tensor_keys.noise, self.tensor_keys.flow_time, self.time_sampler)
-
-    def normalized_chunk(self, tensordict: TensorDictBase) -> Tensor:
-        """The input chunk in the policy's normalised action space, shape-checked ``[..., H, A]``."""
-        policy = self.policy
-        chunk = policy.normalize_action(tensordict.get(self.tensor_keys.action_chunk))
-        if chunk.shape[-2:] != (policy.horizon, policy.action_dim):
-            raise ValueError(
-                f"chunk at {self.tensor_keys.action_chunk!r} has shape {tuple(chunk.shape)}, "
-                f"expected [..., H={policy.horizon}, A={policy.action_dim}]"
-            )
-        return chunk
+        k = self.tensor_keys
+        return draw_noise_and_time(tensordict, chunk, k.noise, k.flow_time, self.time_sampler)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        found = find_handoff_entry(tensordict, keys.HANDOFF, self.in_keys)
+        if found is not None:
+            raise ValueError(
+                f"FlowMatchingLoss got a handoff batch (entry {found!r}): a handoff tuple's demonstrated chunk "
+                f"{keys.DEMO_CHUNK!r} starts at t - d (o-'s time), so base flow matching on it would train on "
+                "misaligned pairs. Use TTRTCLoss (or TeacherSampleLoss / RFDLoss) for handoff batches, and "
+                "rfd_torchrl.data.BaseBatchSampler for base-policy batches (o_t, a_{t:t+H})."
+            )
         policy = self.policy
-        chunk = self.normalized_chunk(tensordict)
+        chunk = normalized_chunk(policy, tensordict.get(self.tensor_keys.action_chunk), self.tensor_keys.action_chunk)
         noise, tau = self.draw_noise_and_time(tensordict, chunk)
         z = interpolate(chunk, noise, tau)
         tau_per_position = tau.unsqueeze(-1).expand(chunk.shape[:-1])

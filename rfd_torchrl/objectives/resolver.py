@@ -14,10 +14,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.objectives import LossModule
 
 from .. import keys
 from ..modules.resolver import Resolver, gaussian_log_density
+from .common import KeyedLoss
 
 __all__ = ["ResolverLoss", "segment_moments", "resolver_nll"]
 
@@ -53,12 +53,12 @@ def resolver_nll(loc: Tensor, log_scale: Tensor, samples: Tensor) -> Tensor:
     return -(gaussian_log_density(samples, loc, log_scale) / n_coord).mean()
 
 
-class ResolverLoss(LossModule):
+class ResolverLoss(KeyedLoss):
     """Smooth-L1 regression of the resolver's ``(mu, log sigma)`` onto empirical VLA moments.
 
     ``loss_loc = SmoothL1(mu, mu_hat)``, ``loss_log_scale = SmoothL1(log sigma, log sigma_hat)``.
-    Reads ``obs_plus`` and the targets ``("resolver_target", "loc"/"scale")``; keys
-    renamable with :meth:`set_keys`.
+    Reads ``obs_plus`` and the targets ``("resolver_target", "loc"/"scale")`` (its
+    ``in_keys``; renamable with :meth:`set_keys`) and returns ``out_keys``.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -66,8 +66,8 @@ class ResolverLoss(LossModule):
         >>> loss_fn = ResolverLoss(Resolver(vla, segment=4, hidden=(32,)))
         >>> td = TensorDict({keys.OBS_PLUS: torch.randn(5, 3), keys.RESOLVER_TARGET_LOC: torch.zeros(5, 4, 2),
         ...                  keys.RESOLVER_TARGET_SCALE: torch.ones(5, 4, 2)}, batch_size=[5])
-        >>> sorted(loss_fn(td).keys())
-        ['loss_loc', 'loss_log_scale']
+        >>> sorted(loss_fn(td).keys()), loss_fn.in_keys[0]
+        (['loss_loc', 'loss_log_scale'], ('handoff', 'obs_plus'))
     """
 
     @dataclass
@@ -86,6 +86,7 @@ class ResolverLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    out_keys = ["loss_loc", "loss_log_scale"]
 
     def __init__(self, resolver: Resolver, *, beta: float = 1.0):
         super().__init__()
@@ -95,9 +96,6 @@ class ResolverLoss(LossModule):
             raise ValueError(f"Smooth-L1 beta must be > 0, got {beta}")
         self.resolver = resolver
         self.beta = float(beta)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys

@@ -21,12 +21,12 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.objectives import LossModule
 
 from .. import keys
 from ..flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
 from ..models.interface import FlowPolicy
 from ..modules.sampler import sample_chunks
+from .common import KeyedLoss, normalized_chunk
 from .flow_matching import draw_noise_and_time, masked_mean
 
 __all__ = ["RFDLoss", "freeze", "check_compatible"]
@@ -72,7 +72,7 @@ def check_compatible(student: FlowPolicy, teacher: FlowPolicy) -> None:
         )
 
 
-class RFDLoss(LossModule):
+class RFDLoss(KeyedLoss):
     """The RFD objective: a prefix-conditioned student regresses the frozen VLA's field at ``o+``.
 
     Input tensordict (keys renamable with :meth:`set_keys`):
@@ -113,9 +113,10 @@ class RFDLoss(LossModule):
             prefix: committed prefix ``P`` ``[*B, D, A]`` (physical units).
             delay: delay per example ``[*B]``.
             teacher_chunk: ``B_V`` ``[*B, H, A]`` (physical units; optional).
-            action_is_pad: padding of the student's positions (optional). Defaults to
-                ``("teacher", "action_is_pad")``: a demonstration's ``action_is_pad``
-                describes the demonstrated chunk, not the teacher's, and is not applied.
+            action_is_pad: padding of the student's positions ``[*B, H]`` (optional;
+                default :data:`~rfd_torchrl.keys.TEACHER_IS_PAD`). A handoff batch's
+                :data:`~rfd_torchrl.keys.DEMO_IS_PAD` describes the demonstrated chunk,
+                which RFD does not use, and is not applied.
             noise: fixed flow noise (optional). flow_time: fixed flow time (optional).
         """
 
@@ -130,6 +131,7 @@ class RFDLoss(LossModule):
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
+    out_keys = ["loss_rfd", "teacher_target_norm"]
 
     def __init__(
         self,
@@ -153,14 +155,6 @@ class RFDLoss(LossModule):
         self.teacher.eval()
         return self
 
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        k = self.tensor_keys
-        return [k.obs_minus, k.obs_plus, k.prefix, k.delay, k.teacher_chunk, k.action_is_pad, k.noise, k.flow_time]
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
-
     def teacher_target(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
         """Returns ``(z, tau, T)``: the noised teacher chunk, its time, and ``v_VLA(z, tau | o+)``.
 
@@ -173,7 +167,7 @@ class RFDLoss(LossModule):
             if chunk is None:
                 chunk_n = sample_chunks(teacher, context, num_steps=self.teacher_num_steps)
             else:
-                chunk_n = teacher.normalize_action(chunk)
+                chunk_n = normalized_chunk(teacher, chunk, self.tensor_keys.teacher_chunk)
             noise, tau = draw_noise_and_time(tensordict, chunk_n, self.tensor_keys.noise, self.tensor_keys.flow_time,
                                              self.time_sampler)
             z = interpolate(chunk_n, noise, tau)

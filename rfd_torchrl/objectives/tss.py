@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey
 
 from .. import keys
 from ..flow import behind_prefix, shift_right
+from .common import normalized_chunk
 from .ttrtc import TTRTCLoss
 
 __all__ = ["TeacherSampleLoss"]
@@ -29,8 +30,10 @@ class TeacherSampleLoss(TTRTCLoss):
 
     Reads ``o-``, ``prefix``, ``delay``, ``teacher_chunk`` (``B_V`` from a bank at
     ``o+``) and, when present, fixed ``flow_noise`` ``[*B, H, A]`` (aligned with the
-    teacher chunk, as in RFD: it is shifted by ``d`` together with ``B_V``) and
-    ``flow_time``. Returns ``loss_tss``.
+    teacher chunk, as in RFD: it is shifted by ``d`` together with ``B_V``),
+    ``flow_time`` and the student-position padding :data:`~rfd_torchrl.keys.TEACHER_IS_PAD`.
+    A handoff batch's demonstrated chunk (:data:`~rfd_torchrl.keys.DEMO_CHUNK`) is not
+    read. Returns ``loss_tss`` and ``delay_mean``.
 
     Example:
         >>> import torch
@@ -38,42 +41,39 @@ class TeacherSampleLoss(TTRTCLoss):
         >>> student = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=6, width=16, depth=1)
         >>> td = TensorDict({keys.OBS_MINUS: torch.randn(4, 3), keys.PREFIX: torch.randn(4, 2, 2),
         ...                  keys.DELAY: torch.tensor([0, 1, 2, 2]), keys.TEACHER_CHUNK: torch.randn(4, 6, 2)}, [4])
-        >>> TeacherSampleLoss(student)(td)["loss_tss"].shape
-        torch.Size([])
+        >>> loss = TeacherSampleLoss(student)
+        >>> loss(td)["loss_tss"].shape, loss.out_keys
+        (torch.Size([]), ['loss_tss', 'delay_mean'])
     """
 
     @dataclass
-    class _AcceptedKeys(TTRTCLoss._AcceptedKeys):
+    class _AcceptedKeys:
         """Tensordict keys read by the loss.
 
         Attributes:
             observation: ``o-``. delay: ``d`` ``[*B]``. prefix: ``P`` ``[*B, D, A]``.
             teacher_chunk: ``B_V`` ``[*B, H, A]``.
-            action_chunk: where the assembled chunk ``[P; B_V[0:H-d]]`` is written internally.
-            action_is_pad: padding of the student's positions (default: the teacher's, absent).
+            action_is_pad: padding of the student's positions (default
+                :data:`~rfd_torchrl.keys.TEACHER_IS_PAD`, normally absent).
             noise, flow_time: fixed draws (optional).
         """
 
+        observation: NestedKey = keys.OBS_MINUS
+        delay: NestedKey = keys.DELAY
         prefix: NestedKey = keys.PREFIX
         teacher_chunk: NestedKey = keys.TEACHER_CHUNK
         action_is_pad: NestedKey = keys.TEACHER_IS_PAD
+        noise: NestedKey = keys.FLOW_NOISE
+        flow_time: NestedKey = keys.FLOW_TIME
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-
-    @property
-    def in_keys(self) -> list[NestedKey]:
-        k = self.tensor_keys
-        return [k.observation, k.delay, k.prefix, k.teacher_chunk, k.action_is_pad, k.noise, k.flow_time]
+    out_keys = ["loss_tss", "delay_mean"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
-        d = tensordict.get(k.delay)
-        chunk, _ = behind_prefix(tensordict.get(k.teacher_chunk), tensordict.get(k.prefix), d)
-        inner = tensordict.copy()
-        inner.set(k.action_chunk, chunk)
+        teacher = normalized_chunk(self.policy, tensordict.get(k.teacher_chunk), k.teacher_chunk)
+        d = self._delay(tensordict, teacher.shape[:-2], teacher.device)
+        chunk, _ = behind_prefix(teacher, self.policy.normalize_action(tensordict.get(k.prefix)), d)
         noise = tensordict.get(k.noise, None)
-        if noise is not None:
-            inner.set(k.noise, shift_right(noise, d))
-        out = super().forward(inner)
-        return TensorDict({"loss_tss": out["loss_ttrtc"], "delay_mean": out["delay_mean"]}, batch_size=[])
+        return self.prefix_conditioned_loss(tensordict, chunk, d, None if noise is None else shift_right(noise, d))

@@ -4,7 +4,8 @@ Each function takes demonstrations, a policy (any :class:`~rfd_torchrl.models.Fl
 and plain settings, and returns the trained module; the recipes wrap them in cached
 stages (:mod:`rfd_torchrl.pipeline.store`). The data flow follows the paper's method
 section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``
-(:class:`~rfd_torchrl.data.handoff.BaseBatchSampler`); TT-RTC, TSS and RFD students start from a copy of it and train on handoff tuples with delays
+(:class:`~rfd_torchrl.data.handoff.BaseBatchSampler`); TT-RTC, TSS and RFD students
+start from a copy of it and train on handoff tuples with delays
 drawn per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
 """
 from __future__ import annotations
