@@ -66,9 +66,9 @@ def main() -> None:
                           keys.PREFIX: torch.randn(1, D, A), keys.DELAY: torch.tensor([D])}, [1])
 
     # 1. Resolution versus proposal.
-    resolver = Resolver(vla, segment=S).eval()
+    resolver = Resolver(vla, s=S).eval()
     p1, p32 = RFDProposer(student, num_samples=1), RFDProposer(student, num_samples=32)
-    actor = ProposeResolveActor(p32, resolver, segment=S)
+    actor = ProposeResolveActor(p32, resolver, s=S)
     proposed = p32(handoff.copy())
     with torch.no_grad():
         times = _interleaved({

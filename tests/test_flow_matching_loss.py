@@ -169,7 +169,7 @@ def test_every_loss_declares_its_in_and_out_keys():
         (TTRTCLoss(policy), handoff, ["loss_ttrtc", "delay_mean"]),
         (TeacherSampleLoss(policy), handoff, ["loss_tss", "delay_mean"]),
         (RFDLoss(policy, copy.deepcopy(policy)), handoff, ["loss_rfd", "teacher_target_norm"]),
-        (ResolverLoss(Resolver(policy, segment=3, hidden=(8,))), resolver_td, ["loss_loc", "loss_log_scale"]),
+        (ResolverLoss(Resolver(policy, s=3, hidden=(8,))), resolver_td, ["loss_loc", "loss_log_scale"]),
     ]
     for loss_fn, td, out in cases:
         assert loss_fn.out_keys == out, type(loss_fn).__name__

@@ -21,9 +21,9 @@ def _vla(horizon=4, action_dim=2, obs_dim=3):
     return MixerFlowPolicy(obs_dim=obs_dim, action_dim=action_dim, horizon=horizon, width=16, depth=1)
 
 
-def _fixed_resolver(vla, loc, scale, segment=1):
+def _fixed_resolver(vla, loc, scale, s=1):
     """A resolver whose Gaussian is the given constant (zeroed trunk, biases set)."""
-    resolver = Resolver(vla, segment=segment, hidden=(8,))
+    resolver = Resolver(vla, s=s, hidden=(8,))
     with torch.no_grad():
         for p in resolver.head.parameters():
             p.zero_()
@@ -77,7 +77,7 @@ def test_appendix_multimodal_example():
     vla = _vla(horizon=1)
     resolver = _fixed_resolver(vla, [0.0, 1.0], [math.sqrt(1 + eta**2), eta])
     cands = torch.tensor([[-1.0, 1.0], [1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]]).view(4, 1, 2)
-    td = ProposeResolveActor(_fixed_proposer(cands), resolver, segment=1)(_handoff())
+    td = ProposeResolveActor(_fixed_proposer(cands), resolver, s=1)(_handoff())
     scores = td[keys.RESOLVER_SCORES][0]
     assert int(td[keys.RESOLVER_INDEX][0]) in (0, 1)
     assert min(scores[0], scores[1]) > max(scores[2], scores[3])
@@ -85,7 +85,7 @@ def test_appendix_multimodal_example():
     torch.testing.assert_close(scores[0] - scores[2], torch.tensor(2 / eta**2), rtol=1e-4, atol=0)
     # Adding the mean (0, 1) as a candidate: it ranks first (the limitation the paper states).
     cands5 = torch.cat([cands, torch.tensor([0.0, 1.0]).view(1, 1, 2)])
-    td5 = ProposeResolveActor(_fixed_proposer(cands5), resolver, segment=1)(_handoff())
+    td5 = ProposeResolveActor(_fixed_proposer(cands5), resolver, s=1)(_handoff())
     assert int(td5[keys.RESOLVER_INDEX][0]) == 4
 
 
@@ -93,13 +93,13 @@ def test_segments_start_at_the_delay():
     # The executed continuation is B~[d:d+s]; a candidate that fits the Gaussian only
     # at positions d:d+s must win, per example delay.
     vla = _vla(horizon=6, action_dim=1)
-    resolver = _fixed_resolver(vla, torch.zeros(2), torch.full((2,), 0.1), segment=2)
+    resolver = _fixed_resolver(vla, torch.zeros(2), torch.full((2,), 0.1), s=2)
     good_at_2 = torch.tensor([5.0, 5.0, 0.0, 0.0, 5.0, 5.0]).view(1, 6, 1)
     good_at_0 = torch.tensor([0.0, 0.0, 5.0, 5.0, 5.0, 5.0]).view(1, 6, 1)
     cands = torch.cat([good_at_0, good_at_2])
     td = _handoff(2)
     td[keys.DELAY] = torch.tensor([0, 2])
-    ProposeResolveActor(_fixed_proposer(cands), resolver, segment=2)(td)
+    ProposeResolveActor(_fixed_proposer(cands), resolver, s=2)(td)
     assert td[keys.RESOLVER_INDEX].tolist() == [0, 1]
     assert torch.equal(td[keys.ACTION_CHUNK][1], good_at_2[0])
 
@@ -108,32 +108,32 @@ def test_non_finite_proposals_are_never_selected_and_all_bad_raises():
     vla = _vla(horizon=1, action_dim=2)
     resolver = _fixed_resolver(vla, [0.0, 0.0], [1.0, 1.0])
     cands = torch.tensor([[0.0, float("nan")], [3.0, 3.0], [0.0, float("inf")]]).view(3, 1, 2)
-    td = ProposeResolveActor(_fixed_proposer(cands), resolver, segment=1)(_handoff())
+    td = ProposeResolveActor(_fixed_proposer(cands), resolver, s=1)(_handoff())
     assert int(td[keys.RESOLVER_INDEX][0]) == 1
     assert torch.isfinite(td[keys.ACTION_CHUNK]).all()
     bad = torch.full((2, 1, 2), float("nan"))
     with pytest.raises(RuntimeError, match="non-finite"):
-        ProposeResolveActor(_fixed_proposer(bad), resolver, segment=1)(_handoff())
+        ProposeResolveActor(_fixed_proposer(bad), resolver, s=1)(_handoff())
     with pytest.raises(RuntimeError, match="non-finite"):
         select_proposals(torch.full((1, 1, 2, 1), float("nan")), torch.zeros(1, 1))
 
 
 def test_k1_bypasses_the_resolver_and_features_are_computed_once():
     vla = _vla(horizon=4)
-    resolver = Resolver(vla, segment=2, hidden=(8,))
+    resolver = Resolver(vla, s=2, hidden=(8,))
     calls = []
     original = vla.encode
     vla.encode = lambda o: calls.append(o.shape) or original(o)
     one = torch.randn(1, 4, 2)
-    td = ProposeResolveActor(_fixed_proposer(one), resolver, segment=2)(_handoff(3))
+    td = ProposeResolveActor(_fixed_proposer(one), resolver, s=2)(_handoff(3))
     assert calls == [] and torch.equal(td[keys.ACTION_CHUNK][0], one[0])
     many = torch.randn(8, 4, 2)
-    ProposeResolveActor(_fixed_proposer(many), resolver, segment=2)(_handoff(3))
+    ProposeResolveActor(_fixed_proposer(many), resolver, s=2)(_handoff(3))
     assert calls == [torch.Size([3, 3])]  # one encode of o+ for all 8 candidates
     with pytest.raises(ValueError, match="no resolver"):
-        ProposeResolveActor(_fixed_proposer(many), None, segment=2)(_handoff(3))
-    with pytest.raises(ValueError, match="segment"):
-        ProposeResolveActor(_fixed_proposer(many), resolver, segment=3)
+        ProposeResolveActor(_fixed_proposer(many), None, s=2)(_handoff(3))
+    with pytest.raises(ValueError, match="s=3"):
+        ProposeResolveActor(_fixed_proposer(many), resolver, s=3)
 
 
 def test_resolver_learns_observation_dependent_moments():
@@ -141,7 +141,7 @@ def test_resolver_learns_observation_dependent_moments():
     # the validation NLL approaches the exact-moment NLL of Gaussian samples.
     torch.manual_seed(0)
     vla = _vla(horizon=4, obs_dim=2)
-    resolver = Resolver.with_observation_encoder(vla, 2, segment=2, width=32, hidden=(64, 64))
+    resolver = Resolver.with_observation_encoder(vla, 2, s=2, width=32, hidden=(64, 64))
     g = torch.Generator().manual_seed(0)
 
     def targets(obs):

@@ -333,7 +333,7 @@ def test_closed_loop_rtc_from_reset():
     env = _delayed_env(d, s=s, H=H, n=8)
     rtc = RTCProposer(policy, RTCConfig(s=s), num_samples=1, generator=torch.Generator().manual_seed(1))
     naive = NaiveAsyncProposer(policy, num_samples=1, generator=torch.Generator().manual_seed(1))
-    actor = ProposeResolveActor(rtc, None, segment=s)
+    actor = ProposeResolveActor(rtc, None, s=s)
     inputs = []
 
     def recording_actor(td):

@@ -95,7 +95,7 @@ class ProposeResolveActor(KeyedModule):
     Args:
         proposer: a module writing ``proposals_key``.
         resolver: the trained resolver (``None`` executes proposal 0; ``K`` must be 1).
-        segment: ``s``, the number of actions executed from position ``d``.
+        s: the number of actions executed from position ``d``.
         tensor_keys: an :class:`ActorKeys` (or rename later with ``set_keys``).
 
     Example:
@@ -103,10 +103,10 @@ class ProposeResolveActor(KeyedModule):
         >>> from tensordict.nn import TensorDictModule
         >>> from rfd_torchrl.models import MixerFlowPolicy
         >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
-        >>> resolver = Resolver(vla, segment=4, hidden=(16,))
+        >>> resolver = Resolver(vla, s=4, hidden=(16,))
         >>> fake = TensorDictModule(lambda o: torch.randn(*o.shape[:-1], 6, 8, 2),
         ...                         in_keys=[("handoff", "obs_minus")], out_keys=[("proposals", "chunks")])
-        >>> actor = ProposeResolveActor(fake, resolver, segment=4)
+        >>> actor = ProposeResolveActor(fake, resolver, s=4)
         >>> td = TensorDict({("handoff", "obs_minus"): torch.randn(3, 3), ("handoff", "obs_plus"): torch.randn(3, 3),
         ...                  ("handoff", "delay"): torch.tensor([0, 2, 4])}, batch_size=[3])
         >>> actor(td)["vla_action", "chunk"].shape, td["resolver", "index"].shape
@@ -118,17 +118,17 @@ class ProposeResolveActor(KeyedModule):
         proposer: TensorDictModuleBase,
         resolver: Resolver | None,
         *,
-        segment: int,
+        s: int,
         tensor_keys: ActorKeys | None = None,
     ):
         super().__init__()
-        if int(segment) != segment or segment < 1:
-            raise ValueError(f"segment s must be a positive integer, got {segment!r}")
-        if resolver is not None and resolver.segment != segment:
-            raise ValueError(f"resolver predicts segments of {resolver.segment} actions, but segment={segment}")
+        if isinstance(s, bool) or int(s) != s or s < 1:
+            raise ValueError(f"execution horizon s must be a positive integer, got {s!r}")
+        if resolver is not None and resolver.s != s:
+            raise ValueError(f"resolver predicts segments of {resolver.s} actions, but s={s}")
         self.proposer = proposer
         self.resolver = resolver
-        self.segment = int(segment)
+        self.s = int(s)
         self._init_keys(tensor_keys)
 
     default_keys = ActorKeys()
@@ -154,7 +154,7 @@ class ProposeResolveActor(KeyedModule):
                 loc = tensordict.get(self.resolver.out_keys[0])
                 log_scale = tensordict.get(self.resolver.out_keys[1])
                 d = tensordict.get(k.delay)
-                segments = self.resolver.normalize(segment_at(proposals, d, self.segment))
+                segments = self.resolver.normalize(segment_at(proposals, d, self.s))
                 scores = gaussian_log_density(torch.nan_to_num(segments, nan=0.0, posinf=0.0, neginf=0.0), loc, log_scale)
                 finite = torch.isfinite(proposals).flatten(-2).all(-1)
                 scores = scores.masked_fill(~finite, -torch.inf)

@@ -60,7 +60,7 @@ class GaussianHead(nn.Module):
     max_log_scale]`` to keep scores finite.
 
     Example:
-        >>> head = GaussianHead(feature_dim=16, segment=10, action_dim=2, hidden=(32, 32))
+        >>> head = GaussianHead(feature_dim=16, s=10, action_dim=2, hidden=(32, 32))
         >>> loc, log_scale = head(torch.randn(3, 16))
         >>> loc.shape, log_scale.shape
         (torch.Size([3, 10, 2]), torch.Size([3, 10, 2]))
@@ -69,7 +69,7 @@ class GaussianHead(nn.Module):
     def __init__(
         self,
         feature_dim: int,
-        segment: int,
+        s: int,
         action_dim: int,
         *,
         hidden: Sequence[int] = (754, 512, 256),
@@ -77,25 +77,25 @@ class GaussianHead(nn.Module):
         max_log_scale: float = 3.0,
     ):
         super().__init__()
-        for name, value in dict(feature_dim=feature_dim, segment=segment, action_dim=action_dim).items():
+        for name, value in dict(feature_dim=feature_dim, s=s, action_dim=action_dim).items():
             if int(value) != value or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if min_log_scale >= max_log_scale:
             raise ValueError(f"need min_log_scale < max_log_scale, got {min_log_scale} >= {max_log_scale}")
-        self.segment, self.action_dim = int(segment), int(action_dim)
+        self.s, self.action_dim = int(s), int(action_dim)
         layers: list[nn.Module] = []
         width = int(feature_dim)
         for h in hidden:
             layers += [nn.Linear(width, h), nn.LayerNorm(h), nn.GELU()]
             width = h
         self.trunk = nn.Sequential(*layers)
-        self.loc_head = nn.Linear(width, self.segment * self.action_dim)
-        self.log_scale_head = nn.Linear(width, self.segment * self.action_dim)
+        self.loc_head = nn.Linear(width, self.s * self.action_dim)
+        self.log_scale_head = nn.Linear(width, self.s * self.action_dim)
         self.min_log_scale, self.max_log_scale = float(min_log_scale), float(max_log_scale)
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
         h = self.trunk(features)
-        shape = (*features.shape[:-1], self.segment, self.action_dim)
+        shape = (*features.shape[:-1], self.s, self.action_dim)
         loc = self.loc_head(h).reshape(shape)
         log_scale = self.log_scale_head(h).reshape(shape).clamp(self.min_log_scale, self.max_log_scale)
         return loc, log_scale
@@ -141,7 +141,7 @@ class Resolver(KeyedModule):
         >>> from tensordict import TensorDict
         >>> from rfd_torchrl.models import MixerFlowPolicy
         >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
-        >>> resolver = Resolver(vla, segment=4, hidden=(32,))
+        >>> resolver = Resolver(vla, s=4, hidden=(32,))
         >>> td = resolver(TensorDict({("handoff", "obs_plus"): torch.randn(5, 3)}, batch_size=[5]))
         >>> td["resolver", "loc"].shape
         torch.Size([5, 4, 2])
@@ -151,7 +151,7 @@ class Resolver(KeyedModule):
         self,
         vla: FlowPolicy,
         *,
-        segment: int,
+        s: int,
         hidden: Sequence[int] = (754, 512, 256),
         encoder: nn.Module | None = None,
         feature_dim: int | None = None,
@@ -160,8 +160,8 @@ class Resolver(KeyedModule):
         super().__init__()
         if not isinstance(vla, FlowPolicy):
             raise TypeError(f"vla must implement rfd_torchrl.models.FlowPolicy, got {type(vla).__name__}")
-        if not 1 <= segment <= vla.horizon:
-            raise ValueError(f"segment s must lie in [1, H={vla.horizon}], got {segment!r}")
+        if isinstance(s, bool) or int(s) != s or not 1 <= s <= vla.horizon:
+            raise ValueError(f"execution horizon s must be an integer in [1, H={vla.horizon}], got {s!r}")
         # Kept out of the module tree: the VLA is frozen and owned elsewhere.
         object.__setattr__(self, "_vla", vla)
         self.encoder = encoder
@@ -169,10 +169,10 @@ class Resolver(KeyedModule):
             feature_dim = vla.feature_dim
         elif feature_dim is None:
             raise ValueError("feature_dim is required with a custom encoder")
-        self.head = GaussianHead(feature_dim, segment, vla.action_dim, hidden=hidden)
+        self.head = GaussianHead(feature_dim, s, vla.action_dim, hidden=hidden)
         self.register_buffer("action_loc", vla.action_loc.detach().clone())
         self.register_buffer("action_scale", vla.action_scale.detach().clone())
-        self.segment = int(segment)
+        self.s = int(s)
         self._init_keys(tensor_keys)
 
     default_keys = ResolverKeys()
@@ -183,16 +183,16 @@ class Resolver(KeyedModule):
         self.out_keys = [k.loc, k.log_scale]
 
     @classmethod
-    def with_observation_encoder(cls, vla: FlowPolicy, obs_dim: int, *, segment: int, width: int = 256, **kwargs):
+    def with_observation_encoder(cls, vla: FlowPolicy, obs_dim: int, *, s: int, width: int = 256, **kwargs):
         """A resolver on a small trainable MLP encoder of ``o+`` instead of VLA features.
 
         Example:
             >>> from rfd_torchrl.models import MixerFlowPolicy
             >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
-            >>> Resolver.with_observation_encoder(vla, 3, segment=4, width=32, hidden=(32,)).head.segment
+            >>> Resolver.with_observation_encoder(vla, 3, s=4, width=32, hidden=(32,)).head.s
             4
         """
-        return cls(vla, segment=segment, encoder=ObservationEncoder(obs_dim, width, hidden=width), feature_dim=width, **kwargs)
+        return cls(vla, s=s, encoder=ObservationEncoder(obs_dim, width, hidden=width), feature_dim=width, **kwargs)
 
     @property
     def vla(self) -> FlowPolicy:

@@ -22,7 +22,7 @@ from .common import KeyedLoss
 __all__ = ["ResolverLoss", "segment_moments", "resolver_nll"]
 
 
-def segment_moments(samples: Tensor, segment: int, *, min_scale: float = 1e-3) -> tuple[Tensor, Tensor]:
+def segment_moments(samples: Tensor, s: int, *, min_scale: float = 1e-3) -> tuple[Tensor, Tensor]:
     """Per-coordinate mean and std of chunk samples ``[*B, M, H, A]`` over positions ``0:s``.
 
     Returns ``([*B, s, A], [*B, s, A])``; the std (unbiased, ``M >= 2``) is floored at
@@ -35,7 +35,7 @@ def segment_moments(samples: Tensor, segment: int, *, min_scale: float = 1e-3) -
     """
     if samples.shape[-3] < 2:
         raise ValueError(f"need M >= 2 samples per observation for a std, got M={samples.shape[-3]}")
-    seg = samples[..., :segment, :]
+    seg = samples[..., :s, :]
     return seg.mean(-3), seg.std(-3).clamp_min(min_scale)
 
 
@@ -63,7 +63,7 @@ class ResolverLoss(KeyedLoss):
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
         >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=16, depth=1)
-        >>> loss_fn = ResolverLoss(Resolver(vla, segment=4, hidden=(32,)))
+        >>> loss_fn = ResolverLoss(Resolver(vla, s=4, hidden=(32,)))
         >>> td = TensorDict({keys.OBS_PLUS: torch.randn(5, 3), keys.RESOLVER_TARGET_LOC: torch.zeros(5, 4, 2),
         ...                  keys.RESOLVER_TARGET_SCALE: torch.ones(5, 4, 2)}, batch_size=[5])
         >>> sorted(loss_fn(td).keys()), loss_fn.in_keys[0]

@@ -102,4 +102,4 @@ def make_actor(
         raise ValueError(f"K={num_samples} proposals need a resolver (Propose-Resolve)")
     proposer = make_proposer(method, policies, num_samples=num_samples, s=s, num_steps=num_steps,
                              generator=generator)
-    return ProposeResolveActor(proposer, resolver if num_samples > 1 else None, segment=s)
+    return ProposeResolveActor(proposer, resolver if num_samples > 1 else None, s=s)

@@ -167,7 +167,7 @@ def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, bank
         policy = load_policy(task, vla)
         index = torch.load(banks.path / "resolver_index.pt", weights_only=True)
         observations = load_demonstrations(demos).data[keys.OBSERVATION][:][index]
-        resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), segment=s,
+        resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), s=s,
                                       hidden=tuple(cfg.get("hidden", (754, 512, 256))), seed=seed, progress=progress,
                                       logger=logger)
         atomic_save(path / "resolver.pt", resolver.state_dict())
@@ -178,7 +178,7 @@ def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, bank
 
 def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: Sequence[int]) -> Resolver:
     """The resolver saved by :func:`stage_resolver`, bound to the loaded VLA."""
-    resolver = Resolver(vla, segment=s, hidden=tuple(hidden))
+    resolver = Resolver(vla, s=s, hidden=tuple(hidden))
     resolver.load_state_dict(torch.load(stage.path / "resolver.pt", weights_only=True))
     return resolver.eval()
 

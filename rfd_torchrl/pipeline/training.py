@@ -170,7 +170,7 @@ def fit_resolver(
     bank: TeacherBank,
     settings: TrainSettings,
     *,
-    segment: int,
+    s: int,
     hidden=(754, 512, 256),
     validation_fraction: float = 0.1,
     seed: int = 0,
@@ -193,11 +193,11 @@ def fit_resolver(
     chunks = vla.normalize_action(bank.chunks[:].float())  # [n, M, H, A]
     if chunks.shape[1] < 2:
         raise ValueError(f"the resolver bank needs M >= 2 samples per observation, got M={chunks.shape[1]}")
-    loc, scale = segment_moments(chunks, segment)
+    loc, scale = segment_moments(chunks, s)
     perm = torch.randperm(n, generator=torch.Generator().manual_seed(seed))
     n_val = max(1, int(validation_fraction * n))
     val, tr = perm[:n_val], perm[n_val:]
-    resolver = Resolver(vla, segment=segment, hidden=hidden)
+    resolver = Resolver(vla, s=s, hidden=hidden)
     loss = ResolverLoss(resolver)
     gen = torch.Generator().manual_seed(seed + 1)
     data = TensorDict({keys.OBS_PLUS: observations, keys.RESOLVER_TARGET_LOC: loc, keys.RESOLVER_TARGET_SCALE: scale}, [n])
