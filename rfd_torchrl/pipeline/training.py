@@ -206,7 +206,7 @@ def fit_resolver(
         return data[tr[torch.randint(0, len(tr), (settings.batch_size,), generator=gen)]]
 
     best = {"val_nll": float("inf"), "state": None, "step": 0}
-    val_segments = chunks[val][..., :segment, :]
+    val_segments = chunks[val][..., :s, :]
     val_features = resolver.features(observations[val])
 
     def validate(step: int) -> None:
