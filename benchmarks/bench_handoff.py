@@ -31,6 +31,7 @@ from tensordict import TensorDict
 from torchrl.envs.transforms import ActionChunkTransform
 
 from rfd_torchrl import keys
+from timing import interleaved
 from rfd_torchrl.data.demos import Demonstrations
 from rfd_torchrl.data.handoff import HandoffSampler, make_handoff_buffer
 from rfd_torchrl.delays import DelayDistribution
@@ -66,19 +67,6 @@ def _chunk_transform_route(sampler: HandoffSampler, transform: ActionChunkTransf
     return run
 
 
-def _interleaved(fns: dict, repeats: int, warmup: int = 5) -> dict[str, list[float]]:
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return times
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=200)
@@ -101,12 +89,12 @@ def main() -> None:
                 assert (a == b).all(), "the two routes must give the same batches"
                 assert keys.DEMO_CHUNK in a.keys(include_nested=True)
             chunked = HandoffSampler(demos, horizon=H, delays=delays, batch_size=args.batch, seed=0)
-            times = _interleaved({
+            times = interleaved({
                 "HandoffSampler (direct gathers)": direct.sample,
                 "make_handoff_buffer (ReplayBuffer route)": buffer.sample,
                 "ActionChunkTransform on windows (chunk only)": _chunk_transform_route(
                     chunked, ActionChunkTransform(chunk_size=H)),
-            }, args.repeats)
+            }, args.repeats, warmup=5)
             ref = statistics.median(times["HandoffSampler (direct gathers)"])
             for route, ts in times.items():
                 med = statistics.median(ts)

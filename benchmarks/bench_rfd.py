@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDict
 
 from rfd_torchrl import keys
+from timing import interleaved
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules import ProposeResolveActor, Resolver, RFDProposer
 from rfd_torchrl.objectives import FlowMatchingLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss
@@ -35,16 +36,8 @@ def _policy() -> MixerFlowPolicy:
 
 
 def _interleaved(fns: dict, repeats: int, warmup: int = 3) -> dict[str, list[float]]:
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    times = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(1e3 * (time.perf_counter() - t0))
-    return times
+    """Milliseconds per call, measured round-robin (:func:`timing.interleaved`)."""
+    return {name: [1e3 * t for t in ts] for name, ts in interleaved(fns, repeats, warmup).items()}
 
 
 def _row(name: str, ts: list[float], ref: float) -> str:

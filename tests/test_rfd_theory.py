@@ -92,13 +92,6 @@ def _continuations(policy, o_minus, prefix, n=400, seed=0):
     return out[0, :, 1, 0]  # U = B~[d:d+s] = position 1
 
 
-@pytest.fixture
-def one_thread():
-    # Small models on a shared machine: a second intra-op thread only adds contention.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_counterexample_ttrtc_continues_prefix_rfd_gives_both(one_thread):

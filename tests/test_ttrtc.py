@@ -148,13 +148,6 @@ def test_validation_and_keys():
         loss.set_keys(colour="x")
 
 
-@pytest.fixture
-def one_thread():
-    # Small models on a shared machine: intra-op threads only add contention (15x here).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def test_brief_fit_learns_prefix_conditioned_modes(one_thread):
