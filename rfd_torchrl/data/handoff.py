@@ -46,16 +46,11 @@ from torchrl.envs.transforms import Transform
 
 from .. import keys
 from ..delays import DelayDistribution
+from ..utils.checks import check_int
 from .demos import EPISODE, STEP, Demonstrations
 
 __all__ = ["HandoffIndexSampler", "HandoffWindowTransform", "HandoffSampler", "BaseBatchSampler",
            "make_handoff_buffer"]
-
-
-def _check_int(value, name: str, low: int) -> int:
-    if isinstance(value, bool) or int(value) != value or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 def _make_generator(seed: int | None, generator: torch.Generator | None) -> torch.Generator:
@@ -65,7 +60,7 @@ def _make_generator(seed: int | None, generator: torch.Generator | None) -> torc
         return generator
     if seed is None:
         seed = int(torch.randint(0, 2**62, ()))
-    return torch.Generator().manual_seed(_check_int(seed, "seed", 0))
+    return torch.Generator().manual_seed(check_int("seed", seed, 0))
 
 
 def _prefix_from_window(actions: Tensor, d: Tensor, d_max: int) -> Tensor:
@@ -116,7 +111,7 @@ class HandoffIndexSampler(Sampler):
                  seed: int | None = None, generator: torch.Generator | None = None):
         if not isinstance(delays, DelayDistribution):
             raise TypeError(f"delays must be a DelayDistribution, got {type(delays).__name__}")
-        self.horizon = _check_int(horizon, "horizon", 1)
+        self.horizon = check_int("horizon", horizon, 1)
         self.d_max = delays.max
         if self.d_max >= self.horizon:
             raise ValueError(f"need d_max < horizon, got d_max={self.d_max!r} and horizon={self.horizon!r}")
@@ -170,7 +165,7 @@ class HandoffIndexSampler(Sampler):
 
     def sample(self, storage, batch_size: int) -> tuple[Tensor, dict]:
         """Draws ``batch_size`` handoffs; returns their windows and ``{}`` (TorchRL's sampler API)."""
-        return self.window(*self.draw(_check_int(batch_size, "batch_size", 1))), {}
+        return self.window(*self.draw(check_int("batch_size", batch_size, 1))), {}
 
     def valid_pairs(self, d: int) -> tuple[Tensor, Tensor]:
         """All valid ``(episode, t)`` for delay ``d``, ordered by episode then ``t``."""
@@ -240,8 +235,8 @@ class HandoffWindowTransform(Transform):
         super().__init__(in_keys=[obs_key, action_key, EPISODE, STEP],
                          out_keys=[keys.OBS_MINUS, keys.OBS_PLUS, keys.PREFIX, keys.DELAY, keys.DEMO_CHUNK,
                                    keys.DEMO_IS_PAD, EPISODE, STEP])
-        self.horizon = _check_int(horizon, "horizon", 1)
-        self.d_max = _check_int(d_max, "d_max", 0)
+        self.horizon = check_int("horizon", horizon, 1)
+        self.d_max = check_int("d_max", d_max, 0)
         self.obs_key, self.action_key = obs_key, action_key
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -294,7 +289,7 @@ def make_handoff_buffer(demos: Demonstrations, *, horizon: int, delays: DelayDis
     transform = HandoffWindowTransform(horizon=horizon, d_max=sampler.d_max, obs_key=obs_key,
                                        action_key=demos.action_key)
     return ReplayBuffer(storage=TensorStorage(view), sampler=sampler, transform=transform,
-                        batch_size=_check_int(batch_size, "batch_size", 1))
+                        batch_size=check_int("batch_size", batch_size, 1))
 
 
 class HandoffSampler:
@@ -376,9 +371,9 @@ class HandoffSampler:
         self.index_sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=delays,
                                                  seed=seed, generator=generator)
         self.horizon, self.d_max, self.delays = self.index_sampler.horizon, self.index_sampler.d_max, delays
-        self.batch_size = _check_int(batch_size, "batch_size", 1)
+        self.batch_size = check_int("batch_size", batch_size, 1)
         if s is not None:
-            s = _check_int(s, "s", 1)
+            s = check_int("s", s, 1)
             if self.d_max > s or s + self.d_max > self.horizon:
                 raise ValueError(
                     f"need d_max <= s and s + d_max <= horizon, got d_max={self.d_max}, s={s}, horizon={self.horizon}"
@@ -403,7 +398,7 @@ class HandoffSampler:
     # -- sampling ---------------------------------------------------------------------
     def sample(self, batch_size: int | None = None) -> TensorDict:
         """Draws a batch of handoff tuples under the sampling law in the class docstring."""
-        n = self.batch_size if batch_size is None else _check_int(batch_size, "batch_size", 1)
+        n = self.batch_size if batch_size is None else check_int("batch_size", batch_size, 1)
         return self._gather(*self.index_sampler.draw(n))
 
     def __iter__(self) -> Iterator[TensorDict]:
@@ -434,7 +429,7 @@ class HandoffSampler:
             >>> [b["step"].tolist() for b in sampler.all_handoffs(2)]
             [[2, 3], [4]]
         """
-        n = self.batch_size if batch_size is None else _check_int(batch_size, "batch_size", 1)
+        n = self.batch_size if batch_size is None else check_int("batch_size", batch_size, 1)
         e, t = self.valid_pairs(d)
         for lo in range(0, e.numel(), n):
             yield self._gather(e[lo : lo + n], t[lo : lo + n], torch.full_like(e[lo : lo + n], d))

@@ -36,6 +36,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl.envs.latency import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["EvalResult", "DelayedRollout", "evaluate"]
 
@@ -68,12 +69,6 @@ class EvalResult:
 
 def _flat(value: torch.Tensor, n: int) -> torch.Tensor:
     return value.reshape(n, -1)
-
-
-def _positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return value
 
 
 class DelayedRollout:
@@ -119,7 +114,7 @@ class DelayedRollout:
         seed: int = 0,
         transform_kwargs: dict | None = None,
     ):
-        _positive_int("num_envs", num_envs)
+        check_int("num_envs", num_envs)
         base = env if isinstance(env, EnvBase) else env(num_envs)
         if not isinstance(base, EnvBase):
             raise TypeError(f"env must be an EnvBase or a factory returning one, got {base!r}")
@@ -144,7 +139,7 @@ class DelayedRollout:
         state, for TorchRL to find its outputs). The collector is shut down when the
         iterator ends or is closed.
         """
-        return self._collect(actor, _positive_int("max_macro_steps", max_macro_steps))
+        return self._collect(actor, check_int("max_macro_steps", max_macro_steps))
 
     def _collect(self, actor, max_macro_steps: int) -> Iterator[TensorDictBase]:
         # The actor is used as given (it maps handoff tensordicts to chunks; the delay transform keeps the
@@ -216,8 +211,8 @@ def evaluate(
         >>> res.mean_length, res.success_rate
         (5.0, 0.0)
     """
-    _positive_int("episodes", episodes)
-    _positive_int("max_macro_steps", max_macro_steps)
+    check_int("episodes", episodes)
+    check_int("max_macro_steps", max_macro_steps)
     rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed,
                              transform_kwargs=transform_kwargs)
     spec_keys = set(rollout.env.full_observation_spec.keys(True, True))

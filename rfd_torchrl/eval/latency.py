@@ -22,6 +22,8 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 from tensordict import TensorDictBase
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = ["LatencyStats", "host_read", "measure_latency"]
 
 
@@ -73,12 +75,6 @@ class LatencyStats:
         return asdict(self)
 
 
-def _count(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return value
-
-
 def measure_latency(
     fn: Callable[[], Any],
     *,
@@ -104,7 +100,7 @@ def measure_latency(
     """
     if not callable(fn):
         raise TypeError(f"fn must be callable, got {fn!r}")
-    repeats, warmup = _count("repeats", repeats, 1), _count("warmup", warmup, 0)
+    repeats, warmup = check_int("repeats", repeats, 1), check_int("warmup", warmup, 0)
     for _ in range(warmup):
         host_read(fn())
     times = []
