@@ -349,3 +349,40 @@ def test_closed_loop_rtc_from_reset():
         err_rtc.append((roll[keys.ACTION_CHUNK][:, m, :d] - P).abs().mean())
         err_naive.append((naive(inputs[m].clone())[keys.PROPOSALS][:, 0, :d] - P).abs().mean())
     assert torch.stack(err_naive).mean() > 3 * torch.stack(err_rtc).mean(), (err_naive, err_rtc)
+
+
+def test_rtc_after_partial_resets_with_a_varying_delay():
+    """Envs that failed at different times are reset alone: their next chunk must ignore ``Y``.
+
+    Through the transform with a delay trace (3, 1, 2, 0, ...), every handoff an actor sees
+    right after a partial reset (``step_count == 0`` while other envs go on) gives the same
+    RTC proposals whatever ``Y`` holds; handoffs with a real previous plan depend on it.
+    """
+    policy = _mixer2()
+    base = IntegratorEnv(6, 2, max_steps=40, init_scale=1.5, fail_bound=2.0, event_kick=0.0, seed=1)
+    env = TransformedEnv(base, DelayTransform(TraceDelay([3, 1, 2, 0]), s=3, H=8, seed=0))
+    rtc = RTCProposer(policy, RTCConfig(s=3), num_samples=2, generator=torch.Generator())
+    inputs = []
+
+    def actor(td):
+        inputs.append(td.clone())
+        rtc.generator.manual_seed(len(inputs))
+        return td.set(keys.ACTION_CHUNK, rtc(td.clone())[keys.PROPOSALS][:, 0])
+
+    env.rollout(8, actor, break_when_any_done=False)
+    fresh_seen = guided_seen = 0
+    for m, td in enumerate(inputs[1:], start=1):
+        fresh = td["step_count"].squeeze(-1) == 0
+        other = td.clone().set(keys.PREV_CHUNK, td[keys.PREV_CHUNK] + 3.0)
+        rtc.generator.manual_seed(100 + m)
+        a = rtc(td.clone())[keys.PROPOSALS]
+        rtc.generator.manual_seed(100 + m)
+        b = rtc(other)[keys.PROPOSALS]
+        if fresh.any() and not fresh.all():
+            torch.testing.assert_close(a[fresh], b[fresh], rtol=0, atol=0)
+            fresh_seen += int(fresh.sum())
+        live = ~fresh & (td[keys.DELAY] > 0)
+        if live.any():
+            assert (a[live] - b[live]).abs().amax() > 1e-3
+            guided_seen += 1
+    assert fresh_seen > 0 and guided_seen > 0
