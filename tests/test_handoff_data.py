@@ -14,7 +14,8 @@ from torchrl.envs import EnvBase
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
-from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, make_handoff_buffer
+from rfd_torchrl.data.handoff import (BaseBatchSampler, HandoffIndexSampler, HandoffSampler, event_window_weights,
+                                     make_handoff_buffer)
 from rfd_torchrl.delays import DelayDistribution
 
 
@@ -353,6 +354,57 @@ def test_sampling_law_is_uniform_over_valid_pairs_given_d():
         chi2 = float(((counts - expected) ** 2 / expected).sum())
         dof = len(pairs) - 1
         assert chi2 < dof + 5 * math.sqrt(2 * dof), (d, chi2, dof)
+
+
+def test_weighted_sampling_law_given_d():
+    demos = make_demos()
+    probs = [0.25, 0.25, 0.25, 0.25]
+    g = torch.Generator().manual_seed(3)
+    weights = torch.rand(demos.num_steps, generator=g, dtype=torch.float64) * 4
+    weights[::5] = 0.0  # some steps are never drawn as o+
+    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4096, seed=11,
+                             weights=weights)
+    batches = [sampler.sample() for _ in range(10)]
+    draws = torch.cat([torch.stack([b[keys.DELAY], b["episode"], b["step"]], -1) for b in batches])
+    starts = demos.starts
+    for d in range(4):
+        rows = draws[draws[:, 0] == d]
+        pairs = [(e, t) for e, L in enumerate(LENGTHS) for t in range(d, L)]
+        w = torch.tensor([float(weights[starts[e] + t]) for e, t in pairs], dtype=torch.float64)
+        counts = torch.tensor([int(((rows[:, 1] == e) & (rows[:, 2] == t)).sum()) for e, t in pairs], dtype=torch.float64)
+        assert counts.sum() == rows.shape[0]
+        assert counts[w == 0].sum() == 0  # zero-weight steps never come out
+        expected = rows.shape[0] * w[w > 0] / w.sum()
+        chi2 = float(((counts[w > 0] - expected) ** 2 / expected).sum())
+        dof = int((w > 0).sum()) - 1
+        assert chi2 < dof + 5 * math.sqrt(2 * dof), (d, chi2, dof)
+    with pytest.raises(ValueError, match="one per stored step"):
+        HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4, weights=torch.ones(3))
+    with pytest.raises(ValueError, match="zero total weight"):
+        HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4,
+                       weights=torch.zeros(demos.num_steps))
+
+
+def test_event_window_weights_mark_the_steps_after_each_event():
+    lengths = [6, 4]
+    eps = []
+    for L, ev in zip(lengths, ([1, 4], [3])):
+        flag = torch.zeros(L, dtype=torch.bool)
+        flag[ev] = True
+        eps.append(TensorDict({"observation": torch.zeros(L, 1), "action": torch.zeros(L, 1),
+                               "info": {"event": flag[:, None]}}, [L]))
+    demos = Demonstrations.from_episodes(eps)
+    w = event_window_weights(demos, ("info", "event"), window=2, boost=2.0)
+    # episode 0: events at 1 and 4 -> steps 2, 3 and 5; episode 1: event at its last step -> nothing (no spill-over)
+    assert w.tolist() == [1, 1, 3, 3, 1, 3] + [1, 1, 1, 1]
+    assert torch.equal(event_window_weights(demos, ("info", "event"), window=0, boost=2.0), torch.ones(10).double())
+    with pytest.raises(KeyError, match="extra_keys"):
+        event_window_weights(demos, "missing", window=2, boost=1.0)
+    base = BaseBatchSampler(demos, horizon=2, batch_size=2000, seed=0, weights=w)
+    td = base.sample()
+    flat = demos.starts[td["episode"]] + td["step"]
+    share = float(torch.isin(flat, torch.tensor([2, 3, 5])).double().mean())
+    assert abs(share - 9 / 16) < 0.05  # 3 boosted steps of weight 3 out of a total weight of 16
 
 
 def test_fixed_seed_determinism():

@@ -50,6 +50,7 @@ from ..utils.checks import check_int
 from .demos import EPISODE, STEP, Demonstrations
 
 __all__ = ["HandoffIndexSampler", "HandoffWindowTransform", "HandoffSampler", "BaseBatchSampler",
+           "event_window_weights",
            "make_handoff_buffer"]
 
 
@@ -75,7 +76,10 @@ class HandoffIndexSampler(Sampler):
     Sampling law, per example and independently: ``d ~ delays``, then ``(e, t)``
     uniform over the ``N_d`` valid pairs for that ``d``: ``p(e, t | d) = 1 / N_d`` for
     ``d <= t < L_e``. (Long episodes therefore give proportionally more examples; a
-    ``d`` with ``p(d) > 0`` and ``N_d = 0`` is rejected.)
+    ``d`` with ``p(d) > 0`` and ``N_d = 0`` is rejected.) With ``weights`` (one per
+    stored step, the weight of ``o+``), ``p(e, t | d) = w(s_e + t) / W_d`` with ``W_d``
+    the sum over the valid pairs: e.g. :func:`event_window_weights` over-weights the
+    steps right after events, a data-sampling choice shared by every method.
 
     :meth:`sample` returns, for a replay buffer, the storage indices of one window per
     example, ``[B, H + 2]`` (with ``s_e`` the episode's first flat index and ``l_e`` its
@@ -94,6 +98,8 @@ class HandoffIndexSampler(Sampler):
         seed, generator: randomness (at most one): a ``torch.Generator``, or a seed for
             a private one; with neither, a private generator is seeded from the global
             torch RNG. A replay buffer built with a ``generator`` of its own overrides it.
+        weights: optional non-negative ``[num_steps]`` weights of the stored steps (as
+            ``o+``); ``None`` is uniform.
 
     Example:
         >>> sampler = HandoffIndexSampler(torch.tensor([0, 3]), torch.tensor([3, 4]), horizon=3,
@@ -108,7 +114,7 @@ class HandoffIndexSampler(Sampler):
     requires_shared_state = False
 
     def __init__(self, starts: Tensor, lengths: Tensor, *, horizon: int, delays: DelayDistribution,
-                 seed: int | None = None, generator: torch.Generator | None = None):
+                 seed: int | None = None, generator: torch.Generator | None = None, weights: Tensor | None = None):
         if not isinstance(delays, DelayDistribution):
             raise TypeError(f"delays must be a DelayDistribution, got {type(delays).__name__}")
         self.horizon = check_int("horizon", horizon, 1)
@@ -136,6 +142,29 @@ class HandoffIndexSampler(Sampler):
         self._bounds = (self.counts.cumsum(1) + self._offsets[:, None]).flatten()  # [(D+1) * E]
         self._counts_flat = self.counts.flatten()
         self._pos = torch.arange(self.horizon)
+        self.weights = None if weights is None else self._set_weights(weights)
+
+    def _set_weights(self, weights: Tensor) -> Tensor:
+        """Cumulative weights of the valid pairs, block by block (the pair order of :meth:`valid_pairs`)."""
+        weights = torch.as_tensor(weights, dtype=torch.float64).cpu().flatten()
+        num_steps = int(self.lengths.sum())
+        if weights.numel() != num_steps or not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()):
+            raise ValueError(f"weights must be {num_steps} finite non-negative values (one per stored step), got "
+                             f"{weights.numel()} values with min {float(weights.min()) if weights.numel() else None!r}")
+        cum, totals = [], []
+        offset = 0.0
+        for d in range(self.d_max + 1):
+            e, t = self.valid_pairs(d)
+            w = weights[self.starts[e] + t]
+            totals.append(float(w.sum()))
+            if self.delays.probs[d] > 0 and totals[-1] <= 0:
+                raise ValueError(f"delay d={d} has probability {float(self.delays.probs[d]):.4g} but zero total weight")
+            cum.append(offset + w.cumsum(0))
+            offset += totals[-1]
+        self._w_cum = torch.cat(cum)
+        self._w_total = torch.tensor(totals, dtype=torch.float64)
+        self._w_offsets = torch.cat([torch.zeros(1, dtype=torch.float64), self._w_total.cumsum(0)[:-1]])
+        return weights
 
     @property
     def generator(self) -> torch.Generator:
@@ -148,7 +177,11 @@ class HandoffIndexSampler(Sampler):
         d = self.delays.sample((n,), generator=gen)
         u = torch.rand(n, generator=gen, dtype=torch.float64)
         total = self.num_valid[d]
-        v = (u * total).long().minimum(total - 1)  # uniform on {0, ..., N_d - 1}
+        if self.weights is None:
+            v = (u * total).long().minimum(total - 1)  # uniform on {0, ..., N_d - 1}
+        else:  # pair v of block d with probability w_v / W_d
+            k = torch.searchsorted(self._w_cum, self._w_offsets[d] + u * self._w_total[d], right=True)
+            v = (k - self._offsets[d]).clamp(min=0).minimum(total - 1)
         k = torch.searchsorted(self._bounds, v + self._offsets[d], right=True)
         e = k - d * self.lengths.numel()
         first = self._bounds[k] - self._counts_flat[k] - self._offsets[d]  # pairs before e in block d
@@ -332,6 +365,8 @@ class HandoffSampler:
             (method.md constraints). It does not change the sampling law.
         obs_key: the recorded observation entry to serve (default ``demos.obs_keys[0]``).
         device: device of the returned batches (default: the storage's).
+        weights: per-step weights of ``o+`` (:class:`HandoffIndexSampler`), e.g.
+            :func:`event_window_weights`.
 
     Example:
         >>> from rfd_torchrl.delays import DelayDistribution
@@ -365,11 +400,12 @@ class HandoffSampler:
         s: int | None = None,
         obs_key: NestedKey | None = None,
         device: torch.device | str | None = None,
+        weights: Tensor | None = None,
     ):
         if not isinstance(demos, Demonstrations):
             raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
         self.index_sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=delays,
-                                                 seed=seed, generator=generator)
+                                                 seed=seed, generator=generator, weights=weights)
         self.horizon, self.d_max, self.delays = self.index_sampler.horizon, self.index_sampler.d_max, delays
         self.batch_size = check_int("batch_size", batch_size, 1)
         if s is not None:
@@ -512,7 +548,7 @@ class BaseBatchSampler:
     ``"step"``, and no handoff entry.
 
     Keyword Args:
-        horizon, batch_size, seed, generator, obs_key, device: as :class:`HandoffSampler`.
+        horizon, batch_size, seed, generator, obs_key, device, weights: as :class:`HandoffSampler`.
 
     Example:
         >>> acts = torch.arange(4.0)[:, None]
@@ -526,9 +562,9 @@ class BaseBatchSampler:
 
     def __init__(self, demos: Demonstrations, *, horizon: int, batch_size: int, seed: int | None = None,
                  generator: torch.Generator | None = None, obs_key: NestedKey | None = None,
-                 device: torch.device | str | None = None):
+                 device: torch.device | str | None = None, weights: Tensor | None = None):
         self.handoffs = HandoffSampler(demos, horizon=horizon, delays=DelayDistribution.fixed(0), batch_size=batch_size,
-                                       seed=seed, generator=generator, obs_key=obs_key, device=device)
+                                       seed=seed, generator=generator, obs_key=obs_key, device=device, weights=weights)
 
     def sample(self, batch_size: int | None = None) -> TensorDict:
         """Draws a batch of base-policy examples."""
@@ -544,3 +580,32 @@ class BaseBatchSampler:
         """Endless stream of :meth:`sample` batches."""
         while True:
             yield self.sample()
+
+
+def event_window_weights(demos: Demonstrations, key: NestedKey, *, window: int, boost: float) -> Tensor:
+    """Per-step sampling weights ``[num_steps]``: ``1 + boost`` on the ``window`` steps after each event, else 1.
+
+    ``key`` is a recorded boolean entry that fires on the step whose transition brought
+    the event (the embedded env's ``("info", "event")``: the hazard is in the
+    observations from the next step on), so steps ``t + 1 .. t + window`` of the same
+    episode are the reaction window. Used as the ``weights`` of the samplers above, it
+    trains every policy more often on the states that ask for a reaction.
+
+    Example:
+        >>> ev = torch.tensor([False, True, False, False, False])
+        >>> ep = TensorDict({"observation": torch.zeros(5, 1), "action": torch.zeros(5, 1), "event": ev}, [5])
+        >>> demos = Demonstrations.from_episodes([ep, ep.clone()])
+        >>> event_window_weights(demos, "event", window=2, boost=3.0).tolist()
+        [1.0, 1.0, 4.0, 4.0, 1.0, 1.0, 1.0, 4.0, 4.0, 1.0]
+    """
+    window = check_int("window", window, 0)
+    if not (isinstance(boost, (int, float)) and boost >= 0):
+        raise ValueError(f"boost must be a number >= 0, got {boost!r}")
+    if key not in set(demos.data.keys(include_nested=True)):
+        raise KeyError(f"the demonstrations hold no {key!r} entry (record it with extra_keys=[{key!r}])")
+    flags = demos.data[key][:].reshape(demos.num_steps).bool()
+    episode = torch.repeat_interleave(torch.arange(demos.num_episodes), demos.lengths)
+    inside = torch.zeros(demos.num_steps, dtype=torch.bool)
+    for lag in range(1, window + 1):
+        inside[lag:] |= flags[:-lag] & (episode[lag:] == episode[:-lag])
+    return 1.0 + boost * inside.double()

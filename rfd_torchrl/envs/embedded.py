@@ -34,11 +34,11 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["EmbeddedEnvConfig", "EmbeddedEnv", "controller_step", "integrate_position", "OBS_DIM"]
+__all__ = ["EmbeddedEnvConfig", "EmbeddedEnv", "RelativeFeatures", "controller_step", "integrate_position", "OBS_DIM"]
 
 #: Observation width: position (2), goal (2), hazard centre (2), hazard flag (1).
 OBS_DIM = 7
@@ -166,6 +166,45 @@ def integrate_position(position: Tensor, applied: Tensor, dt: float, arena: floa
         [[1.5, 0.10000000149011612]]
     """
     return (position + dt * applied).clamp(-arena, arena)
+
+
+class RelativeFeatures(nn.Module):
+    """A policy-side feature map of the observation: the goal and the hazard in the robot's frame.
+
+    ``[*B, 7] -> [*B, 15]``: the observation itself, then the goal relative to the robot
+    ``g - p`` and its distance, the hazard relative to the robot ``h - p``, the distance
+    to the hazard's edge ``||h - p|| - r``, and the cosine and sine of the angle from the
+    goal's direction to the hazard's (the last four are zero without a hazard). These
+    are functions of the observation only, so every policy that uses them sees exactly
+    what the observation holds; they make the geometry of an avoidance (which side, how
+    far) close to linear for the encoder. Parameter-free; selected in the main job with
+    ``policy.features=relative``.
+
+    Args:
+        hazard_radius: the env's ``hazard_radius`` ``r``.
+
+    Example:
+        >>> obs = torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.0, 0.5, 1.0]])  # goal along +x, hazard along +y
+        >>> f = RelativeFeatures(0.15)(obs)
+        >>> f.shape, [round(x, 3) for x in f[0, 7:].tolist()]
+        (torch.Size([1, 15]), [1.0, 0.0, 1.0, 0.0, 0.5, 0.35, 0.0, 1.0])
+    """
+
+    out_dim = OBS_DIM + 8
+
+    def __init__(self, hazard_radius: float):
+        super().__init__()
+        self.hazard_radius = float(hazard_radius)
+
+    def forward(self, obs: Tensor) -> Tensor:
+        p, g, h, on = obs[..., 0:2], obs[..., 2:4], obs[..., 4:6], obs[..., 6:7]
+        to_g, to_h = g - p, (h - p) * on
+        rho_g, rho_h = to_g.norm(dim=-1, keepdim=True), to_h.norm(dim=-1, keepdim=True)
+        g_hat, h_hat = to_g / rho_g.clamp_min(1e-6), to_h / rho_h.clamp_min(1e-6)
+        cos = (g_hat * h_hat).sum(-1, keepdim=True)
+        sin = g_hat[..., :1] * h_hat[..., 1:] - g_hat[..., 1:] * h_hat[..., :1]
+        edge = (rho_h - self.hazard_radius) * on
+        return torch.cat([obs, to_g, rho_g, to_h, edge, cos * on, sin * on], -1)
 
 
 def _mix32(x: Tensor) -> Tensor:

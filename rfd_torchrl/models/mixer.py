@@ -66,6 +66,10 @@ class MixerFlowPolicy(FlowPolicy):
         channel_hidden: hidden size of the channel MLP (default ``2 D``).
         time_dim: size of the per-position time embedding.
         obs_hidden: hidden size of the observation encoder.
+        obs_features: an optional module computed on the observation before the
+            encoder's standardisation and MLP (a fixed, parameter-free feature map such
+            as :class:`~rfd_torchrl.envs.embedded.RelativeFeatures`, the same for the VLA
+            and every student copied from it); it must have an ``out_dim`` attribute.
         patch: consecutive positions grouped into one token (``H % patch == 0``).
             ``1`` is one token per action; larger patches divide the cost of every
             block by ``patch`` while keeping one flow time *per position*: a token's
@@ -100,6 +104,7 @@ class MixerFlowPolicy(FlowPolicy):
         obs_hidden: int = 256,
         patch: int = 1,
         time_conditioning: str = "input",
+        obs_features: nn.Module | None = None,
     ):
         super().__init__(horizon=horizon, action_dim=action_dim)
         for name, value in dict(obs_dim=obs_dim, width=width, depth=depth, time_dim=time_dim).items():
@@ -117,7 +122,11 @@ class MixerFlowPolicy(FlowPolicy):
         token_hidden = token_hidden or self.num_tokens
         channel_hidden = channel_hidden or 2 * self.width
         token_time_dim = time_dim * self.patch
-        self.obs_encoder = ObservationEncoder(self.obs_dim, self.width, hidden=obs_hidden)
+        if obs_features is not None and not isinstance(getattr(obs_features, "out_dim", None), int):
+            raise TypeError(f"obs_features must be an nn.Module with an integer out_dim, got {obs_features!r}")
+        self.obs_features = obs_features
+        encoder_in = self.obs_dim if obs_features is None else obs_features.out_dim
+        self.obs_encoder = ObservationEncoder(encoder_in, self.width, hidden=obs_hidden)
         self.time_embedding = TimeEmbedding(time_dim)
         self.action_in = nn.Linear(self.action_dim * self.patch, self.width)
         self.position = nn.Parameter(torch.randn(self.num_tokens, self.width) * 0.02)
@@ -146,8 +155,18 @@ class MixerFlowPolicy(FlowPolicy):
         return self.width
 
     def set_observation_stats(self, loc: Tensor, scale: Tensor) -> None:
-        """Sets the observation standardisation used by :meth:`encode`."""
+        """Sets the standardisation of :meth:`observation_features` used by :meth:`encode`."""
         self.obs_encoder.set_stats(loc, scale)
+
+    def observation_features(self, observation: Tensor) -> Tensor:
+        """What the encoder's MLP reads (before standardisation): ``obs_features(observation)`` or the observation."""
+        return observation if self.obs_features is None else self.obs_features(observation)
+
+    @torch.no_grad()
+    def fit_observation_stats(self, observations: Tensor) -> None:
+        """Standardises :meth:`observation_features` with their mean and std over ``observations`` ``[n, obs_dim]``."""
+        f = self.observation_features(observations.float())
+        self.set_observation_stats(f.mean(0), f.std(0))
 
     def encode(self, observation: Tensor) -> TensorDictBase:
         if not isinstance(observation, Tensor):
@@ -156,7 +175,7 @@ class MixerFlowPolicy(FlowPolicy):
             )
         if observation.shape[-1] != self.obs_dim:
             raise ValueError(f"observation has {observation.shape[-1]} features, expected obs_dim={self.obs_dim}")
-        embedding = self.obs_encoder(observation)
+        embedding = self.obs_encoder(self.observation_features(observation))
         return TensorDict({"embedding": embedding}, batch_size=embedding.shape[:-1])
 
     def velocity(self, z: Tensor, tau: Tensor, context: TensorDictBase) -> Tensor:

@@ -61,11 +61,13 @@ def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_en
                          successful_only: bool = True, progress: bool = True) -> Stage:
     """Records ``episodes`` scripted demonstrations (successful ones only, by default)."""
 
+    extra = ["success"] + ([task.event_key] if task.event_key is not None else [])
+
     def run(path: Path) -> dict:
         env = task.make_env(num_envs, seed)
         demo = task.make_demonstrator(env, seed)
         want = episodes if not successful_only else int(episodes * 1.25) + num_envs
-        demos = record_demonstrations(env, demo, want, max_steps=task.max_steps, extra_keys=["success"], seed=seed,
+        demos = record_demonstrations(env, demo, want, max_steps=task.max_steps, extra_keys=extra, seed=seed,
                                       progress=progress)
         success = torch.stack([demos.episode(e)["success"].any() for e in range(demos.num_episodes)])
         keep = [e for e in range(demos.num_episodes) if (bool(success[e]) or not successful_only)][:episodes]
@@ -78,7 +80,7 @@ def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_en
                 "demonstrator_success_rate": float(success.float().mean()), "seed": seed}
 
     return store.run("demonstrations", {"task": task.settings, "episodes": episodes, "num_envs": num_envs, "seed": seed,
-                                        "successful_only": successful_only}, run)
+                                        "successful_only": successful_only, "recorded": [str(k) for k in extra]}, run)
 
 
 def load_demonstrations(stage: Stage) -> Demonstrations:
@@ -102,7 +104,7 @@ def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping,
     def run(path: Path) -> dict:
         torch.manual_seed(seed)  # the initial weights too
         policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), _settings(cfg), seed=seed,
-                                          progress=progress, logger=logger)
+                                          progress=progress, logger=logger, event_key=task.event_key)
         atomic_save(path / "policy.pt", policy.state_dict())
         return {"final": history[-1], "seed": seed}
 
@@ -117,7 +119,7 @@ def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: S
         bank = None if banks is None else load_bank(banks, "rfd")
         student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), _settings(cfg),
                                        delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
-                                       progress=progress, logger=logger)
+                                       progress=progress, logger=logger, event_key=task.event_key)
         atomic_save(path / "policy.pt", student.state_dict())
         return {"final": history[-1], "seed": seed}
 

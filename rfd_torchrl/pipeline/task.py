@@ -29,6 +29,9 @@ class Task:
         make_policy: ``() -> FlowPolicy`` (fresh, untrained).
         max_steps: episode length cap at control rate.
         settings: the task's own settings (recorded with every stage).
+        event_key: the env's boolean entry that fires when an event happens (recorded
+            with the demonstrations, read by the event-window sampling weights), or
+            ``None`` when the env has no events.
     """
 
     name: str
@@ -37,6 +40,7 @@ class Task:
     make_policy: Callable[[], FlowPolicy]
     max_steps: int
     settings: Mapping[str, Any] = field(default_factory=dict)
+    event_key: Any = None
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int) -> Task:
@@ -53,10 +57,13 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         ((3,), 10)
     """
     from ..envs.demonstrator import ScriptedDemonstrator
-    from ..envs.embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig
+    from ..envs.embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig, RelativeFeatures
 
     env_config = EmbeddedEnvConfig(**dict(env))
     policy_kwargs = dict(policy)
+    features = policy_kwargs.pop("features", "raw")
+    if features not in ("raw", "relative"):
+        raise ValueError(f"policy features must be 'raw' or 'relative', got {features!r}")
 
     def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
         return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed)
@@ -65,7 +72,9 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         return ScriptedDemonstrator(env_, seed=seed)
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=OBS_DIM, action_dim=2, horizon=horizon, **policy_kwargs)
+        obs_features = RelativeFeatures(env_config.hazard_radius) if features == "relative" else None
+        return MixerFlowPolicy(obs_dim=OBS_DIM, action_dim=2, horizon=horizon, obs_features=obs_features,
+                               **policy_kwargs)
 
     return Task(
         name="embedded",
@@ -73,5 +82,6 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         make_demonstrator=make_demonstrator,
         make_policy=make_policy,
         max_steps=env_config.max_steps,
-        settings={"env": dict(env), "policy": policy_kwargs, "horizon": horizon},
+        settings={"env": dict(env), "policy": dict(policy), "horizon": horizon},
+        event_key=("info", "event"),
     )

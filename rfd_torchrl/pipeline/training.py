@@ -18,7 +18,7 @@ from tensordict import TensorDict
 
 from .. import keys
 from ..data.demos import Demonstrations
-from ..data.handoff import BaseBatchSampler, HandoffSampler
+from ..data.handoff import BaseBatchSampler, HandoffSampler, event_window_weights
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
 from ..models.interface import FlowPolicy
@@ -40,6 +40,10 @@ class TrainSettings:
     (0.9, 0.95), warm-up, cosine decay to ``final_lr_fraction * lr``); the defaults are
     the embedded backbone's, compared with the paper's SmolVLA settings in
     :class:`~rfd_torchrl.utils.training.OptimConfig` (``benchmarks/bench_optim.py``).
+    ``event_window`` / ``event_boost``: the steps within ``event_window`` after an event
+    are drawn ``1 + event_boost`` times as often
+    (:func:`~rfd_torchrl.data.handoff.event_window_weights`; the main job's ``sampling``
+    section sets them identically for the base policy and every student).
 
     Example:
         >>> TrainSettings(steps=10).optim.lr
@@ -54,6 +58,8 @@ class TrainSettings:
     grad_clip: float = 5.0
     final_lr_fraction: float = 0.1
     time_sampler: str = "beta"
+    event_window: int = 0
+    event_boost: float = 0.0
 
     @property
     def optim(self) -> OptimConfig:
@@ -75,13 +81,30 @@ def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:
     """
     actions = demos.actions.float()
     policy.set_action_stats(actions.mean(0), actions.std(0))
-    if hasattr(policy, "set_observation_stats"):
-        obs = demos.data[demos.obs_keys[0]].float()
+    obs = demos.data[demos.obs_keys[0]].float()
+    if hasattr(policy, "fit_observation_stats"):
+        policy.fit_observation_stats(obs)
+    elif hasattr(policy, "set_observation_stats"):
         policy.set_observation_stats(obs.mean(0), obs.std(0))
 
 
+def sampling_weights(demos: Demonstrations, settings: TrainSettings, event_key=None):
+    """The per-step weights of the training samplers (``None``: uniform), from ``settings.event_window/boost``.
+
+    Example:
+        >>> sampling_weights(None, TrainSettings()) is None
+        True
+    """
+    if settings.event_window <= 0 or settings.event_boost <= 0:
+        return None
+    if event_key is None:
+        raise ValueError(f"event_window={settings.event_window} needs the task's event_key (the recorded event flag)")
+    return event_window_weights(demos, event_key, window=settings.event_window, boost=settings.event_boost)
+
+
 def fit_base_policy(
-    policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None
+    policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None,
+    event_key=None,
 ) -> tuple[FlowPolicy, list[dict]]:
     """Flow matching of the base policy on ``(o_t, a_{t:t+H})`` (padding masked), batches from :class:`BaseBatchSampler`.
 
@@ -96,7 +119,8 @@ def fit_base_policy(
     """
     torch.manual_seed(seed)
     set_normalization(policy, demos)
-    sampler = BaseBatchSampler(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed)
+    sampler = BaseBatchSampler(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed,
+                               weights=sampling_weights(demos, settings, event_key))
     loss = FlowMatchingLoss(policy, time_sampler=settings.time_sampler)
     history = train(loss, lambda step: sampler.sample(), steps=settings.steps, config=settings.optim,
                     desc="base policy", progress=progress, logger=logger)
@@ -114,6 +138,7 @@ def fit_student(
     seed: int = 0,
     progress: bool = True,
     logger=None,
+    event_key=None,
 ) -> tuple[FlowPolicy, list[dict]]:
     """Trains an asynchronous student initialised from a copy of the VLA.
 
@@ -140,7 +165,8 @@ def fit_student(
     torch.manual_seed(seed)
     student = copy.deepcopy(vla).train()
     student.requires_grad_(True)
-    sampler = HandoffSampler(demos, horizon=vla.horizon, delays=delays, batch_size=settings.batch_size, seed=seed)
+    sampler = HandoffSampler(demos, horizon=vla.horizon, delays=delays, batch_size=settings.batch_size, seed=seed,
+                             weights=sampling_weights(demos, settings, event_key))
     gen = torch.Generator().manual_seed(seed + 1)
     starts = demos.starts
 
