@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from rfd_torchrl.envs.demonstrator import ScriptedDemonstrator
+from rfd_torchrl.envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
 from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.eval.hazards import (HAZARD, POSITION, chunked_rollout, demonstrator_success, event_table, probe_r2,
                                      signed_angle, summarize_events)
@@ -68,12 +68,13 @@ def demo_chunks(demo, H):
     return lambda obs: demo.plan(H)
 
 
-def stale_table(env_cfg: EmbeddedEnvConfig, delays, *, episodes: int, H: int, s: int, seed: int) -> dict:
+def stale_table(env_cfg: EmbeddedEnvConfig, delays, *, episodes: int, H: int, s: int, seed: int,
+                demo_cfg: DemonstratorConfig | None = None) -> dict:
     """Demonstrator success, synchronous and with stale plans at each delay (:func:`demonstrator_success`)."""
     out = {}
     for d in [None, *delays]:
         env = EmbeddedEnv(env_cfg, num_envs=episodes, seed=seed)
-        ok, _ = demonstrator_success(env, ScriptedDemonstrator(env, seed=seed), d=d, s=s, horizon=H)
+        ok, _ = demonstrator_success(env, ScriptedDemonstrator(env, demo_cfg, seed=seed), d=d, s=s, horizon=H)
         k = int(ok.sum())
         out["sync" if d is None else f"d={d}"] = {"success": k / episodes, "ci": wilson_interval(k, episodes)}
     return out
@@ -82,6 +83,7 @@ def stale_table(env_cfg: EmbeddedEnvConfig, delays, *, episodes: int, H: int, s:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--env", default="", help="EmbeddedEnvConfig overrides, e.g. 'hazard_ahead=(0.6,0.7)'")
+    ap.add_argument("--demo", default="", help="DemonstratorConfig overrides, e.g. \"pass_side='route'\"")
     ap.add_argument("--policy", default="", help="MixerFlowPolicy overrides, e.g. 'width=96'")
     ap.add_argument("--base", default="", help="base training overrides, e.g. 'steps=4000'")
     ap.add_argument("--name", default="default")
@@ -100,13 +102,16 @@ def main():
     policy_kwargs = {"width": 64, "depth": 3, "patch": 5, "time_dim": 16, **_overrides(args.policy)}
     base_cfg = {"steps": 3000, "batch_size": 256, "lr": 1.0e-3, "warmup_steps": 200, **_overrides(args.base)}
     env_cfg = EmbeddedEnvConfig(**env_over)
+    demo_over = _overrides(args.demo)
+    demo_cfg = DemonstratorConfig(**demo_over)
     out = Path(args.out) / args.name
     results: dict = {"env": {k: list(v) if isinstance(v, tuple) else v for k, v in env_over.items()},
-                     "policy": policy_kwargs, "base": base_cfg}
+                     "demonstrator": demo_over, "policy": policy_kwargs, "base": base_cfg}
     t0 = time.perf_counter()
 
     delays = [int(x) for x in args.stale.split(",")]
-    results["demonstrator_table"] = stale_table(env_cfg, delays, episodes=512, H=H, s=s, seed=seed)
+    results["demonstrator_table"] = stale_table(env_cfg, delays, episodes=512, H=H, s=s, seed=seed,
+                                                 demo_cfg=demo_cfg)
     print("| demonstrator | " + " | ".join(results["demonstrator_table"]) + " |")
     print("|---|" + "---|" * len(results["demonstrator_table"]))
     print("| success | " + " | ".join(f"{100 * v['success']:.1f}% [{100 * v['ci'][0]:.1f}, {100 * v['ci'][1]:.1f}]"
@@ -115,7 +120,7 @@ def main():
         atomic_write_json(out / "diagnosis.json", results)
         return
 
-    task = embedded_task(env_over, policy_kwargs, horizon=H)
+    task = embedded_task(env_over, policy_kwargs, horizon=H, demonstrator=demo_over)
     store = StageStore(Path(args.out) / "stages")
     demos_stage = stage_demonstrations(store, task, episodes=args.demos, num_envs=128, seed=seed, progress=False)
     vla = load_policy(task, stage_base_policy(store, task, demos_stage, base_cfg, seed=seed, progress=True))
@@ -126,7 +131,7 @@ def main():
     for who in ("demonstrator", "vla"):
         for s_exec in (s,) if args.quick else (s, 1):
             env = EmbeddedEnv(env_cfg, num_envs=args.episodes, seed=seed)
-            fn = demo_chunks(ScriptedDemonstrator(env, seed=seed), H) if who == "demonstrator" else vla_chunks(vla, gen)
+            fn = demo_chunks(ScriptedDemonstrator(env, demo_cfg, seed=seed), H) if who == "demonstrator" else vla_chunks(vla, gen)
             traj = chunked_rollout(env, fn, s=s_exec, max_steps=env_cfg.max_steps)
             table = event_table(traj, hazard_radius=env_cfg.hazard_radius, s=s_exec)
             rows[f"{who} s={s_exec}"] = summ = summarize_events(table, traj)
@@ -142,7 +147,7 @@ def main():
 
     # 2. swerves at the same states: the first visible state of each hazard in demonstrator rollouts
     env = EmbeddedEnv(env_cfg, num_envs=args.episodes, seed=seed + 1)
-    demo = ScriptedDemonstrator(env, seed=seed + 1)
+    demo = ScriptedDemonstrator(env, demo_cfg, seed=seed + 1)
     td = env.reset()
     alive = torch.ones(args.episodes, dtype=torch.bool)
     states, demo_dirs = [], []
@@ -177,6 +182,11 @@ def main():
         "vla_same_side": float((ang_vla.sign() == ang_demo.sign()[:, None]).float().mean()),
         "vla_speed": float(vla_dir.norm(dim=-1).mean()), "demo_speed": float(demo_dir.norm(dim=-1).mean()),
     }
+    # the VLA's angle with the demonstrator's side counted positive: quantiles 10 / 50 / 90 %
+    on_side = (ang_vla * ang_demo.sign()[:, None]).flatten()
+    for q in (0.1, 0.5, 0.9):
+        swerve[f"vla_angle_demo_side_q{int(100 * q)}"] = float(on_side.quantile(q))
+        swerve[f"demo_angle_q{int(100 * q)}"] = float(ang_demo.abs().quantile(q))
     results["swerve"] = swerve
     print("\n| swerve at the same states | value |\n|---|---|")
     for k, v in swerve.items():

@@ -53,7 +53,9 @@ def main(cfg: DictConfig) -> dict:
     demos = stage_demonstrations(store, task, episodes=cfg.demos.episodes, num_envs=cfg.demos.num_envs, seed=seed,
                                  progress=progress)
     # 2. The base policy ("VLA"): flow matching on (o_t, a_{t:t+H}).
-    vla = stage_base_policy(store, task, demos, cfg.base, seed=seed, progress=progress, logger=logger)
+    #    Every training stage draws its batches with the same event-window weights (cfg.sampling).
+    sampling = OmegaConf.to_container(cfg.sampling)
+    vla = stage_base_policy(store, task, demos, {**cfg.base, **sampling}, seed=seed, progress=progress, logger=logger)
     # 3. Teacher banks: M chunks of the frozen VLA at every logged observation.
     banks = stage_banks(store, task, demos, vla, rfd_samples=cfg.banks.rfd_samples,
                         resolver_samples=cfg.banks.resolver_samples,
@@ -62,7 +64,8 @@ def main(cfg: DictConfig) -> dict:
     # 4. Asynchronous students across delays 0..d_max: TT-RTC (demonstrated continuations),
     #    TSS (teacher samples at o+) and RFD (the teacher's flow field at o+).
     students = {
-        kind: stage_student(store, task, kind, demos, vla, None if kind == "ttrtc" else banks, cfg.students,
+        kind: stage_student(store, task, kind, demos, vla, None if kind == "ttrtc" else banks,
+                            {**cfg.students, **sampling},
                             d_max=cfg.delays.train_max, delay_law=cfg.delays.law, seed=seed, progress=progress,
                             logger=logger)
         for kind in ("ttrtc", "tss", "rfd")

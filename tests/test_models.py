@@ -89,3 +89,37 @@ def test_validation_quotes_bad_values():
     ctx = policy.encode(torch.randn(2, 4))
     with pytest.raises(ValueError, match=r"\(2, 10\)"):
         policy.velocity(torch.randn(2, 10, 2), torch.rand(2), ctx)
+
+
+def test_relative_features_are_the_robot_frame_geometry_and_feed_the_encoder():
+    import math
+
+    from rfd_torchrl.envs.embedded import RelativeFeatures
+
+    g = torch.Generator().manual_seed(0)
+    obs = torch.rand(64, 7, generator=g) * 2 - 1
+    obs[:, 6] = (torch.rand(64, generator=g) > 0.5).float()
+    f = RelativeFeatures(0.15)(obs)
+    p, goal, h, on = obs[:, :2], obs[:, 2:4], obs[:, 4:6], obs[:, 6:7]
+    assert torch.equal(f[:, :7], obs)
+    assert torch.allclose(f[:, 7:9], goal - p) and torch.allclose(f[:, 9], (goal - p).norm(dim=-1))
+    assert torch.allclose(f[:, 10:12], (h - p) * on)
+    assert torch.allclose(f[:, 12:13], ((h - p).norm(dim=-1, keepdim=True) - 0.15) * on)
+    # the angle from the goal direction to the hazard direction, recovered from (cos, sin)
+    angle = torch.atan2(f[:, 14], f[:, 13])
+    expected = torch.atan2((h - p)[:, 1], (h - p)[:, 0]) - torch.atan2((goal - p)[:, 1], (goal - p)[:, 0])
+    wrapped = torch.remainder(expected - angle + math.pi, 2 * math.pi) - math.pi
+    assert torch.allclose(wrapped[on[:, 0] > 0], torch.zeros(int(on.sum())), atol=1e-4)
+    assert (f[on[:, 0] == 0, 10:] == 0).all()
+
+    policy = MixerFlowPolicy(obs_dim=7, action_dim=2, horizon=10, width=16, depth=1, patch=5,
+                             obs_features=RelativeFeatures(0.15))
+    policy.fit_observation_stats(obs)
+    assert torch.allclose(policy.obs_encoder.loc, f.mean(0)) and torch.allclose(policy.obs_encoder.scale, f.std(0))
+    assert policy.encode(obs)["embedding"].shape == (64, 16)
+    copy = MixerFlowPolicy(obs_dim=7, action_dim=2, horizon=10, width=16, depth=1, patch=5,
+                           obs_features=RelativeFeatures(0.15))
+    copy.load_state_dict(policy.state_dict())
+    assert torch.equal(copy.encode(obs)["embedding"], policy.encode(obs)["embedding"])
+    with pytest.raises(TypeError, match="out_dim"):
+        MixerFlowPolicy(obs_dim=7, action_dim=2, horizon=10, obs_features=torch.nn.Identity())

@@ -22,10 +22,15 @@ chunk:
   N: 10                           # Euler steps
 
 policy:                           # MixerFlowPolicy (see benchmarks/bench_backbone.py)
+  features: relative              # the encoder reads RelativeFeatures (goal, hazard in the robot's frame); or raw
   width: 64
   depth: 3
   patch: 5
   time_dim: 16
+
+sampling:                         # the same for the base policy and every student (docs/embedded_env.md)
+  event_window: 20                # steps after an event drawn 1 + event_boost times as often
+  event_boost: 4.0
 
 delays:
   train_max: 10                   # students train across d in 0..10

@@ -150,9 +150,16 @@ class TeacherBank:
         teacher.train(was_training)
         return bank
 
-    def sample(self, index: Tensor, *, generator: torch.Generator | None = None) -> Tensor:
-        """One of the ``M`` chunks per requested observation, uniformly: ``[len(index), H, A]``."""
+    def sample(self, index: Tensor, *, generator: torch.Generator | None = None, num_samples: int | None = None
+               ) -> Tensor:
+        """One of the ``M`` chunks per requested observation, uniformly: ``[len(index), H, A]``.
+
+        ``num_samples = m <= M`` draws among the first ``m`` chunks only (a smaller bank).
+        """
         if not self.complete:
             raise RuntimeError(f"teacher bank at {self.path} is incomplete; finish it with TeacherBank.build(...)")
-        pick = torch.randint(0, self.chunks.shape[1], (len(index),), generator=generator)
+        m = self.chunks.shape[1] if num_samples is None else int(num_samples)
+        if not 1 <= m <= self.chunks.shape[1]:
+            raise ValueError(f"num_samples must be in [1, M={self.chunks.shape[1]}], got {num_samples!r}")
+        pick = torch.randint(0, m, (len(index),), generator=generator)
         return self.chunks[index.cpu(), pick].clone()

@@ -4,7 +4,8 @@ It commands a velocity toward the goal, rotated by a *route curvature* ``c * the
 that it keeps, hidden, for the whole episode (``c in {-1, +1}`` drawn at the episode's
 start; ``theta`` shrinks to 0 near the goal, so routes are spiral arcs that bend left
 or right). An active hazard that the route would cut is passed on the tangent of a
-safety circle around it, on the side the route already leans to. With the env's
+safety circle around it, on the side of the goal (``pass_side="goal"``, the default; or,
+as first built, on the side the route already leans to, ``pass_side="route"``). With the env's
 ``non_markovian=False`` there is no curvature (``c = 0``): the action is then a
 function of the current observation plus fresh independent noise, with no memory and
 no filtering of its own past actions.
@@ -15,6 +16,7 @@ Nominal action (``g`` goal, ``p`` position, ``rho = ||g - p||``):
 
     dir   = R(c * theta_max * min(1, rho / straight_radius)) (g - p) / rho
     dir   = R(sigma * alpha) h_hat     if the ray along dir passes within r_safe of the hazard
+            (sigma = sign(h_hat x g_hat): the goal's side; "route": sign(h_hat x dir))
     a     = speed * min(1, max(min_speed, rho / slow_radius)) * dir + noise_std * xi
 """
 from __future__ import annotations
@@ -44,6 +46,10 @@ class DemonstratorConfig:
         min_speed: ... down to this fraction of ``speed``.
         safety_margin: hazards are passed at ``hazard_radius + safety_margin``.
         noise_std: std of the fresh Gaussian noise added to each action coordinate.
+        pass_side: ``"goal"``: a hazard is passed on the side of the goal (a smooth
+            function of the observation); ``"route"``: on the side the current route
+            leans to, which for a hazard placed on the route is decided by its few-degree
+            lateral offset and the heading's noise (``docs/embedded_env.md``, diagnosis).
 
     Example:
         >>> DemonstratorConfig().speed
@@ -61,8 +67,11 @@ class DemonstratorConfig:
     min_speed: float = 0.25
     safety_margin: float = 0.08
     noise_std: float = 0.05
+    pass_side: str = "goal"
 
     def __post_init__(self):
+        if self.pass_side not in ("goal", "route"):
+            raise ValueError(f"pass_side must be 'goal' or 'route', got {self.pass_side!r}")
         for name in ("speed", "straight_radius", "slow_radius", "min_speed", "safety_margin"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -160,6 +169,8 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         alpha = torch.asin((r_safe / rho_h).clamp(max=1.0))
         cos_dh = (direction * h_hat).sum(-1, keepdim=True)
         cross = h_hat[:, :1] * direction[:, 1:] - h_hat[:, 1:] * direction[:, :1]
+        if cfg.pass_side == "goal":
+            cross = h_hat[:, :1] * g_hat[:, 1:] - h_hat[:, 1:] * g_hat[:, :1]
         side = torch.where(cross != 0, cross.sign(), torch.where(sign != 0, sign, torch.ones_like(sign)))
         blocked = hazard_active & (cos_dh > alpha.cos()) & (rho_h < rho + r_h)
         # inside the safety circle, also push outward in proportion to the intrusion

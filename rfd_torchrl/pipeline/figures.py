@@ -194,7 +194,8 @@ def plot_handoff_pca(results: Results, arrays: ReportArrays | None, path: Path) 
         ax.set_ylabel(f"PC2 ({100 * var[1] if var.size > 1 else 0:.0f}% var.)")
     for ax in axes[len(methods):]:
         ax.set_visible(False)
-    fig.suptitle("One handoff: executed segments, PCA fit on VLA samples and all proposals")
+    title = "One handoff: executed segments, PCA fit on VLA samples and all proposals"
+    fig.suptitle(title + (f"\n{arrays.handoff_note}" if arrays.handoff_note else ""), fontsize=9)
     return _save(fig, path)
 
 

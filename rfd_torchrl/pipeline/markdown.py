@@ -15,7 +15,7 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.stats import compare_success
 
-from .claims import NOT_MEASURED, REPRODUCED, ClaimResult
+from .claims import NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
 from .schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
 __all__ = ["render_markdown", "table", "format_state", "format_record", "CONTROL_COMMANDS"]
@@ -88,6 +88,22 @@ def _claims(claims: Sequence[ClaimResult]) -> list[str]:
     return ["## Paper claims vs this run", "",
             f"{n_rep} of {n_meas} measured claims reproduced ({len(claims) - n_meas} not measured).", "",
             table(["id", "claim", "paper", "measured (95% CI)", "verdict", "rule and note"], rows), ""]
+
+
+#: Claims whose every measurement is listed in the paired-comparison section (the claims table shows the closest).
+_PAIRED_CLAIMS = ("e_rfd_pr_vs_sync", "f_rfd_pr_best", "g_pr_gain")
+
+
+def _paired(claims: Sequence[ClaimResult]) -> list[str]:
+    rows = [[c.id, format_measurement(m)] for c in claims if c.id in _PAIRED_CLAIMS for m in c.measurements]
+    out = ["## RFD + PR against the synchronous VLA and every other asynchronous method (paired over episodes)", ""]
+    if not rows:
+        return out + [f"{NOT_MEASURED}.", ""]
+    return out + [table(["claim", "paired comparison (95% CI)"], rows), "",
+                  "Every method runs on the same episodes (shared seeds: initial states and event schedules), so "
+                  "each row compares the two configurations episode by episode: Newcombe's paired interval and the "
+                  "exact McNemar test for a difference, Bonett-Price for a ratio, a paired bootstrap for a difference "
+                  "of PR gains.", ""]
 
 
 def _alignment(res: Results) -> list[str]:
@@ -227,7 +243,8 @@ def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls
         >>> "0 of 0 measured claims reproduced (10 not measured)." in text, "`a.png`): not measured" in text
         (True, True)
     """
-    lines = _header(results) + _claims(claims) + _alignment(results) + _closed_loop(results) + _ablation(results)
+    lines = _header(results) + _claims(claims) + _paired(claims) + _alignment(results) + _closed_loop(results)
+    lines += _ablation(results)
     lines += _latency(results) + _controls(results, controls) + ["## How to read this report", "", _GUIDE, ""]
     for name, (title, path) in figures.items():
         shown = f"![{title}]({name})" if path is not None else f"- {title} (`{name}`): {NOT_MEASURED} (no data)."

@@ -52,6 +52,9 @@ def write_report(results: Results, arrays: ReportArrays | None, out_dir: str | o
         path = spec.draw(results, arrays, out / spec.filename)
         if path is None:
             (out / spec.filename).unlink(missing_ok=True)  # no stale figure from an earlier run next to this report
-        drawn[spec.filename] = (spec.title, path)
+        title = spec.title
+        if spec.filename == "handoff_pca.png" and arrays is not None and arrays.handoff_note:
+            title = f"{title} ({arrays.handoff_note})"
+        drawn[spec.filename] = (title, path)
     text = render_markdown(results, evaluate_claims(results, controls), controls=controls, figures=drawn)
     return atomic_write_text(out / "report.md", text)

@@ -16,7 +16,7 @@ import torch
 from .schema import VARIANTS, ReportArrays, Results, SchemaError
 from .store import Stage, StageStore
 
-__all__ = ["variant_name", "assemble_results", "load_control_results", "VARIANTS"]
+__all__ = ["figure_state", "variant_name", "assemble_results", "load_control_results", "VARIANTS"]
 
 _COMMANDS = {"markovian": "python recipes/rfd_pr.py env.non_markovian=false",
              "no_events": "python recipes/rfd_pr.py env.events=false",
@@ -42,6 +42,31 @@ def _tolist(x) -> list:
     return x.detach().cpu().tolist() if isinstance(x, torch.Tensor) else list(x)
 
 
+def figure_state(per_state: dict, kept: int, delay: int) -> tuple[int, str]:
+    """The state of the one-handoff figure (paper Fig. 3) and the rule that chose it, as a caption.
+
+    Rule: among the first ``kept`` states (those whose samples were saved), the one with
+    the largest RFD-minus-TT-RTC relative recall (the states where the VLA's
+    distribution at ``o+`` has modes that TT-RTC misses); without both methods, state 0.
+
+    Example:
+        >>> per_state = {"rfd": {"relative_recall": torch.tensor([0.9, 1.0, 0.8])},
+        ...              "ttrtc": {"relative_recall": torch.tensor([0.8, 0.4, 0.7])}}
+        >>> figure_state(per_state, 3, 10)
+        (1, 'demonstration state 1 of 3 at d = 10: the largest RFD - TT-RTC relative recall (100% vs 40%)')
+    """
+    if kept < 1:
+        raise ValueError(f"no state has saved samples (kept={kept!r})")
+    try:
+        rfd, tt = (per_state[m]["relative_recall"][:kept].double() for m in ("rfd", "ttrtc"))
+    except KeyError:
+        return 0, f"demonstration state 0 at d = {delay} (RFD and TT-RTC not both aligned)"
+    gap = torch.nan_to_num(rfd - tt, nan=-float("inf"))
+    i = int(gap.argmax())
+    return i, (f"demonstration state {i} of {kept} at d = {delay}: the largest RFD - TT-RTC relative recall "
+               f"({100 * float(rfd[i]):.0f}% vs {100 * float(tt[i]):.0f}%)")
+
+
 def assemble_results(
     *,
     cfg: dict,
@@ -59,8 +84,8 @@ def assemble_results(
     ``alignment`` maps ``(split, d)`` and ``closed_loop`` maps ``(method, d, K)`` to their
     stages. ``results`` (:class:`Results`) holds every summary with the per-state and
     per-episode values paired tests need (``results.to_dict()`` is ``results.json``);
-    ``arrays`` (:class:`ReportArrays`) one handoff's normalised segments (the largest
-    delay's first demonstration state) for the PCA figure. A stage summary with a field
+    ``arrays`` (:class:`ReportArrays`) one handoff's normalised segments for the PCA
+    figure, at the demonstration state chosen by :func:`figure_state` (largest delay). A stage summary with a field
     the schema does not know, or without one it needs, raises :class:`SchemaError`.
 
     Example:
@@ -77,6 +102,7 @@ def assemble_results(
     delays = sorted({d for (_, d) in alignment} | {d for (_, d, _) in closed_loop if d > 0})
     aligned: dict = {}
     handoff: dict = {}
+    note = ""
     largest = max((d for (_, d) in alignment), default=None)
     for (split, d), stage in alignment.items():
         saved = torch.load(stage.path / "alignment.pt", weights_only=False)
@@ -86,7 +112,9 @@ def assemble_results(
             for method, metrics in stage.summary.items()
         }
         if split == "demo" and d == largest and saved["samples"]:
-            handoff = {name: seg[0].flatten(-2) for name, seg in saved["samples"].items()}
+            kept = min(len(seg) for seg in saved["samples"].values())
+            index, note = figure_state(per_state, kept, d)
+            handoff = {name: seg[index].flatten(-2) for name, seg in saved["samples"].items()}
     closed: dict = {}
     for (method, d, K), stage in closed_loop.items():
         per_episode = torch.load(stage.path / "per_episode.pt", weights_only=False)
@@ -107,7 +135,7 @@ def assemble_results(
         "closed_loop": closed,
         "latency": None if latency is None else latency.summary,
     })
-    return results, ReportArrays(handoff)
+    return results, ReportArrays(handoff, note)
 
 
 def load_control_results(out_root: str | Path, variant: str) -> dict[str, Results]:

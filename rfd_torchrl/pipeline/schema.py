@@ -567,7 +567,8 @@ class ReportArrays:
     """Arrays the figures need beyond :class:`Results`: one handoff's executed segments (Fig. 3).
 
     ``handoff`` maps ``"vla"`` (the VLA's samples at ``o+``) and each method (its
-    proposals at ``(o-, P)``) to normalised segments flattened to ``[n, s * A]``.
+    proposals at ``(o-, P)``) to normalised segments flattened to ``[n, s * A]``;
+    ``handoff_note`` says which state they come from and why (the figure's caption).
 
     Example:
         >>> ReportArrays({"vla": np.zeros((4, 6)), "rfd": np.ones((4, 6))}).handoff["rfd"].shape
@@ -575,6 +576,7 @@ class ReportArrays:
     """
 
     handoff: dict[str, np.ndarray] = field(default_factory=dict)
+    handoff_note: str = ""
 
     def __post_init__(self):
         out = {}

@@ -112,20 +112,28 @@ def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping,
 
 
 def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: Stage, banks: Stage | None, cfg: Mapping,
-                  *, d_max: int, delay_law: str = "uniform", seed: int, progress: bool = True, logger=None) -> Stage:
-    """A TT-RTC, TSS or RFD student trained across delays ``0..d_max``."""
+                  *, d_max: int, delay_law: str = "uniform", seed: int, progress: bool = True, logger=None,
+                  bank_samples: int | None = None, name: str | None = None) -> Stage:
+    """A TT-RTC, TSS or RFD student trained across delays ``0..d_max``.
+
+    ``bank_samples`` limits the teacher bank to its first ``m`` chunks per observation and
+    ``name`` renames the stage (studies that train several students of one kind).
+    """
 
     def run(path: Path) -> dict:
         bank = None if banks is None else load_bank(banks, "rfd")
         student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), _settings(cfg),
                                        delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
-                                       progress=progress, logger=logger, event_key=task.event_key)
+                                       progress=progress, logger=logger, event_key=task.event_key,
+                                       bank_samples=bank_samples)
         atomic_save(path / "policy.pt", student.state_dict())
         return {"final": history[-1], "seed": seed}
 
     deps = [demos, vla] + ([banks] if banks is not None and kind != "ttrtc" else [])
-    return store.run(f"student_{kind}", {"cfg": dict(cfg), "d_max": d_max, "delay_law": delay_law, "seed": seed}, run,
-                     deps=deps)
+    config = {"cfg": dict(cfg), "d_max": d_max, "delay_law": delay_law, "seed": seed}
+    if bank_samples is not None:
+        config["bank_samples"] = bank_samples
+    return store.run(name or f"student_{kind}", config, run, deps=deps)
 
 
 # (3) ---------------------------------------------------------------------------------
@@ -188,8 +196,15 @@ def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: 
 # (6) ---------------------------------------------------------------------------------
 def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], deps: Sequence[Stage],
                     demos: Stage, *, split: str, delay: int, methods: Sequence[str], num_states: int, num_samples: int,
-                    k: int, s: int, horizon: int, seed: int, keep_samples: int = 1, progress: bool = True) -> Stage:
-    """Support precision / recall of each method against the VLA at ``o+`` (demonstration or rollout states)."""
+                    k: int, s: int, horizon: int, seed: int, keep_samples: int | None = None,
+                    progress: bool = True) -> Stage:
+    """Support precision / recall of each method against the VLA at ``o+`` (demonstration or rollout states).
+
+    The normalised executed segments of the first ``keep_samples`` states (all of them by
+    default) are saved too, for the one-handoff figure (its state is chosen by a rule in
+    :func:`~rfd_torchrl.pipeline.results.assemble_results`).
+    """
+    keep_samples = num_states if keep_samples is None else keep_samples
     if split not in ("demo", "rollout"):
         raise ValueError(f"split must be 'demo' or 'rollout', got {split!r}")
 
@@ -218,7 +233,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
 
     return store.run(stage_name,
                      {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
-                      "seed": seed, "delay": delay, "s": s}, run, deps=list(deps))
+                      "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples}, run, deps=list(deps))
 
 
 # (7) ---------------------------------------------------------------------------------

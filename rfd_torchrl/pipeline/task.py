@@ -6,7 +6,7 @@ on simulators (robosuite, LIBERO) with any :class:`~rfd_torchrl.models.FlowPolic
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Mapping
 
 from torchrl.envs import EnvBase
@@ -43,7 +43,8 @@ class Task:
     event_key: Any = None
 
 
-def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int) -> Task:
+def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
+                  demonstrator: Mapping[str, Any] | None = None) -> Task:
     """The embedded benchmark env (:class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`) with its scripted demonstrator.
 
     ``env`` holds :class:`~rfd_torchrl.envs.embedded.EmbeddedEnvConfig` fields (the two
@@ -56,10 +57,11 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         >>> tuple(env.batch_size), task.make_policy().horizon
         ((3,), 10)
     """
-    from ..envs.demonstrator import ScriptedDemonstrator
+    from ..envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
     from ..envs.embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig, RelativeFeatures
 
     env_config = EmbeddedEnvConfig(**dict(env))
+    demo_config = DemonstratorConfig(**dict(demonstrator or {}))
     policy_kwargs = dict(policy)
     features = policy_kwargs.pop("features", "raw")
     if features not in ("raw", "relative"):
@@ -69,7 +71,7 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        return ScriptedDemonstrator(env_, seed=seed)
+        return ScriptedDemonstrator(env_, demo_config, seed=seed)
 
     def make_policy() -> FlowPolicy:
         obs_features = RelativeFeatures(env_config.hazard_radius) if features == "relative" else None
@@ -82,6 +84,12 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         make_demonstrator=make_demonstrator,
         make_policy=make_policy,
         max_steps=env_config.max_steps,
-        settings={"env": dict(env), "policy": dict(policy), "horizon": horizon},
+        settings={"env": _plain(asdict(env_config)), "demonstrator": asdict(demo_config), "policy": dict(policy),
+                  "horizon": horizon},
         event_key=("info", "event"),
     )
+
+
+def _plain(config: dict) -> dict:
+    """Tuples as lists, so settings compare equal to their JSON round trip."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()}

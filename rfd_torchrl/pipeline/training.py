@@ -139,6 +139,7 @@ def fit_student(
     progress: bool = True,
     logger=None,
     event_key=None,
+    bank_samples: int | None = None,
 ) -> tuple[FlowPolicy, list[dict]]:
     """Trains an asynchronous student initialised from a copy of the VLA.
 
@@ -146,7 +147,8 @@ def fit_student(
     :class:`TTRTCLoss`), ``"tss"``
     (teacher samples from ``bank`` at ``o+``, :class:`TeacherSampleLoss`) or ``"rfd"``
     (the VLA's field at ``o+`` on bank chunks, :class:`RFDLoss`). Delays are drawn per
-    example from ``delays``.
+    example from ``delays``; ``bank_samples = m`` uses only the first ``m`` bank chunks per
+    observation (the bank-size study of ``benchmarks/rfd_precision.py``).
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -174,7 +176,7 @@ def fit_student(
         td = sampler.sample()
         if bank is not None:
             flat = starts[td["episode"]] + td["step"]  # index of o+ among the logged observations
-            td.set(keys.TEACHER_CHUNK, bank.sample(flat, generator=gen))
+            td.set(keys.TEACHER_CHUNK, bank.sample(flat, generator=gen, num_samples=bank_samples))
         return td
 
     if kind == "ttrtc":
