@@ -84,6 +84,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--env", default="", help="EmbeddedEnvConfig overrides, e.g. 'hazard_ahead=(0.6,0.7)'")
     ap.add_argument("--demo", default="", help="DemonstratorConfig overrides, e.g. \"pass_side='route'\"")
+    ap.add_argument("--recording", default="", help="recording overrides, e.g. 'late_lag=9;late_prob=0.5'")
     ap.add_argument("--policy", default="", help="MixerFlowPolicy overrides, e.g. 'width=96'")
     ap.add_argument("--base", default="", help="base training overrides, e.g. 'steps=4000'")
     ap.add_argument("--name", default="default")
@@ -106,7 +107,8 @@ def main():
     demo_cfg = DemonstratorConfig(**demo_over)
     out = Path(args.out) / args.name
     results: dict = {"env": {k: list(v) if isinstance(v, tuple) else v for k, v in env_over.items()},
-                     "demonstrator": demo_over, "policy": policy_kwargs, "base": base_cfg}
+                     "demonstrator": demo_over, "recording": _overrides(args.recording), "policy": policy_kwargs,
+                     "base": base_cfg}
     t0 = time.perf_counter()
 
     delays = [int(x) for x in args.stale.split(",")]
@@ -120,7 +122,8 @@ def main():
         atomic_write_json(out / "diagnosis.json", results)
         return
 
-    task = embedded_task(env_over, policy_kwargs, horizon=H, demonstrator=demo_over)
+    task = embedded_task(env_over, policy_kwargs, horizon=H, demonstrator=demo_over,
+                         recording=_overrides(args.recording))
     store = StageStore(Path(args.out) / "stages")
     demos_stage = stage_demonstrations(store, task, episodes=args.demos, num_envs=128, seed=seed, progress=False)
     vla = load_policy(task, stage_base_policy(store, task, demos_stage, base_cfg, seed=seed, progress=True))

@@ -53,7 +53,8 @@ def main(cfg: DictConfig) -> None:
     variant = variant_name(cfg.env)
     out_dir = Path(cfg.out_root) / variant
     store = StageStore(out_dir / "stages")
-    task = embedded_task(OmegaConf.to_container(cfg.env), OmegaConf.to_container(cfg.policy), horizon=H)
+    task = embedded_task(OmegaConf.to_container(cfg.env), OmegaConf.to_container(cfg.policy), horizon=H,
+                         recording=OmegaConf.to_container(cfg.recording))
     sampling = OmegaConf.to_container(cfg.sampling)
     # The main job's upstream stages (cache hits after a main-job run).
     demos = stage_demonstrations(store, task, episodes=cfg.demos.episodes, num_envs=cfg.demos.num_envs, seed=seed,

@@ -47,7 +47,8 @@ def main(cfg: DictConfig) -> dict:
     out_dir = Path(cfg.out_root) / variant
     store = StageStore(out_dir / "stages")
     logger = _logger(out_dir, variant)
-    task = embedded_task(OmegaConf.to_container(cfg.env), OmegaConf.to_container(cfg.policy), horizon=H)
+    task = embedded_task(OmegaConf.to_container(cfg.env), OmegaConf.to_container(cfg.policy), horizon=H,
+                         recording=OmegaConf.to_container(cfg.recording))
 
     # 1. Demonstrations from the scripted (non-Markovian, by default) demonstrator.
     demos = stage_demonstrations(store, task, episodes=cfg.demos.episodes, num_envs=cfg.demos.num_envs, seed=seed,

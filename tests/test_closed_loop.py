@@ -136,3 +136,21 @@ def test_wilson_interval_always_contains_the_rate():
         for k in range(n + 1):
             lo, hi = wilson_interval(k, n)
             assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_skipping_finished_envs_changes_no_scored_episode(delay):
+    calls = []
+
+    class Counting(Gain):
+        def __call__(self, td):
+            calls.append(td.shape[0])
+            return super().__call__(td)
+
+    full = evaluate(factory, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False, skip_finished=False)
+    live = evaluate(factory, Counting(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False)
+    for key in ("success", "ret", "length", "handoffs", "seam_mean", "seam_max", "violation_rate"):
+        assert torch.equal(full.per_episode[key], live.per_episode[key]), key
+    assert full.event_counts == live.event_counts
+    # the actor saw fewer rows once the first episodes had ended
+    assert calls[0] == E and min(calls) < E and sorted(calls, reverse=True) == calls

@@ -16,6 +16,10 @@ env:                              # EmbeddedEnvConfig fields (the benchmark's pa
   non_markovian: true
   events: true
 
+recording:                        # how demonstrations are recorded (docs/embedded_env.md, "The fix")
+  late_lag: 9                     # after each event, 1..9 steps of the stale route are executed ...
+  late_prob: 1.0                  # ... (for this share of events) while the demonstrator's reaction is recorded
+
 chunk:
   H: 50                           # chunk length
   s: 10                           # actions executed per chunk

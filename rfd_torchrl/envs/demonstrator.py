@@ -31,7 +31,10 @@ from torch import Tensor
 
 from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
 
-__all__ = ["DemonstratorConfig", "ScriptedDemonstrator"]
+__all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY"]
+
+#: Where :class:`LateReactionRecorder` writes the demonstrator's label (the recorded action).
+LABEL_KEY = "expert_action"
 
 
 @dataclass(frozen=True)
@@ -242,3 +245,78 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             pos = integrate_position(pos, cmd, env_cfg.dt, env_cfg.arena)
         return torch.stack(actions, 1)
 
+
+
+class LateReactionRecorder(TensorDictModuleBase):
+    """Records the demonstrator's labels along trajectories that react late to events (DART-style coverage).
+
+    A chunking policy sees a hazard only at its next chunk boundary, up to ``s - 1``
+    steps after it appeared, so it acts from states the synchronous demonstrator never
+    visits (close to the hazard, still heading at it). This wrapper executes, after each
+    event and with probability ``prob``, ``k ~ U{1, ..., max_lag}`` more steps of the
+    route the demonstrator would follow without the hazard (what a stale chunk does),
+    while it writes the demonstrator's own reaction at every visited state as the label
+    :data:`LABEL_KEY`. Recording the labels (``record_demonstrations(...,
+    action_key=LABEL_KEY)``) trains policies to recover from late reactions; the
+    executed ``"action"`` is what moved the robot. Outside those steps both are equal.
+
+    Args:
+        demo: the :class:`ScriptedDemonstrator` (its env, latent and noise are used).
+
+    Keyword Args:
+        max_lag: the largest late-reaction length ``>= 1`` (``s - 1`` matches a
+            synchronous chunking policy's blind steps).
+        prob: the probability that an event is reacted to late.
+        seed: seed of the lag draws.
+
+    Example:
+        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> env = EmbeddedEnv(num_envs=8, seed=0)
+        >>> rec = LateReactionRecorder(ScriptedDemonstrator(env, seed=0), max_lag=9, prob=1.0, seed=0)
+        >>> traj = env.rollout(60, policy=rec, break_when_any_done=False)
+        >>> differs = (traj["action"] - traj[LABEL_KEY]).norm(dim=-1) > 1e-6
+        >>> bool(differs.any()), bool(differs[:, :8].any())  # late steps exist, never before the first event
+        (True, False)
+    """
+
+    def __init__(self, demo: ScriptedDemonstrator, *, max_lag: int, prob: float = 0.5, seed: int = 0):
+        super().__init__()
+        if not isinstance(demo, ScriptedDemonstrator):
+            raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
+        if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
+            raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
+        if not 0 <= prob <= 1:
+            raise ValueError(f"prob must be in [0, 1], got {prob!r}")
+        self.demo, self.env = demo, demo.env
+        self.max_lag, self.prob = int(max_lag), float(prob)
+        self.in_keys, self.out_keys = [], ["action", LABEL_KEY]
+        n, dev = self.env.num_envs, self.env.device
+        self.generator = torch.Generator(device=dev).manual_seed(int(seed))
+        self.register_buffer("remaining", torch.zeros(n, 1, dtype=torch.long, device=dev))
+        self.register_buffer("hazard_seen", torch.zeros(n, 2, device=dev))
+        self.register_buffer("episode_seen", torch.full((n, 1), -2, dtype=torch.long, device=dev))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = self.env.privileged_state()
+        new_episode = state["reset_count"] != self.episode_seen
+        self.episode_seen = state["reset_count"].clone()
+        self.remaining = torch.where(new_episode, torch.zeros_like(self.remaining), self.remaining)
+        hazard, active = state["hazard"], state["hazard_active"]
+        fresh = active & ~new_episode & ((hazard - self.hazard_seen).abs().sum(-1, keepdim=True) > 0)
+        fresh = fresh | (active & new_episode)
+        self.hazard_seen = torch.where(active, hazard, torch.zeros_like(hazard))
+        shape = self.remaining.shape
+        late = torch.rand(shape, generator=self.generator, device=self.remaining.device) < self.prob
+        lag = torch.randint(1, self.max_lag + 1, shape, generator=self.generator, device=self.remaining.device)
+        self.remaining = torch.where(fresh & late, lag, self.remaining)
+        tensordict = self.demo(tensordict)
+        label = tensordict.get("action")
+        stale = self.demo.nominal(state["position"], state["goal"], hazard, torch.zeros_like(active),
+                                  self.demo.curvature_sign)
+        b = self.env.config.action_bound
+        stale = (stale + self.demo._noise(stale.shape)).clamp(-b, b)
+        executed = torch.where(self.remaining > 0, stale, label)
+        self.remaining = (self.remaining - 1).clamp_min(0)
+        tensordict.set(LABEL_KEY, label.clone())
+        tensordict.set("action", executed)
+        return tensordict

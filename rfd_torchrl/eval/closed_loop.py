@@ -38,7 +38,7 @@ from rfd_torchrl.envs.latency import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.utils.checks import check_int
 
-__all__ = ["EvalResult", "DelayedRollout", "evaluate"]
+__all__ = ["EvalResult", "DelayedRollout", "evaluate", "live_only"]
 
 SEAM, SEAM_VIOLATION = ("info", "seam"), ("info", "seam_violation")
 
@@ -167,6 +167,47 @@ class DelayedRollout:
         return torch.stack([_flat(nxt.get(k), E).sum(-1) for k in self.return_keys]).sum(0)
 
 
+def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[[], torch.Tensor]
+              ) -> Callable[[TensorDictBase], TensorDictBase]:
+    """Wraps ``actor`` so that it runs on the rows ``live()`` marks (``[E]`` bool) only.
+
+    The wrapped actor gives the other rows zeros in each of the actor's ``out_keys``
+    (:data:`keys.ACTION_CHUNK` for an actor without ``out_keys``). While every row is
+    live it calls ``actor`` unchanged.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> def actor(td):
+        ...     return td.set(keys.ACTION_CHUNK, td["observation"][:, None, :].expand(-1, 2, -1) + 1)
+        >>> td = TensorDict({"observation": torch.zeros(3, 1)}, [3])
+        >>> live_only(actor, lambda: torch.tensor([True, False, True]))(td)[keys.ACTION_CHUNK][:, 0, 0].tolist()
+        [1.0, 0.0, 1.0]
+    """
+    out_keys = list(getattr(actor, "out_keys", None) or [keys.ACTION_CHUNK])
+
+    def run(tensordict: TensorDictBase) -> TensorDictBase:
+        mask = live()
+        if bool(mask.all()):
+            return actor(tensordict)
+        index = mask.nonzero().squeeze(-1)
+        if index.numel() == 0:
+            out = actor(tensordict[:1].clone())
+            for key in out_keys:
+                value = out.get(key)
+                tensordict.set(key, value.new_zeros((tensordict.shape[0], *value.shape[1:])))
+            return tensordict
+        sub = actor(tensordict[index].clone())
+        for key in out_keys:
+            value = sub.get(key)
+            full = value.new_zeros((tensordict.shape[0], *value.shape[1:]))
+            full[index] = value
+            tensordict.set(key, full)
+        return tensordict
+
+    run.out_keys = out_keys
+    return run
+
+
 def evaluate(
     env: EnvBase | Callable[[int], EnvBase],
     actor: Callable[[TensorDictBase], TensorDictBase],
@@ -179,6 +220,7 @@ def evaluate(
     max_macro_steps: int = 1000,
     progress: bool = True,
     transform_kwargs: dict | None = None,
+    skip_finished: bool = True,
 ) -> EvalResult:
     """Runs ``actor`` for ``episodes`` episodes at delay ``delay`` and summarises them.
 
@@ -215,13 +257,15 @@ def evaluate(
     check_int("max_macro_steps", max_macro_steps)
     rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed,
                              transform_kwargs=transform_kwargs)
+    finished = torch.zeros(episodes, dtype=torch.bool)
+    if skip_finished:
+        actor = live_only(actor, lambda: ~finished)
     spec_keys = set(rollout.env.full_observation_spec.keys(True, True))
     info_keys = [k for k in spec_keys if isinstance(k, tuple) and k[0] == "info" and k not in (SEAM, SEAM_VIOLATION)]
     # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)
     info_keys += sorted(k for k in spec_keys if isinstance(k, tuple) and k[:2] == (keys.HANDOFF, "window"))
 
     E = episodes
-    finished = torch.zeros(E, dtype=torch.bool)
     ret, length, handoffs = torch.zeros(E), torch.zeros(E, dtype=torch.long), torch.zeros(E, dtype=torch.long)
     success = torch.zeros(E, dtype=torch.bool)
     seam_sum, seam_max, violations = torch.zeros(E), torch.zeros(E), torch.zeros(E)

@@ -68,12 +68,12 @@ def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_en
         demo = task.make_demonstrator(env, seed)
         want = episodes if not successful_only else int(episodes * 1.25) + num_envs
         demos = record_demonstrations(env, demo, want, max_steps=task.max_steps, extra_keys=extra, seed=seed,
-                                      progress=progress)
+                                      progress=progress, action_key=task.action_key)
         success = torch.stack([demos.episode(e)["success"].any() for e in range(demos.num_episodes)])
         keep = [e for e in range(demos.num_episodes) if (bool(success[e]) or not successful_only)][:episodes]
         if len(keep) < episodes:
             raise RuntimeError(f"only {len(keep)} successful demonstrations out of {demos.num_episodes}; need {episodes}")
-        kept = Demonstrations.from_episodes([demos.episode(e).clone() for e in keep],
+        kept = Demonstrations.from_episodes([demos.episode(e).clone() for e in keep], action_key=task.action_key,
                                             metadata={**demos.metadata, "successful_only": successful_only})
         kept.save(path / "demos")
         return {"episodes": kept.num_episodes, "steps": kept.num_steps, "mean_length": float(kept.lengths.float().mean()),

@@ -32,6 +32,8 @@ class Task:
         event_key: the env's boolean entry that fires when an event happens (recorded
             with the demonstrations, read by the event-window sampling weights), or
             ``None`` when the env has no events.
+        action_key: the demonstrator's entry recorded as the demonstrated action (its
+            label, which may differ from the executed ``"action"``).
     """
 
     name: str
@@ -41,10 +43,11 @@ class Task:
     max_steps: int
     settings: Mapping[str, Any] = field(default_factory=dict)
     event_key: Any = None
+    action_key: Any = "action"
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
-                  demonstrator: Mapping[str, Any] | None = None) -> Task:
+                  demonstrator: Mapping[str, Any] | None = None, recording: Mapping[str, Any] | None = None) -> Task:
     """The embedded benchmark env (:class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`) with its scripted demonstrator.
 
     ``env`` holds :class:`~rfd_torchrl.envs.embedded.EmbeddedEnvConfig` fields (the two
@@ -57,11 +60,16 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         >>> tuple(env.batch_size), task.make_policy().horizon
         ((3,), 10)
     """
-    from ..envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
+    from ..envs.demonstrator import LABEL_KEY, DemonstratorConfig, LateReactionRecorder, ScriptedDemonstrator
     from ..envs.embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig, RelativeFeatures
 
     env_config = EmbeddedEnvConfig(**dict(env))
     demo_config = DemonstratorConfig(**dict(demonstrator or {}))
+    recording = {"late_lag": 0, "late_prob": 0.5, **dict(recording or {})}
+    unknown = set(recording) - {"late_lag", "late_prob"}
+    if unknown:
+        raise ValueError(f"unknown recording settings {sorted(unknown)}; expected late_lag, late_prob")
+    late = int(recording["late_lag"]) > 0
     policy_kwargs = dict(policy)
     features = policy_kwargs.pop("features", "raw")
     if features not in ("raw", "relative"):
@@ -71,7 +79,11 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        return ScriptedDemonstrator(env_, demo_config, seed=seed)
+        demo = ScriptedDemonstrator(env_, demo_config, seed=seed)
+        if late:
+            return LateReactionRecorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]),
+                                        seed=seed + 1)
+        return demo
 
     def make_policy() -> FlowPolicy:
         obs_features = RelativeFeatures(env_config.hazard_radius) if features == "relative" else None
@@ -84,9 +96,10 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         make_demonstrator=make_demonstrator,
         make_policy=make_policy,
         max_steps=env_config.max_steps,
-        settings={"env": _plain(asdict(env_config)), "demonstrator": asdict(demo_config), "policy": dict(policy),
-                  "horizon": horizon},
+        settings={"env": _plain(asdict(env_config)), "demonstrator": asdict(demo_config), "recording": recording,
+                  "policy": dict(policy), "horizon": horizon},
         event_key=("info", "event"),
+        action_key=LABEL_KEY if late else "action",
     )
 
 
