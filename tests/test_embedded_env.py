@@ -11,43 +11,12 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 from rfd_torchrl.envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
 from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step
+from rfd_torchrl.eval.hazards import demonstrator_success
 
 
 def _run(env, demo, *, d=None, s=10, horizon=20):
-    """Success / failure of each env's first episode.
-
-    ``d=None``: the demonstrator acts every step (synchronous, closed loop). Otherwise
-    chunked execution with delay ``d``: the first chunk is planned at step 0; the plan
-    for the handoff at ``t`` is made at ``t - d`` from the committed prefix (the rest of
-    the running chunk) and its positions ``d:d+s`` run over ``[t, t+s)``.
-    """
-    n = env.num_envs
-    td = env.reset()
-    over = torch.zeros(n, dtype=torch.bool)
-    success, failure = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
-    chunk = pending = None
-    for t in range(env.config.max_steps):
-        if d is None:
-            action = demo(td)["action"]
-        else:
-            if t == 0:
-                chunk = demo.plan(horizon)[:, :s]
-            if t > 0 and t % s == 0 and d > 0:
-                chunk = pending[:, d:d + s]
-            if (t + d) % s == 0 and t + d >= s:
-                j = t % s
-                pending = demo.plan(horizon, chunk[:, j:j + d] if d > 0 else None)
-            if t > 0 and t % s == 0 and d == 0:
-                chunk = pending[:, :s]
-            action = chunk[:, t % s]
-        td["action"] = action
-        nxt = env.step(td)["next"]
-        success |= nxt["success"].squeeze(-1) & ~over
-        failure |= nxt["info", "failure"].squeeze(-1) & ~over
-        over |= nxt["done"].squeeze(-1)
-        td = nxt
-        if bool(over.all()):
-            break
+    """Success / failure rates of each env's first episode (synchronous with ``d=None``, else stale plans at ``d``)."""
+    success, failure = demonstrator_success(env, demo, d=d, s=s, horizon=horizon)
     return success.float().mean().item(), failure.float().mean().item()
 
 
@@ -339,3 +308,37 @@ def test_latent_redrawn_after_reseeding():
     env.set_seed(0)
     demo(env.reset())  # ... every reset redraws it, even one that repeats an episode index
     assert not torch.equal(first, second) and not torch.equal(demo.curvature_sign, second)
+
+
+def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reaction():
+    from rfd_torchrl.envs.demonstrator import LABEL_KEY, LateReactionRecorder
+
+    n = 64
+    env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=5)
+    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
+    rec = LateReactionRecorder(demo, max_lag=6, prob=1.0, seed=1)
+    td = env.reset()
+    late_runs, current = [], torch.zeros(n, dtype=torch.long)
+    over = torch.zeros(n, dtype=torch.bool)
+    for _ in range(120):
+        state = env.privileged_state()
+        td = rec(td)
+        label, executed = td[LABEL_KEY], td["action"]
+        sign = demo.curvature_sign
+        # the label is the demonstrator's reaction, the executed command its route without the hazard
+        assert torch.allclose(label, demo.nominal(state["position"], state["goal"], state["hazard"],
+                                                  state["hazard_active"], sign), atol=1e-6)
+        stale = demo.nominal(state["position"], state["goal"], state["hazard"],
+                             torch.zeros_like(state["hazard_active"]), sign)
+        late = (executed - label).norm(dim=-1) > 1e-6
+        assert torch.allclose(executed[late], stale[late], atol=1e-6)
+        assert state["hazard_active"][late].all()  # only ever after an event
+        ended = ~late & (current > 0)
+        late_runs += current[ended & ~over].tolist()
+        current = torch.where(late, current + 1, torch.zeros_like(current))
+        nxt = env.step(td)["next"]
+        over |= nxt["done"].reshape(n)
+        td = nxt
+    assert late_runs and max(late_runs) <= 6 and min(late_runs) >= 1
+    with pytest.raises(ValueError, match="max_lag"):
+        LateReactionRecorder(demo, max_lag=0)

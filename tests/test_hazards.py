@@ -6,28 +6,15 @@ import math
 import pytest
 import torch
 
-from rfd_torchrl.envs.demonstrator import ScriptedDemonstrator
 from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.eval.hazards import (
     chunked_rollout,
-    demonstrator_success,
     event_table,
     probe_r2,
     ray_misses,
     signed_angle,
     summarize_events,
 )
-from test_embedded_env import _run  # the reference loop of the env's own tests
-
-
-@pytest.mark.parametrize("d", [None, 0, 5, 10])
-def test_demonstrator_success_matches_the_reference_loop(d):
-    n = 96
-    env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=11)
-    ok, failed = demonstrator_success(env, ScriptedDemonstrator(env, seed=0), d=d, s=10, horizon=20)
-    env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=11)
-    ref_ok, ref_failed = _run(env, ScriptedDemonstrator(env, seed=0), d=d, s=10, horizon=20)
-    assert ok.float().mean().item() == ref_ok and failed.float().mean().item() == ref_failed
 
 
 def test_ray_misses_and_signed_angle_analytic():

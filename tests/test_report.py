@@ -447,3 +447,27 @@ def test_assemble_results_reads_summaries_per_state_values_and_per_episode_succe
     assert Results.from_dict(json.loads(json.dumps(res.to_dict()))) == res
     text = write_report(res, arrays, tmp_path / "report").read_text()
     assert "| VLA (sync, d = 0) | 1 | 100.0 [" in text
+
+
+def test_paired_section_lists_every_rival_of_rfd_pr(tmp_path):
+    rivals = {f"{m}_{K}": _ones(30) for m in ("naive", "rtc", "ttrtc", "paint") for K in (1, 32)}
+    res = results_with(closed_loop=_closed(sync_1=_ones(80), rfd_32=_ones(60), rfd_1=_ones(40), **rivals))
+    text = write_report(res, None, tmp_path).read_text()
+    section = text.split("## RFD + PR against")[1].split("\n## ")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| f_rfd_pr_best")]
+    # the claims table shows only the closest rival; this section shows all eight, each paired over episodes
+    assert len(rows) == 8 and all("+30.0" in r and "McNemar" in r for r in rows)
+    assert any(line.startswith("| e_rfd_pr_vs_sync") and "paired" in line for line in section.splitlines())
+
+
+def test_figure_state_rule():
+    import torch
+
+    from rfd_torchrl.pipeline.results import figure_state
+
+    per_state = {"rfd": {"relative_recall": torch.tensor([0.5, float("nan"), 0.9, 1.0])},
+                 "ttrtc": {"relative_recall": torch.tensor([0.5, 0.0, 0.1, 0.0])}}
+    assert figure_state(per_state, 4, 10)[0] == 3  # the largest gap; a NaN state is never chosen
+    assert figure_state(per_state, 3, 10)[0] == 2  # only states with saved samples count
+    index, note = figure_state({"rfd": per_state["rfd"]}, 4, 10)
+    assert index == 0 and "not both aligned" in note
