@@ -1,5 +1,5 @@
 # @package _global_
-# Sizes of the default run (20-minute budget on 2 CPU cores).
+# Sizes of the default run (23.6 min of stages measured on this 2-core machine, docs/main_job.md).
 demos: {episodes: 256, num_envs: 128}
 base: {steps: 3000, batch_size: 256, lr: 1.0e-3, warmup_steps: 200}
 students: {steps: 1500, batch_size: 256, lr: 5.0e-4, warmup_steps: 100}
