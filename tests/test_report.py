@@ -465,9 +465,14 @@ def test_figure_state_rule():
 
     from rfd_torchrl.pipeline.results import figure_state
 
-    per_state = {"rfd": {"relative_recall": torch.tensor([0.5, float("nan"), 0.9, 1.0])},
-                 "ttrtc": {"relative_recall": torch.tensor([0.5, 0.0, 0.1, 0.0])}}
-    assert figure_state(per_state, 4, 10)[0] == 3  # the largest gap; a NaN state is never chosen
+    per_state = {"rfd": {"relative_recall": torch.tensor([0.5, float("nan"), 0.9, 1.0, 1.0]),
+                         "relative_precision": torch.tensor([1.0, 1.0, 0.9, 0.9, 0.2])},
+                 "ttrtc": {"relative_recall": torch.tensor([0.5, 0.0, 0.1, 0.0, 0.0]),
+                           "relative_precision": torch.ones(5)}}
+    assert figure_state(per_state, 5, 10)[0] == 3  # the largest gap among precise states; never NaN, never state 4
     assert figure_state(per_state, 3, 10)[0] == 2  # only states with saved samples count
+    low = {m: {**v, "relative_precision": torch.zeros(5)} for m, v in per_state.items()}
+    index, note = figure_state(low, 5, 10)
+    assert index in (3, 4) and "no state has both" in note
     index, note = figure_state({"rfd": per_state["rfd"]}, 4, 10)
     assert index == 0 and "not both aligned" in note

@@ -42,29 +42,41 @@ def _tolist(x) -> list:
     return x.detach().cpu().tolist() if isinstance(x, torch.Tensor) else list(x)
 
 
-def figure_state(per_state: dict, kept: int, delay: int) -> tuple[int, str]:
+def figure_state(per_state: dict, kept: int, delay: int, *, min_precision: float = 0.8) -> tuple[int, str]:
     """The state of the one-handoff figure (paper Fig. 3) and the rule that chose it, as a caption.
 
-    Rule: among the first ``kept`` states (those whose samples were saved), the one with
-    the largest RFD-minus-TT-RTC relative recall (the states where the VLA's
-    distribution at ``o+`` has modes that TT-RTC misses); without both methods, state 0.
+    Rule: among the first ``kept`` states (those whose samples were saved) where RFD's and
+    TT-RTC's relative precision are both at least ``min_precision`` (both stay inside the
+    VLA's support at ``o+``, so a recall gap means a mode that TT-RTC misses, not
+    proposals elsewhere), the one with the largest RFD-minus-TT-RTC relative recall.
+    Without such a state the precision condition is dropped (and the caption says so);
+    without both methods, state 0.
 
     Example:
-        >>> per_state = {"rfd": {"relative_recall": torch.tensor([0.9, 1.0, 0.8])},
-        ...              "ttrtc": {"relative_recall": torch.tensor([0.8, 0.4, 0.7])}}
-        >>> figure_state(per_state, 3, 10)
-        (1, 'demonstration state 1 of 3 at d = 10: the largest RFD - TT-RTC relative recall (100% vs 40%)')
+        >>> per_state = {"rfd": {"relative_recall": torch.tensor([0.9, 1.0, 0.8]),
+        ...                      "relative_precision": torch.tensor([0.9, 0.3, 0.9])},
+        ...              "ttrtc": {"relative_recall": torch.tensor([0.5, 0.0, 0.7]),
+        ...                        "relative_precision": torch.tensor([1.0, 1.0, 1.0])}}
+        >>> figure_state(per_state, 3, 10)[1]
+        'demonstration state 0 of 3 at d = 10: the largest RFD - TT-RTC relative recall (90% vs 50%) where both keep >= 80% relative precision'
     """
     if kept < 1:
         raise ValueError(f"no state has saved samples (kept={kept!r})")
     try:
         rfd, tt = (per_state[m]["relative_recall"][:kept].double() for m in ("rfd", "ttrtc"))
+        inside = ((per_state["rfd"]["relative_precision"][:kept] >= min_precision)
+                  & (per_state["ttrtc"]["relative_precision"][:kept] >= min_precision))
     except KeyError:
         return 0, f"demonstration state 0 at d = {delay} (RFD and TT-RTC not both aligned)"
     gap = torch.nan_to_num(rfd - tt, nan=-float("inf"))
+    condition = f" where both keep >= {100 * min_precision:.0f}% relative precision"
+    if bool(inside.any()):
+        gap = torch.where(inside, gap, torch.full_like(gap, -float("inf")))
+    else:
+        condition = f" (no state has both relative precisions >= {100 * min_precision:.0f}%)"
     i = int(gap.argmax())
     return i, (f"demonstration state {i} of {kept} at d = {delay}: the largest RFD - TT-RTC relative recall "
-               f"({100 * float(rfd[i]):.0f}% vs {100 * float(tt[i]):.0f}%)")
+               f"({100 * float(rfd[i]):.0f}% vs {100 * float(tt[i]):.0f}%){condition}")
 
 
 def assemble_results(
