@@ -27,6 +27,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from rfd_torchrl import keys
 from rfd_torchrl.eval.alignment import demonstration_states, summarize_support, support_alignment
 from rfd_torchrl.pipeline.methods import make_proposer
 from rfd_torchrl.pipeline.results import variant_name
@@ -79,14 +80,20 @@ def main(cfg: DictConfig) -> None:
     states = demonstration_states(load_demonstrations(demos), delay=d, horizon=H, num_states=cfg.alignment.states,
                                   seed=seed)
     gen = lambda label: torch.Generator().manual_seed(derive_seed(seed, "rfd_precision", label))  # noqa: E731
-    proposers = {"VLA at o+ (independent samples)": make_proposer("sync", {"vla": policy},
-                                                                  num_samples=cfg.alignment.samples, s=s,
-                                                                  generator=gen("sync"))}
-    for label, stage in students.items():
-        proposers[label] = make_proposer("rfd", {"rfd": load_policy(task, stage)}, num_samples=cfg.alignment.samples,
-                                         s=s, generator=gen(label))
-    out = support_alignment(proposers, policy, states, s=s, num_vla_samples=cfg.alignment.samples, k=cfg.alignment.k,
-                            seed=seed, progress=progress)
+    # The ceiling: a third, independent set of VLA samples at o+, scored like a method. A synchronous proposal is
+    # executed from its first position, so its states carry d = 0 (the VLA banks are the same: same seeds).
+    ceiling = "VLA at o+ (independent samples)"
+    at_plus = states.clone()
+    at_plus.set(keys.DELAY, torch.zeros_like(states.get(keys.DELAY)))
+    out = support_alignment({ceiling: make_proposer("sync", {"vla": policy}, num_samples=cfg.alignment.samples, s=s,
+                                                    generator=gen("sync"))},
+                            policy, at_plus, s=s, num_vla_samples=cfg.alignment.samples, k=cfg.alignment.k, seed=seed,
+                            progress=progress)
+    proposers = {label: make_proposer("rfd", {"rfd": load_policy(task, stage)}, num_samples=cfg.alignment.samples,
+                                      s=s, generator=gen(label)) for label, stage in students.items()}
+    out.update(support_alignment(proposers, policy, states, s=s, num_vla_samples=cfg.alignment.samples,
+                                 k=cfg.alignment.k, seed=seed, progress=progress))
+    proposers = {ceiling: None, **proposers}
     rows = {}
     for label in proposers:
         summ = summarize_support(out[label])
