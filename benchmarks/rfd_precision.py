@@ -93,9 +93,8 @@ def main(cfg: DictConfig) -> None:
                                       s=s, generator=gen(label)) for label, stage in students.items()}
     out.update(support_alignment(proposers, policy, states, s=s, num_vla_samples=cfg.alignment.samples,
                                  k=cfg.alignment.k, seed=seed, progress=progress))
-    proposers = {ceiling: None, **proposers}
     rows = {}
-    for label in proposers:
+    for label in out:
         summ = summarize_support(out[label])
         rows[label] = {key: {"mean": float(summ[key, "mean"]), "low": float(summ[key, "low"]),
                              "high": float(summ[key, "high"])}

@@ -138,7 +138,7 @@ def test_wilson_interval_always_contains_the_rate():
             assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
 
 
-@pytest.mark.parametrize("delay", [0, 2])
+@pytest.mark.parametrize("delay", [0, 2, RandomDelay(DelayDistribution.uniform(3))])
 def test_skipping_finished_envs_changes_no_scored_episode(delay):
     calls = []
 

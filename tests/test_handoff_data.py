@@ -14,8 +14,8 @@ from torchrl.envs import EnvBase
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
-from rfd_torchrl.data.handoff import (BaseBatchSampler, HandoffIndexSampler, HandoffSampler, event_window_weights,
-                                     make_handoff_buffer)
+from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, make_handoff_buffer
+from rfd_torchrl.data.weights import event_window_weights
 from rfd_torchrl.delays import DelayDistribution
 
 

@@ -1,7 +1,7 @@
 """Data: demonstrations (memmap replay buffer), handoff tuples and base-policy batches, teacher banks, toy data."""
 from .demos import EPISODE, STEP, Demonstrations, record_demonstrations
-from .handoff import (BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, event_window_weights,
-                      make_handoff_buffer)
+from .handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer
+from .weights import event_window_weights
 from .teacher_bank import TeacherBank, teacher_fingerprint
 from .toy import mode_of, two_mode_chunks
 

@@ -302,8 +302,8 @@ class LateReactionRecorder(TensorDictModuleBase):
         self.episode_seen = state["reset_count"].clone()
         self.remaining = torch.where(new_episode, torch.zeros_like(self.remaining), self.remaining)
         hazard, active = state["hazard"], state["hazard_active"]
-        fresh = active & ~new_episode & ((hazard - self.hazard_seen).abs().sum(-1, keepdim=True) > 0)
-        fresh = fresh | (active & new_episode)
+        # a new hazard: active with other coordinates than last step (a reset clears the hazard)
+        fresh = active & ((hazard - self.hazard_seen).abs().sum(-1, keepdim=True) > 0)
         self.hazard_seen = torch.where(active, hazard, torch.zeros_like(hazard))
         shape = self.remaining.shape
         late = torch.rand(shape, generator=self.generator, device=self.remaining.device) < self.prob

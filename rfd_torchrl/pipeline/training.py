@@ -18,7 +18,8 @@ from tensordict import TensorDict
 
 from .. import keys
 from ..data.demos import Demonstrations
-from ..data.handoff import BaseBatchSampler, HandoffSampler, event_window_weights
+from ..data.handoff import BaseBatchSampler, HandoffSampler
+from ..data.weights import event_window_weights
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
 from ..models.interface import FlowPolicy
@@ -42,7 +43,7 @@ class TrainSettings:
     :class:`~rfd_torchrl.utils.training.OptimConfig` (``benchmarks/bench_optim.py``).
     ``event_window`` / ``event_boost``: the steps within ``event_window`` after an event
     are drawn ``1 + event_boost`` times as often
-    (:func:`~rfd_torchrl.data.handoff.event_window_weights`; the main job's ``sampling``
+    (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
     section sets them identically for the base policy and every student).
 
     Example:
