@@ -10,7 +10,8 @@ defaults:
 seed: 0
 out_root: outputs/rfd_pr          # stage cache and reports; one folder per variant
 progress: true
-threads: 2
+threads: 2                        # torch threads of the main process
+workers: 2                        # processes for independent stages (1 thread each; 1 = sequential)
 
 env:                              # EmbeddedEnvConfig fields (the benchmark's parameters are fixed)
   non_markovian: true

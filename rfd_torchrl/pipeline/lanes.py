@@ -1,0 +1,288 @@
+"""Independent cached stages run side by side in forked worker processes ("lanes").
+
+A stage's outputs are a function of its settings and inputs only (every stage seeds
+its own randomness, :meth:`~rfd_torchrl.pipeline.store.StageStore.run`), so stages that
+do not depend on each other may run in any order, and in parallel. :class:`StageLanes`
+does that with the stage functions the recipes already call: ``submit(name, thunk,
+after=[...])`` registers a zero-argument callable that runs one stage function
+(``lambda: stage_student(store, ...)``); a worker process, forked once the stages in
+``after`` have finished, runs it (the stage computes and writes its folder and
+``stage.json``); :meth:`StageFuture.result` then calls the thunk again in the main
+process, where the stage is a cache hit and returns its :class:`Stage`. With
+``workers=1`` every thunk simply runs where it is submitted, exactly the sequential job.
+
+Why processes with one thread each: on the 2-core machine of ``docs/main_job.md`` a
+training step of the embedded backbone takes as long with 2 threads as with 1 (87 vs
+80 ms) and a large velocity batch is only 1.35x faster, while two one-thread processes
+run side by side at full speed each. One thread per worker is also required: forking
+after the parent has used GNU OpenMP (PyTorch's CPU wheels) and then running
+multi-threaded kernels in the child hangs (reproduced here; the same reason PyTorch's
+``DataLoader`` workers run with one thread).
+
+What a worker prints (progress bars included) goes to ``log_dir/<name>.log``; a
+failing worker's traceback is printed in its log and raised in the main process with the log's tail. The
+memory of the main process and its live workers is sampled while they run (the sum of
+their proportional set sizes, so pages shared copy-on-write count once) and reported by
+:attr:`StageLanes.peak_rss_mb`.
+"""
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+
+__all__ = ["StageLanes", "StageFuture"]
+
+_PENDING, _RUNNING, _DONE = "pending", "running", "done"
+
+
+@dataclass(eq=False)
+class StageFuture:
+    """A stage submitted to :class:`StageLanes`; :meth:`result` returns what its thunk returns."""
+
+    name: str
+    thunk: Callable[[], Any]
+    after: tuple["StageFuture", ...]
+    priority: float
+    order: int
+    lanes: "StageLanes" = field(repr=False)
+    state: str = _PENDING
+    pid: int | None = None
+    process: Any = field(default=None, repr=False)
+    started: float = 0.0
+    _value: Any = field(default=None, repr=False)
+    _has_value: bool = False
+
+    @property
+    def done(self) -> bool:
+        """Whether the stage has finished (in a worker or here)."""
+        return self.state == _DONE
+
+    def result(self) -> Any:
+        """Waits for the stage (running ready stages meanwhile) and returns its thunk's value, computed here.
+
+        The thunk runs again in this process once the worker has finished, so it must be
+        a cached stage call (a cache hit now); its value is kept for later calls.
+        """
+        if not self._has_value:
+            self.lanes._run_until(self)
+            self._value, self._has_value = self.thunk(), True
+            self.state = _DONE
+        return self._value
+
+
+class StageLanes:
+    """Runs submitted stage thunks in up to ``workers`` forked processes, respecting ``after`` dependencies.
+
+    Ready stages (all of ``after`` finished) start in order of decreasing ``priority``,
+    then submission; they start only while the main process waits in
+    :meth:`StageFuture.result` or :meth:`wait`, which keeps every worker busy until the
+    awaited stage is done. Stages run in workers with one torch thread; the main
+    process keeps its own thread count.
+
+    Args:
+        workers: number of worker processes (``1``: no worker, thunks run at submission).
+        log_dir: folder of the workers' logs (``<name>.log``).
+        log: where the start/finish lines go.
+        poll: seconds between checks of the workers (and memory samples).
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.pipeline.store import StageStore
+        >>> root = tempfile.mkdtemp()
+        >>> store = StageStore(root, log=lambda msg: None)
+        >>> with StageLanes(workers=2, log_dir=root + "/logs", log=lambda msg: None) as lanes:
+        ...     a = lanes.submit("a", lambda: store.run("a", {}, lambda path: {"x": 1}))
+        ...     b = lanes.submit("b", lambda: store.run("b", {}, lambda path: {"y": a.result().summary["x"] + 1}),
+        ...                      after=[a])
+        ...     b.result().summary
+        {'y': 2}
+    """
+
+    def __init__(self, workers: int = 1, *, log_dir: str | Path | None = None, log: Callable[[str], None] = print,
+                 poll: float = 0.1):
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+        if workers > 1 and not hasattr(os, "fork"):
+            raise ValueError(f"workers={workers} needs os.fork (POSIX); use workers=1 on this platform")
+        if workers > 1 and log_dir is None:
+            raise ValueError("workers > 1 needs a log_dir for the workers' output")
+        self.workers = workers
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        self.log = log
+        self.poll = float(poll)
+        self.futures: list[StageFuture] = []
+        self.peak_rss_mb = _rss_mb(os.getpid()) or 0.0
+        self._in_worker = False
+        if workers > 1:
+            # tqdm's multiprocessing lock, created here once and inherited: a lock created in
+            # each worker would be left to the resource tracker when the worker exits.
+            from tqdm.auto import tqdm
+
+            tqdm.get_lock()
+
+    # -- public API -------------------------------------------------------------------
+    def submit(self, name: str, thunk: Callable[[], Any], *, after: Sequence[StageFuture] = (),
+               priority: float = 0.0) -> StageFuture:
+        """Registers ``thunk`` (one cached stage call) to run once every future in ``after`` is done."""
+        if not callable(thunk):
+            raise TypeError(f"thunk of stage {name!r} must be callable, got {type(thunk).__name__}")
+        after = tuple(after)
+        for dep in after:
+            if not isinstance(dep, StageFuture) or dep.lanes is not self:
+                raise ValueError(f"after= of stage {name!r} must hold futures of these lanes, got {dep!r}")
+        fut = StageFuture(name=name, thunk=thunk, after=after, priority=float(priority), order=len(self.futures),
+                          lanes=self)
+        self.futures.append(fut)
+        if self.workers == 1:
+            fut.result()  # sequential: its dependencies were submitted, and ran, before it
+        return fut
+
+    def wait(self) -> None:
+        """Runs every submitted stage to completion."""
+        for fut in self.futures:
+            if not fut.done:
+                self._run_until(fut)
+
+    def close(self) -> None:
+        """Stops (SIGTERM) and reaps any worker still running."""
+        for fut in self.futures:
+            if fut.state == _RUNNING and fut.pid is not None:
+                fut.process.terminate()
+                fut.process.join()
+                fut.state = _PENDING
+
+    def __enter__(self) -> "StageLanes":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.wait()
+        else:
+            self.close()
+
+    # -- scheduling -------------------------------------------------------------------
+    def _run_until(self, target: StageFuture) -> None:
+        """Makes ``target`` finished: here (sequential), or by running workers until it is."""
+        if target.done:
+            return
+        missing = [d.name for d in target.after if not d.done]
+        if self._in_worker:
+            raise RuntimeError(f"stage {target.name!r} is not finished in this worker: a stage that needs it "
+                               f"must list it in after= (waiting on: {missing or 'nothing'})")
+        if self.workers == 1:
+            if missing:
+                raise RuntimeError(f"stage {target.name!r} needs {missing} first")
+            return  # result() runs the thunk here
+        try:
+            while not target.done:
+                self._start_ready()
+                if target.state == _PENDING and not self._running() and not self._ready():
+                    raise RuntimeError(f"stage {target.name!r} can never start: {self._blocked(target)}")
+                self._reap()
+                self._sample_memory()
+                if not target.done:
+                    time.sleep(self.poll)
+        except BaseException:
+            self.close()
+            raise
+
+    def _running(self) -> list[StageFuture]:
+        return [f for f in self.futures if f.state == _RUNNING]
+
+    def _ready(self) -> list[StageFuture]:
+        ready = [f for f in self.futures if f.state == _PENDING and all(d.done for d in f.after)]
+        return sorted(ready, key=lambda f: (-f.priority, f.order))
+
+    def _blocked(self, fut: StageFuture) -> str:
+        return ", ".join(f"{d.name} ({d.state})" for d in fut.after if not d.done) or "no pending dependency"
+
+    def _start_ready(self) -> None:
+        for fut in self._ready()[: max(0, self.workers - len(self._running()))]:
+            self._fork(fut)
+
+    def _fork(self, fut: StageFuture) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        log_path = self.log_dir / f"{fut.name}.log"
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # multiprocessing's fork context: the closure is inherited, not pickled, and the worker
+        # runs multiprocessing's own start/exit handling (finalizers of the locks it creates).
+        proc = multiprocessing.get_context("fork").Process(target=self._worker, args=(fut, log_path),
+                                                           name=f"stage-{fut.name}")
+        proc.start()
+        fut.process, fut.pid, fut.state, fut.started = proc, proc.pid, _RUNNING, time.perf_counter()
+        self.log(f"[{fut.name}] running in a worker (log: {log_path})")
+
+    def _worker(self, fut: StageFuture, log_path: Path) -> None:
+        """The worker process: output to the stage's log, one torch thread, then the stage."""
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        # Python-level streams too (they may be replaced objects, e.g. under pytest's capture).
+        sys.stdout = open(1, "w", buffering=1, closefd=False)
+        sys.stderr = open(2, "w", buffering=1, closefd=False)
+        torch.set_num_threads(1)
+        self._in_worker = True
+        for f in self.futures:  # finished stages are cache hits here; the running ones belong to other workers
+            if f.state == _RUNNING:
+                f.state = _PENDING
+        try:
+            fut.thunk()
+        except BaseException:
+            traceback.print_exc()  # into the log, which the main process quotes
+            raise SystemExit(1) from None
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+
+    def _reap(self) -> None:
+        for fut in self._running():
+            if fut.process.is_alive():
+                continue
+            fut.process.join()
+            code = fut.process.exitcode
+            if code != 0:
+                fut.state = _PENDING
+                log_path = self.log_dir / f"{fut.name}.log"
+                raise RuntimeError(f"stage {fut.name!r} failed in its worker (exit code {code}); log {log_path}:\n"
+                                   f"{_tail(log_path)}")
+            fut.state = _DONE
+            self.log(f"[{fut.name}] worker finished in {time.perf_counter() - fut.started:.1f} s")
+
+    def _sample_memory(self) -> None:
+        pids = [os.getpid()] + [f.pid for f in self._running()]
+        total = sum(_rss_mb(pid) or 0.0 for pid in pids)
+        self.peak_rss_mb = max(self.peak_rss_mb, total)
+
+
+def _rss_mb(pid: int) -> float | None:
+    """Memory of a process in MiB: its proportional set size (shared pages split between their users), else RSS.
+
+    Linux ``/proc/<pid>/smaps_rollup`` (``Pss``), then ``/proc/<pid>/status`` (``VmRSS``);
+    ``None`` where neither exists.
+    """
+    for path, field_name in ((f"/proc/{pid}/smaps_rollup", "Pss:"), (f"/proc/{pid}/status", "VmRSS:")):
+        try:
+            with open(path) as f:
+                for line in f:
+                    if line.startswith(field_name):
+                        return int(line.split()[1]) / 1024
+        except OSError:
+            continue
+    return None
+
+
+def _tail(path: Path, lines: int = 25) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
