@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -112,3 +115,40 @@ def test_bad_worker_counts_are_refused(workers):
 def test_workers_need_a_log_dir():
     with pytest.raises(ValueError, match="log_dir"):
         StageLanes(2)
+
+
+def _running(pid: int) -> bool:
+    """Whether ``pid`` is a live process (a zombie waiting to be reaped does not count)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
+def test_killing_the_main_process_kills_its_workers(tmp_path):
+    pid_file = tmp_path / "worker.pid"
+    script = f"""
+import os, time
+from rfd_torchrl.pipeline.lanes import StageLanes
+lanes = StageLanes(2, log_dir={str(tmp_path / 'logs')!r}, log=lambda msg: None)
+def long():
+    open({str(pid_file)!r}, "w").write(str(os.getpid()))
+    time.sleep(120)
+lanes.submit("long", long).result()
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.time() + 60
+        while not (pid_file.exists() and pid_file.read_text()) and time.time() < deadline:
+            time.sleep(0.05)
+        worker = int(pid_file.read_text())
+        assert _running(worker)
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.time() + 10
+    while _running(worker) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not _running(worker), f"worker {worker} outlived its killed parent"

@@ -5,13 +5,14 @@ stage seeds all its own randomness (``StageStore.run`` seeds each stage from its
 and the stages pass their own generators down). This test runs the main recipe twice in
 its tiny size (``size=tiny``, every kind of stage, about a minute on two busy cores):
 
-* straight through, in one process;
-* in four processes: each of the first three is killed with ``SIGKILL`` as soon as it
-  reports its ``n``-th finished stage (so it dies inside the next one: a student's
-  training, the rollout-state alignment, a closed-loop evaluation), and the next one
-  resumes from the cache; the fourth finishes the job.
+* straight through, in one process (``workers=1``: the sequential job);
+* in four processes with two stage workers each (``workers=2``,
+  :class:`~rfd_torchrl.pipeline.lanes.StageLanes`): each of the first three is killed
+  with ``SIGKILL`` as soon as it reports its ``n``-th finished stage (so it dies, with its
+  workers, inside the next ones: the students' training, the alignment, the closed-loop
+  evaluations), and the next one resumes from the cache; the fourth finishes the job.
 
-Then ``results.json`` and every stage's outputs (``stage.json`` summaries, tensors such as
+Then ``results.json`` and every stage's outputs, sequential against killed-and-resumed parallel, (``stage.json`` summaries, tensors such as
 ``per_episode.pt``, ``alignment.pt`` and policy weights, demonstrations and teacher
 banks) must be equal bit for bit, except what measures wall-clock time or memory.
 """
@@ -29,34 +30,35 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-#: Stages each killed process finishes before it is killed (the order is the recipe's):
-#: 3 -> killed while training the TT-RTC student, 3 + 5 = 8 -> inside the rollout-state
-#: alignment, 8 + 3 = 11 -> inside the PAINT K > 1 closed loop (the issue's example).
+#: Stages each killed process finishes before it is killed: 3 (demonstrations, base policy,
+#: then the first of the banks and the TT-RTC student) -> killed while the other trains;
+#: 3 + 5 = 8 -> among the alignment and closed-loop stages; 8 + 3 = 11 -> in the closed loops.
 KILLS = (3, 5, 3)
 #: Keys whose values are wall-clock times, memory or the output folder, compared by presence only.
 VOLATILE = ("timings", "seconds", "out_root")
 VOLATILE_SUFFIXES = ("_seconds", "_ms", "_mb")
 
 
-def _command(out_root: Path) -> list[str]:
-    return [sys.executable, "-u", "recipes/rfd_pr.py", "size=tiny", "threads=1", "methods.alignment=[rtc,rfd]",
+def _command(out_root: Path, workers: int) -> list[str]:
+    return [sys.executable, "-u", "recipes/rfd_pr.py", "size=tiny", "threads=1", f"workers={workers}",
+            "methods.alignment=[rtc,rfd]",
             "methods.closed_loop=[paint,rfd]", f"out_root={out_root}", "progress=false",
             f"hydra.run.dir={out_root}/hydra"]
 
 
-def _run(out_root: Path, kill_after: int | None = None) -> list[str]:
+def _run(out_root: Path, kill_after: int | None = None, workers: int = 1) -> list[str]:
     """Runs the job; with ``kill_after = n`` it is killed once it has reported ``n`` finished stages.
 
     Returns the names of the stages this process finished.
     """
     env = dict(os.environ, HYDRA_FULL_ERROR="1", PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(_command(out_root), cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+    proc = subprocess.Popen(_command(out_root, workers), cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
     finished, lines = [], []
     try:
         for line in proc.stdout:
             lines.append(line)
-            done = re.match(r"\[(\w+)\] done in", line)
+            done = re.match(r"\[(\w+)\] (?:done|worker finished) in", line)
             if done:
                 finished.append(done.group(1))
                 if kill_after is not None and len(finished) == kill_after:
@@ -79,7 +81,7 @@ def _run(out_root: Path, kill_after: int | None = None) -> list[str]:
 def runs(tmp_path_factory):
     straight_root, resumed_root = tmp_path_factory.mktemp("straight"), tmp_path_factory.mktemp("resumed")
     straight = _run(straight_root)
-    resumed = [_run(resumed_root, kill_after=n) for n in KILLS] + [_run(resumed_root)]
+    resumed = [_run(resumed_root, kill_after=n, workers=2) for n in KILLS] + [_run(resumed_root, workers=2)]
     return straight_root / "default", resumed_root / "default", straight, resumed
 
 
@@ -129,8 +131,12 @@ def _load(path: Path):
 def test_every_stage_ran_once_across_the_killed_processes(runs):
     _, _, straight, resumed = runs
     assert [len(names) for names in resumed[:-1]] == list(KILLS)
-    # The stage a process was killed in ran again in the next one; no finished stage ran twice.
-    assert sum(resumed, []) == straight
+    # The stages a process was killed in ran again in the next one; no finished stage ran twice.
+    # (A worker may finish in the instant between its parent's kill and its own: the next
+    # process then reuses that stage, so it is reported by no process.)
+    reported = sum(resumed, [])
+    assert len(set(reported)) == len(reported) and set(reported) <= set(straight)
+    assert len(reported) >= len(straight) - len(KILLS)
     assert {"closed_loop_paint_d10_K8", "alignment_rollout_d10", "student_ttrtc", "latency"} <= set(straight)
     assert len(straight) == 15
 

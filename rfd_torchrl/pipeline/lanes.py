@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import sys
 import time
 import traceback
@@ -121,6 +122,7 @@ class StageLanes:
         self.futures: list[StageFuture] = []
         self.peak_rss_mb = _rss_mb(os.getpid()) or 0.0
         self._in_worker = False
+        self._main_pid = os.getpid()
         if workers > 1:
             # tqdm's multiprocessing lock, created here once and inherited: a lock created in
             # each worker would be left to the resource tracker when the worker exits.
@@ -222,7 +224,8 @@ class StageLanes:
         self.log(f"[{fut.name}] running in a worker (log: {log_path})")
 
     def _worker(self, fut: StageFuture, log_path: Path) -> None:
-        """The worker process: output to the stage's log, one torch thread, then the stage."""
+        """The worker process: dies with the main process, output to the stage's log, one torch thread, the stage."""
+        _die_with_parent(self._main_pid)
         fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
@@ -262,6 +265,23 @@ class StageLanes:
         pids = [os.getpid()] + [f.pid for f in self._running()]
         total = sum(_rss_mb(pid) or 0.0 for pid in pids)
         self.peak_rss_mb = max(self.peak_rss_mb, total)
+
+
+def _die_with_parent(parent: int) -> None:
+    """Asks Linux to SIGKILL this process when its parent dies (``prctl(PR_SET_PDEATHSIG)``; no-op elsewhere).
+
+    A killed job must not leave workers behind that go on writing a stage the resumed
+    job is about to run again.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - not Linux (no prctl): the workers then outlive a killed job
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os._exit(1)
 
 
 def _rss_mb(pid: int) -> float | None:

@@ -74,8 +74,8 @@ def _header(res: Results) -> list[str]:
            f"(d_max = {res.d_max})",
            f"- demonstrations: {demo.episodes} episodes, {demo.steps} steps (mean length {demo.mean_length:.1f}; "
            f"demonstrator success {100 * demo.demonstrator_success_rate:.1f}%)",
-           f"- total wall time (sum of the stages' times when they ran): {total:.1f} s; this process: "
-           f"{res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB", ""]
+           f"- stage time (sum of the stages' times when they ran; with `workers` > 1 they overlap): {total:.1f} s; "
+           f"elapsed in this process: {res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB", ""]
     if res.timings:
         out += [table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in res.timings.items()]), ""]
     return out
