@@ -2,6 +2,7 @@
 from .demos import EPISODE, STEP, Demonstrations, record_demonstrations
 from .handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer
 from .weights import event_window_weights
+from .replay import DemoWindowStorage, TeacherChunkTransform, TrainingReplayBuffer, make_training_buffer
 from .teacher_bank import TeacherBank, teacher_fingerprint
 from .toy import mode_of, two_mode_chunks
 
@@ -16,6 +17,10 @@ __all__ = [
     "HandoffWindowTransform",
     "make_handoff_buffer",
     "BaseBatchSampler",
+    "make_training_buffer",
+    "TrainingReplayBuffer",
+    "DemoWindowStorage",
+    "TeacherChunkTransform",
     "TeacherBank",
     "teacher_fingerprint",
     "two_mode_chunks",

@@ -298,13 +298,16 @@ class HandoffWindowTransform(Transform):
 
 def make_handoff_buffer(demos: Demonstrations, *, horizon: int, delays: DelayDistribution, batch_size: int,
                         seed: int | None = None, generator: torch.Generator | None = None,
-                        obs_key: NestedKey | None = None) -> ReplayBuffer:
+                        obs_key: NestedKey | None = None, weights: Tensor | None = None) -> ReplayBuffer:
     """A TorchRL :class:`~torchrl.data.ReplayBuffer` over the demonstrations' storage that samples handoff tuples.
 
     Its storage is a view of the stored steps (the observation, action, episode and
     step entries; no copy: memmap pages are read on demand), its sampler a
     :class:`HandoffIndexSampler` and its transform a :class:`HandoffWindowTransform`.
-    With the same seed it returns the same batches as :class:`HandoffSampler`.
+    With the same seed (and ``weights``, the per-step weights of ``o+`` of
+    :class:`HandoffIndexSampler`) it returns the same batches as :class:`HandoffSampler`.
+    :func:`~rfd_torchrl.data.replay.make_training_buffer` is the faster route (a storage
+    that gathers only the rows a batch reads) and adds base-policy batches and teacher chunks.
 
     Example:
         >>> acts = torch.arange(5.0)[:, None]
@@ -317,7 +320,7 @@ def make_handoff_buffer(demos: Demonstrations, *, horizon: int, delays: DelayDis
     obs_key = demos.obs_keys[0] if obs_key is None else obs_key
     view = demos.data.select(obs_key, demos.action_key, EPISODE, STEP)
     sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=delays, seed=seed,
-                                  generator=generator)
+                                  generator=generator, weights=weights)
     transform = HandoffWindowTransform(horizon=horizon, d_max=sampler.d_max, obs_key=obs_key,
                                        action_key=demos.action_key)
     return ReplayBuffer(storage=TensorStorage(view), sampler=sampler, transform=transform,

@@ -6,6 +6,10 @@ banks, (4) TT-RTC / TSS / RFD students, (5) resolver, (6) distribution alignment
 policy), its settings and its upstream stages, writes its outputs atomically into its
 own folder and returns the :class:`Stage`; ``load_*`` functions read them back.
 
+The training stages (2, 4, 5) train with TorchRL's trainer and checkpoint into their
+folder's ``checkpoints/`` every ``checkpoint_every`` steps: a stage killed midway
+resumes from its last checkpoint to the weights of an uninterrupted run.
+
 A stage's outputs are a function of its settings and inputs only: the store runs each
 stage with the global torch generators seeded from the stage's own key
 (:meth:`StageStore.run`), and the stages that draw noise at evaluation time (rollouts,
@@ -16,6 +20,7 @@ latency) and :mod:`.training`; this module wires them to the cache.
 """
 from __future__ import annotations
 
+import shutil
 import time
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -45,6 +50,10 @@ __all__ = [
     "stage_resolver", "load_resolver",
     "stage_alignment", "stage_closed_loop", "stage_latency",
 ]
+
+
+#: The folder of a training stage's TorchRL checkpoints (removed once the stage's outputs are written).
+CHECKPOINTS = "checkpoints"
 
 
 def _settings(cfg: Mapping) -> TrainSettings:
@@ -104,8 +113,10 @@ def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping,
     def run(path: Path) -> dict:
         torch.manual_seed(seed)  # the initial weights too
         policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), _settings(cfg), seed=seed,
-                                          progress=progress, logger=logger, event_key=task.event_key)
+                                          progress=progress, logger=logger, event_key=task.event_key,
+                                          checkpoint_dir=path / CHECKPOINTS)
         atomic_save(path / "policy.pt", policy.state_dict())
+        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
         return {"final": history[-1], "seed": seed}
 
     return store.run("base_policy", {"cfg": dict(cfg), "seed": seed, "task": task.settings}, run, deps=[demos])
@@ -125,8 +136,9 @@ def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: S
         student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), _settings(cfg),
                                        delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
                                        progress=progress, logger=logger, event_key=task.event_key,
-                                       bank_samples=bank_samples)
+                                       bank_samples=bank_samples, checkpoint_dir=path / CHECKPOINTS)
         atomic_save(path / "policy.pt", student.state_dict())
+        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
         return {"final": history[-1], "seed": seed}
 
     deps = [demos, vla] + ([banks] if banks is not None and kind != "ttrtc" else [])
@@ -179,8 +191,9 @@ def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, bank
         observations = load_demonstrations(demos).data[keys.OBSERVATION][:][index]
         resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), s=s,
                                       hidden=tuple(cfg.get("hidden", (754, 512, 256))), seed=seed, progress=progress,
-                                      logger=logger)
+                                      logger=logger, checkpoint_dir=path / CHECKPOINTS)
         atomic_save(path / "resolver.pt", resolver.state_dict())
+        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
         return {"val_nll_per_coordinate": info["val_nll"], "best_step": info["best_step"], "seed": seed}
 
     return store.run("resolver", {"cfg": dict(cfg), "s": s, "seed": seed}, run, deps=[vla, banks])

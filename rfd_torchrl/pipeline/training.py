@@ -3,10 +3,16 @@
 Each function takes demonstrations, a policy (any :class:`~rfd_torchrl.models.FlowPolicy`)
 and plain settings, and returns the trained module; the recipes wrap them in cached
 stages (:mod:`rfd_torchrl.pipeline.store`). The data flow follows the paper's method
-section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``
-(:class:`~rfd_torchrl.data.handoff.BaseBatchSampler`); TT-RTC, TSS and RFD students
-start from a copy of it and train on handoff tuples with delays
-drawn per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
+section: the base policy ("VLA") is flow matching on ``(o_t, a_{t:t+H})``; TT-RTC, TSS
+and RFD students start from a copy of it and train on handoff tuples with delays drawn
+per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
+
+Every stage trains with TorchRL's :class:`~torchrl.trainers.Trainer`
+(:func:`~rfd_torchrl.utils.trainer.train_with_trainer`) from a TorchRL replay buffer
+(:func:`~rfd_torchrl.data.replay.make_training_buffer`: base batches, handoff tuples,
+teacher chunks from the bank at ``o+``). With ``checkpoint_dir`` the trainer checkpoints
+every ``settings.checkpoint_every`` steps (weights, optimiser, schedule, RNG and the
+buffer's generators), and a stage killed midway resumes there to bit-identical weights.
 """
 from __future__ import annotations
 
@@ -18,14 +24,15 @@ from tensordict import TensorDict
 
 from .. import keys
 from ..data.demos import Demonstrations
-from ..data.handoff import BaseBatchSampler, HandoffSampler
+from ..data.replay import make_training_buffer
 from ..data.weights import event_window_weights
 from ..data.teacher_bank import TeacherBank
 from ..delays import DelayDistribution
 from ..models.interface import FlowPolicy
 from ..modules.resolver import Resolver
 from ..objectives import FlowMatchingLoss, ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss, segment_moments
-from ..utils.training import OptimConfig, train
+from ..utils.trainer import train_with_trainer
+from ..utils.training import OptimConfig
 
 __all__ = ["TrainSettings", "set_normalization", "fit_base_policy", "fit_student", "fit_resolver", "STUDENT_KINDS"]
 
@@ -45,6 +52,8 @@ class TrainSettings:
     are drawn ``1 + event_boost`` times as often
     (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
     section sets them identically for the base policy and every student).
+    ``checkpoint_every``: steps between the trainer's checkpoints (when a stage gives a
+    ``checkpoint_dir``; one save costs about 0.25 s here).
 
     Example:
         >>> TrainSettings(steps=10).optim.lr
@@ -61,6 +70,7 @@ class TrainSettings:
     time_sampler: str = "beta"
     event_window: int = 0
     event_boost: float = 0.0
+    checkpoint_every: int = 500
 
     @property
     def optim(self) -> OptimConfig:
@@ -105,9 +115,14 @@ def sampling_weights(demos: Demonstrations, settings: TrainSettings, event_key=N
 
 def fit_base_policy(
     policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None,
-    event_key=None,
+    event_key=None, checkpoint_dir=None,
 ) -> tuple[FlowPolicy, list[dict]]:
-    """Flow matching of the base policy on ``(o_t, a_{t:t+H})`` (padding masked), batches from :class:`BaseBatchSampler`.
+    """Flow matching of the base policy on ``(o_t, a_{t:t+H})`` (padding masked), from a replay buffer.
+
+    Batches: :func:`~rfd_torchrl.data.replay.make_training_buffer` with ``delays=None``
+    (``o_t`` drawn with the event-window weights of ``settings``); training:
+    :func:`~rfd_torchrl.utils.trainer.train_with_trainer`, checkpointed into
+    ``checkpoint_dir`` when given (and resumed from it).
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -120,12 +135,21 @@ def fit_base_policy(
     """
     torch.manual_seed(seed)
     set_normalization(policy, demos)
-    sampler = BaseBatchSampler(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed,
-                               weights=sampling_weights(demos, settings, event_key))
+    buffer = make_training_buffer(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed,
+                                  weights=sampling_weights(demos, settings, event_key))
     loss = FlowMatchingLoss(policy, time_sampler=settings.time_sampler)
-    history = train(loss, lambda step: sampler.sample(), steps=settings.steps, config=settings.optim,
-                    desc="base policy", progress=progress, logger=logger)
+    history = _train(loss, buffer, settings, desc="base policy", progress=progress, logger=logger,
+                     checkpoint_dir=checkpoint_dir)
     return policy.eval(), history
+
+
+def _train(loss, buffer, settings: TrainSettings, *, desc: str, progress: bool, logger, checkpoint_dir,
+           generators=(), **kwargs) -> list[dict]:
+    """One stage's TorchRL trainer run (the buffer's generators checkpointed with it)."""
+    generators = [*buffer.generators.values(), *generators] if hasattr(buffer, "generators") else list(generators)
+    return train_with_trainer(loss, buffer, steps=settings.steps, config=settings.optim, desc=desc, progress=progress,
+                              logger=logger, checkpoint_dir=checkpoint_dir, checkpoint_every=settings.checkpoint_every,
+                              generators=generators, **kwargs)
 
 
 def fit_student(
@@ -141,6 +165,7 @@ def fit_student(
     logger=None,
     event_key=None,
     bank_samples: int | None = None,
+    checkpoint_dir=None,
 ) -> tuple[FlowPolicy, list[dict]]:
     """Trains an asynchronous student initialised from a copy of the VLA.
 
@@ -149,7 +174,10 @@ def fit_student(
     (teacher samples from ``bank`` at ``o+``, :class:`TeacherSampleLoss`) or ``"rfd"``
     (the VLA's field at ``o+`` on bank chunks, :class:`RFDLoss`). Delays are drawn per
     example from ``delays``; ``bank_samples = m`` uses only the first ``m`` bank chunks per
-    observation (the bank-size study of ``benchmarks/rfd_precision.py``).
+    observation (the bank-size study of ``benchmarks/rfd_precision.py``). Batches come from
+    :func:`~rfd_torchrl.data.replay.make_training_buffer` (teacher chunks ``B_V`` drawn from
+    the bank at ``o+``), training from TorchRL's trainer, checkpointed into
+    ``checkpoint_dir`` when given.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -168,18 +196,9 @@ def fit_student(
     torch.manual_seed(seed)
     student = copy.deepcopy(vla).train()
     student.requires_grad_(True)
-    sampler = HandoffSampler(demos, horizon=vla.horizon, delays=delays, batch_size=settings.batch_size, seed=seed,
-                             weights=sampling_weights(demos, settings, event_key))
-    gen = torch.Generator().manual_seed(seed + 1)
-    starts = demos.starts
-
-    def batch(step: int) -> TensorDict:
-        td = sampler.sample()
-        if bank is not None:
-            flat = starts[td["episode"]] + td["step"]  # index of o+ among the logged observations
-            td.set(keys.TEACHER_CHUNK, bank.sample(flat, generator=gen, num_samples=bank_samples))
-        return td
-
+    buffer = make_training_buffer(demos, horizon=vla.horizon, batch_size=settings.batch_size, delays=delays,
+                                  weights=sampling_weights(demos, settings, event_key), bank=bank,
+                                  bank_samples=bank_samples, seed=seed)
     if kind == "ttrtc":
         loss = TTRTCLoss(student, time_sampler=settings.time_sampler)
     elif kind == "tss":
@@ -187,8 +206,8 @@ def fit_student(
     else:
         teacher = copy.deepcopy(vla)
         loss = RFDLoss(student, teacher, time_sampler=settings.time_sampler)
-    history = train(loss, batch, steps=settings.steps, config=settings.optim, desc=f"{kind} student",
-                    progress=progress, logger=logger)
+    history = _train(loss, buffer, settings, desc=f"{kind} student", progress=progress, logger=logger,
+                     checkpoint_dir=checkpoint_dir)
     student.requires_grad_(False)
     return student.eval(), history
 
@@ -205,6 +224,7 @@ def fit_resolver(
     seed: int = 0,
     progress: bool = True,
     logger=None,
+    checkpoint_dir=None,
 ) -> tuple[Resolver, dict]:
     """Trains the resolver on the moments of ``M`` bank chunks per observation (positions ``0:s``).
 
@@ -215,8 +235,6 @@ def fit_resolver(
 
     Returns ``(resolver, {"val_nll": best, "history": [...]})``.
     """
-    from ..objectives.resolver import resolver_nll
-
     torch.manual_seed(seed)
     n = len(observations)
     chunks = vla.normalize_action(bank.chunks[:].float())  # [n, M, H, A]
@@ -234,19 +252,38 @@ def fit_resolver(
     def batch(step: int) -> TensorDict:
         return data[tr[torch.randint(0, len(tr), (settings.batch_size,), generator=gen)]]
 
-    best = {"val_nll": float("inf"), "state": None, "step": 0}
-    val_segments = chunks[val][..., :s, :]
-    val_features = resolver.features(observations[val])
-
-    def validate(step: int) -> None:
-        with torch.no_grad():
-            mu, log_sigma = resolver.head(val_features)
-            nll = float(resolver_nll(mu, log_sigma, val_segments))
-        if nll < best["val_nll"]:
-            best.update(val_nll=nll, state=copy.deepcopy(resolver.head.state_dict()), step=step)
-
-    history = train(loss, batch, steps=settings.steps, config=settings.optim, desc="resolver", progress=progress,
-                    logger=logger, callback=validate, callback_every=max(1, settings.steps // 5))
-    resolver.head.load_state_dict(best["state"])
+    best = _BestHead(resolver, chunks[val][..., :s, :], resolver.features(observations[val]))
+    history = _train(loss, batch, settings, desc="resolver", progress=progress, logger=logger,
+                     checkpoint_dir=checkpoint_dir, generators=[gen], callback=best,
+                     callback_every=max(1, settings.steps // 5))
+    resolver.head.load_state_dict(best.state)
     resolver.eval()
-    return resolver, {"val_nll": best["val_nll"], "best_step": best["step"], "history": history}
+    return resolver, {"val_nll": best.val_nll, "best_step": best.step, "history": history}
+
+
+class _BestHead:
+    """The resolver's selection rule as a trainer callback: keeps the head with the lowest validation NLL.
+
+    Its state (best NLL, step, head weights) is checkpointed with the trainer, so a
+    resumed stage selects the same head as an uninterrupted one.
+    """
+
+    def __init__(self, resolver: Resolver, segments: torch.Tensor, features: torch.Tensor):
+        self.resolver, self.segments, self.features = resolver, segments, features
+        self.val_nll, self.step, self.state = float("inf"), 0, None
+
+    def __call__(self, step: int) -> None:
+        from ..objectives.resolver import resolver_nll
+
+        with torch.no_grad():
+            mu, log_sigma = self.resolver.head(self.features)
+            nll = float(resolver_nll(mu, log_sigma, self.segments))
+        if nll < self.val_nll:
+            self.val_nll, self.step = nll, step
+            self.state = copy.deepcopy(self.resolver.head.state_dict())
+
+    def state_dict(self) -> dict:
+        return {"val_nll": self.val_nll, "step": self.step, "state": self.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.val_nll, self.step, self.state = state["val_nll"], state["step"], state["state"]

@@ -1,0 +1,427 @@
+"""TorchRL replay buffers for every training stage: base-policy batches, handoff tuples, teacher chunks.
+
+:func:`make_training_buffer` returns a :class:`~torchrl.data.ReplayBuffer` whose
+:meth:`~torchrl.data.ReplayBuffer.sample` draws, for the same seed, exactly the batches
+of today's samplers (a test pins it batch by batch):
+
+* ``delays=None``: base-policy batches at the root keys, as
+  :class:`~rfd_torchrl.data.handoff.BaseBatchSampler` (``fit_base_policy``);
+* ``delays=law``: handoff tuples, as :class:`~rfd_torchrl.data.handoff.HandoffSampler`
+  (TT-RTC students);
+* ``bank=...`` as well: plus a teacher chunk ``B_V`` at ``o+``
+  (:data:`~rfd_torchrl.keys.TEACHER_CHUNK`), drawn as ``fit_student``'s batch function
+  does (TSS and RFD students).
+
+Its parts: the sampler is a :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`
+(one window of ``H + 2`` storage indices per example, with the optional per-step
+``weights`` of ``o+``), the storage a :class:`DemoWindowStorage` over the
+demonstrations' tensors (no copy), which turns each window into its batch entry, and,
+with a bank, the buffer transform :class:`TeacherChunkTransform`.
+
+Why a storage of its own rather than :class:`~torchrl.data.TensorStorage` plus
+:class:`~rfd_torchrl.data.handoff.HandoffWindowTransform` (the route of
+:func:`~rfd_torchrl.data.handoff.make_handoff_buffer`, 0.47-0.52x the batches/s of
+:class:`~rfd_torchrl.data.handoff.HandoffSampler` on the main job's sizes,
+``benchmarks/bench_replay.py``), in the order the fixes were measured:
+
+* a tensordict indexed by a ``[B, H + 2]`` window gathers *every* entry at *every*
+  column by advanced indexing (about 4x an ``index_select`` of the same rows), while a
+  batch reads the observation at two columns (``o-``, ``o+``), the actions at ``H + 1``
+  and the episode and step at one: :class:`DemoWindowStorage` gathers only those rows,
+  one row gather per entry, and reads the delay and the padding off the window's
+  indices and a per-step ``(e, t, L_e - 1 - t)`` table (to 0.92-0.99x);
+* assembling the batch in a buffer transform costs TorchRL's transform pipeline
+  (``unlock_``, module dispatch, ``Compose``, an intermediate tensordict): about 8% of a
+  TT-RTC batch; :class:`DemoWindowStorage` returns the batch itself, and the sampler
+  builds its windows with fewer ops (to 1.07-1.12x). A teacher chunk still comes from
+  a buffer transform, which :class:`TeacherChunkTransform`'s faster bank gather (one
+  ``index_select`` instead of :meth:`TeacherBank.sample`'s two-index gather and
+  clone, 2.5x) more than pays for.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase, is_tensor_collection
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.data import ReplayBuffer, TensorStorage
+from torchrl.envs.transforms import Compose, Transform
+
+from .. import keys
+from ..delays import DelayDistribution
+from ..utils.checks import check_int
+from .demos import EPISODE, STEP, Demonstrations
+from .handoff import HandoffIndexSampler, _make_generator
+from .teacher_bank import TeacherBank
+
+__all__ = ["DemoWindowStorage", "TeacherChunkTransform", "TrainingReplayBuffer", "make_training_buffer"]
+
+
+def _gather_rows(value, index: Tensor):
+    """``value[index]``, ``[*index.shape, *value.shape[1:]]``, for a long ``index`` (a tensor or tensordict).
+
+    One ``embedding`` (a row gather) for 2-d floating tables, else one ``index_select``;
+    both avoid the slow path of advanced indexing by a 2-d index.
+    """
+    if is_tensor_collection(value):
+        return value._fast_apply(lambda x: _gather_rows(x, index), batch_size=index.shape, propagate_lock=False)
+    if value.dim() == 2 and value.is_floating_point():
+        return torch.embedding(value, index)
+    return value.index_select(0, index.reshape(-1)).view(*index.shape, *value.shape[1:])
+
+
+def _nested(entries: dict[NestedKey, Any]) -> dict:
+    """``{("a", "b"): x}`` -> ``{"a": {"b": x}}`` (the source of a tensordict built without key checks)."""
+    out: dict = {}
+    for key, value in entries.items():
+        key = (key,) if isinstance(key, str) else tuple(key)
+        node = out
+        for part in key[:-1]:
+            node = node.setdefault(part, {})
+        node[key[-1]] = value
+    return out
+
+
+class _LeanWindowSampler(HandoffIndexSampler):
+    """:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler` with the same draws and windows, built with fewer ops.
+
+    :meth:`window` reuses ``s_e + t`` and a precomputed last index per episode (10 tensor
+    ops instead of 13; 15% faster on ``[256, 52]`` windows); a test checks it against the
+    parent's.
+    """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._last = self.starts + self.lengths - 1
+
+    def window(self, e: Tensor, t: Tensor, d: Tensor) -> Tensor:
+        start = self.starts[e]
+        plus = start + t
+        begin = plus - d
+        chunk = torch.minimum(begin[:, None] + self._pos, self._last[e][:, None])
+        return torch.cat([torch.maximum(begin - 1, start)[:, None], chunk, plus[:, None]], 1)
+
+
+class DemoWindowStorage(TensorStorage):
+    """A read-only TorchRL storage over a demonstration set that turns sampled windows into training batches.
+
+    It is a :class:`~torchrl.data.TensorStorage` of the stored steps (the observation,
+    action, episode and step entries, the demonstrations' own tensors: no copy, memmap
+    pages are read on demand). :meth:`get` of a window ``w`` ``[B, H + 2]`` of storage
+    indices (:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`'s layout: column
+    ``0`` the action before ``o-``, columns ``1 .. H`` ``o-`` and ``B_D`` clamped at the
+    episode's last step, column ``H + 1`` ``o+``) returns that window's batch entry:
+
+    * handoff tuples (``base=False``), the entries of
+      :class:`~rfd_torchrl.data.handoff.HandoffSampler`: ``o- = obs[w_1]``,
+      ``o+ = obs[w_{H+1}]``, ``d = w_{H+1} - w_1``, ``B_D = action[w_{1..H}]``,
+      ``P[i] = action[w_{min(i + 1, d)}]``, ``DEMO_IS_PAD[i] = i > L_e - 1 - t + d``
+      (``t - d + i >= L_e``), ``"episode"`` and ``"step"`` (``e``, ``t``);
+    * base-policy batches (``base=True``, windows drawn with ``d = 0``), the entries of
+      :class:`~rfd_torchrl.data.handoff.BaseBatchSampler`:
+      :data:`~rfd_torchrl.keys.OBSERVATION` ``= o_t``,
+      :data:`~rfd_torchrl.keys.ACTION_CHUNK` ``= a_{t:t+H}`` (padded by repeating the
+      last action), :data:`~rfd_torchrl.keys.ACTION_IS_PAD`, ``"episode"``, ``"step"``.
+
+    It gathers only the rows a batch reads, one row gather per entry (the observation at
+    one or two columns, the actions over the window, ``(e, t, L_e - 1 - t)`` of ``o+``
+    from a table built from ``starts`` and ``lengths``, 24 bytes a step). Any other index
+    (an integer, a slice, a 1-d index) gets the stored steps, as
+    :class:`~torchrl.data.TensorStorage`. Writing raises: the buffer serves recorded
+    demonstrations.
+
+    Args:
+        demos: the demonstration set.
+
+    Keyword Args:
+        horizon: ``H``. d_max: width of :data:`~rfd_torchrl.keys.PREFIX` (handoffs).
+        base: base-policy batches instead of handoff tuples.
+        obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
+
+    Example:
+        >>> acts = torch.arange(5.0)[:, None]           # one 5-step episode, a_t = t, o_t = 10 + t
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": 10 + acts, "action": acts}, [5])])
+        >>> td = DemoWindowStorage(demos, horizon=3, d_max=2).get(torch.tensor([[2, 3, 4, 4, 4]]))  # t=4, d=1
+        >>> td["handoff", "delay"].tolist(), td["handoff", "demo_is_pad"].tolist()
+        ([1], [[False, False, True]])
+        >>> td["handoff", "prefix"][0, :, 0].tolist(), td["handoff", "obs_minus"].tolist()
+        ([3.0, 3.0], [[13.0]])
+        >>> base = DemoWindowStorage(demos, horizon=3, base=True).get(torch.tensor([[2, 3, 4, 4, 3]]))  # t=3
+        >>> base["observation"].tolist(), base["vla_action", "chunk"][0, :, 0].tolist(), base["step"].tolist()
+        ([[13.0]], [3.0, 4.0, 4.0], [3])
+    """
+
+    def __init__(self, demos: Demonstrations, *, horizon: int, d_max: int = 0, base: bool = False,
+                 obs_key: NestedKey | None = None):
+        if not isinstance(demos, Demonstrations):
+            raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
+        self.horizon = check_int("horizon", horizon, 1)
+        self.d_max = check_int("d_max", d_max, 0)
+        if not isinstance(base, bool):
+            raise TypeError(f"base must be a bool, got {base!r}")
+        if base and self.d_max:
+            raise ValueError(f"base-policy batches have d = 0: got d_max={d_max!r} with base=True")
+        if self.d_max >= self.horizon:
+            raise ValueError(f"need d_max < horizon, got d_max={self.d_max!r} and horizon={self.horizon!r}")
+        self.base = base
+        self.obs_key = demos.obs_keys[0] if obs_key is None else obs_key
+        if self.obs_key not in set(demos.data.keys(include_nested=True)):
+            raise KeyError(f"obs_key {self.obs_key!r} is not stored in the demonstrations (obs_keys={demos.obs_keys})")
+        self.action_key = demos.action_key
+        super().__init__(demos.data.select(self.obs_key, self.action_key, EPISODE, STEP))
+        self._obs, self._action = self._storage.get(self.obs_key), self._storage.get(self.action_key)
+        lengths = demos.lengths
+        episode = torch.repeat_interleave(torch.arange(lengths.numel()), lengths)
+        step = torch.arange(demos.num_steps) - torch.repeat_interleave(demos.starts, lengths)
+        self._table = torch.stack([episode, step, lengths[episode] - 1 - step], 1)  # (e, t, L_e - 1 - t) per step
+        self._pos = torch.arange(self.horizon)
+        self._pos1 = torch.arange(1, self.d_max + 1)
+
+    def get(self, index):
+        """The batch entry (class docstring) of a ``[B, H + 2]`` window, else the stored steps at ``index``."""
+        H = self.horizon
+        if not (isinstance(index, Tensor) and index.dim() == 2 and index.shape[1] == H + 2):
+            return super().get(index)
+        index = index.contiguous()
+        plus = self._table.index_select(0, index[:, H + 1])  # (e, t, L_e - 1 - t) of o+
+        actions = _gather_rows(self._action, index)  # [B, H + 2, A]
+        if self.base:  # d = 0: o- = o+ = o_t
+            entries = {keys.OBSERVATION: _gather_rows(self._obs, index[:, 1]),
+                       keys.ACTION_CHUNK: actions[:, 1 : H + 1],
+                       keys.ACTION_IS_PAD: self._pos > plus[:, 2:3]}
+        else:
+            obs = _gather_rows(self._obs, index[:, 1 :: H])  # columns 1 and H + 1
+            d = index[:, H + 1] - index[:, 1]
+            entries = {
+                keys.OBS_MINUS: obs[:, 0],
+                keys.OBS_PLUS: obs[:, 1],
+                # P[i] = window action 1 + min(i, d - 1) = min(i + 1, d) (column 0 at d = 0), as HandoffSampler
+                keys.PREFIX: torch.gather(actions, 1, torch.minimum(self._pos1, d[:, None])[..., None].expand(
+                    -1, -1, actions.shape[-1])),
+                keys.DELAY: d,
+                keys.DEMO_CHUNK: actions[:, 1 : H + 1],
+                keys.DEMO_IS_PAD: self._pos > (plus[:, 2] + d)[:, None],
+            }
+        entries[EPISODE] = plus[:, 0]
+        entries[STEP] = plus[:, 1]
+        return TensorDict._new_unsafe(_nested(entries), batch_size=torch.Size([index.shape[0]]))
+
+    def set(self, *args, **kwargs):
+        raise RuntimeError("DemoWindowStorage is read-only: it serves recorded demonstrations (no extend / add)")
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(steps={len(self)}, horizon={self.horizon}, d_max={self.d_max}, "
+                f"base={self.base}, obs_key={self.obs_key!r})")
+
+
+class TeacherChunkTransform(Transform):
+    """A replay-buffer transform that attaches a teacher chunk ``B_V`` at ``o+`` from a :class:`TeacherBank`.
+
+    For each example, ``B_V = bank.sample(index, generator=self.generator,
+    num_samples=num_samples)`` at the flat storage index ``index`` of ``o+`` (one of the
+    first ``m`` bank chunks of that observation, uniformly), written to
+    :data:`~rfd_torchrl.keys.TEACHER_CHUNK` ``[B, H, A]``: the draw of ``fit_student``'s
+    batch function, so a generator seeded alike gives the same chunks (a test pins it;
+    the rows are gathered with one ``index_select`` rather than ``bank.sample``'s
+    two-index gather and clone, 2.5x faster). The bank holds one row per stored step
+    (built at ``demos.data[obs_key]``). The draw uses the transform's own generator: a
+    replay buffer's ``generator`` does not reach its transforms.
+
+    ``index = starts[episode] + step``, from the batch's ``"episode"`` and ``"step"``
+    (those of ``o+`` in handoff and base batches alike): it equals the window's last
+    column, since :class:`~rfd_torchrl.data.demos.Demonstrations` stores its episodes
+    contiguously in order (checked when it is built), and unlike the window it is in
+    every batch, so the transform works on :class:`DemoWindowStorage`'s batches and
+    after :class:`~rfd_torchrl.data.handoff.HandoffWindowTransform` in a ``Compose``
+    (the route of :func:`~rfd_torchrl.data.handoff.make_handoff_buffer`) alike.
+
+    Args:
+        bank: a complete teacher bank ``[num_steps, M, H, A]``.
+        starts: ``[E]`` first flat index of every episode (:attr:`Demonstrations.starts`).
+
+    Keyword Args:
+        seed, generator: randomness (at most one), as
+            :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`.
+        num_samples: draw among the first ``m <= M`` chunks only (``None``: all ``M``).
+        out_key: where ``B_V`` goes.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=2, width=8, depth=1)
+        >>> bank = TeacherBank.build(vla, torch.randn(5, 1), num_samples=2, root=tempfile.mkdtemp(), progress=False)
+        >>> tr = TeacherChunkTransform(bank, torch.tensor([0, 3]), seed=1)
+        >>> td = tr(TensorDict({"episode": torch.tensor([1, 0]), "step": torch.tensor([1, 2])}, [2]))
+        >>> expected = bank.sample(torch.tensor([4, 2]), generator=torch.Generator().manual_seed(1))
+        >>> bool((td["teacher", "chunk"] == expected).all())
+        True
+    """
+
+    def __init__(self, bank: TeacherBank, starts: Tensor, *, seed: int | None = None,
+                 generator: torch.Generator | None = None, num_samples: int | None = None,
+                 out_key: NestedKey = keys.TEACHER_CHUNK):
+        if not isinstance(bank, TeacherBank):
+            raise TypeError(f"bank must be a TeacherBank, got {type(bank).__name__}")
+        if not bank.complete:
+            raise RuntimeError(f"teacher bank at {bank.path} is incomplete; finish it with TeacherBank.build(...)")
+        M = bank.chunks.shape[1]
+        if num_samples is not None:
+            num_samples = check_int("num_samples", num_samples, 1)
+            if num_samples > M:
+                raise ValueError(f"num_samples must be in [1, M={M}], got {num_samples!r}")
+        starts = torch.as_tensor(starts)
+        if starts.dim() != 1 or starts.is_floating_point():
+            raise ValueError(f"starts must be a 1-d integer tensor, got dtype {starts.dtype} and shape "
+                             f"{tuple(starts.shape)}")
+        super().__init__(in_keys=[EPISODE, STEP], out_keys=[out_key])
+        self.bank = bank
+        self.starts = starts.long().cpu()
+        self.num_samples = num_samples
+        self.out_key = out_key
+        self.generator = _make_generator(seed, generator)
+        self._m, self._M = (M if num_samples is None else num_samples), M
+        self._rows = bank.chunks.view(-1, *bank.chunks.shape[2:])  # [num_obs * M, H, A], a view of the memmap
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        index = self.starts[tensordict.get(EPISODE)] + tensordict.get(STEP)  # flat index of o+
+        # TeacherBank.sample's draw (the same randint), gathered with one index_select of rows index * M + pick
+        # rather than its two-index advanced indexing and clone (2.5x faster; a test pins the equality).
+        pick = torch.randint(0, self._m, (index.numel(),), generator=self.generator)
+        tensordict.set(self.out_key, self._rows.index_select(0, index * self._M + pick))
+        return tensordict
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(bank={self.bank.path.name}, num_samples={self.num_samples})"
+
+
+class TrainingReplayBuffer(ReplayBuffer):
+    """The :class:`~torchrl.data.ReplayBuffer` of :func:`make_training_buffer`, with its generators exposed.
+
+    Every batch is determined by :attr:`generators`: ``"sampler"`` (the
+    :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`'s: ``d``, ``e``, ``t``) and,
+    with a bank, ``"teacher"`` (the :class:`TeacherChunkTransform`'s: which bank
+    chunk). :meth:`rng_state` / :meth:`set_rng_state` save and restore them for a
+    checkpoint (the storage, the demonstrations, is not part of it).
+    """
+
+    @property
+    def generators(self) -> dict[str, torch.Generator]:
+        """The generators whose states determine the next batches, by name."""
+        gens = {"sampler": self.sampler.generator}
+        for t in self._transform.modules():
+            if isinstance(t, TeacherChunkTransform):
+                gens["teacher"] = t.generator
+        return gens
+
+    def rng_state(self) -> dict[str, Tensor]:
+        """The generators' states (``torch.Generator.get_state``), by name."""
+        return {name: g.get_state() for name, g in self.generators.items()}
+
+    def set_rng_state(self, state: dict[str, Tensor]) -> None:
+        """Restores states saved by :meth:`rng_state` (the same names)."""
+        gens = self.generators
+        if not isinstance(state, dict) or set(state) != set(gens):
+            got = sorted(state) if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"rng state must hold exactly the generators {sorted(gens)}, got {got}")
+        for name, g in gens.items():
+            g.set_state(state[name])
+
+
+def make_training_buffer(
+    demos: Demonstrations,
+    *,
+    horizon: int,
+    batch_size: int,
+    delays: DelayDistribution | None = None,
+    weights: Tensor | None = None,
+    bank: TeacherBank | None = None,
+    bank_samples: int | None = None,
+    seed: int = 0,
+    obs_key: NestedKey | None = None,
+) -> TrainingReplayBuffer:
+    """The replay buffer of a training stage: base-policy batches, handoff tuples, or those with teacher chunks.
+
+    ``rb.sample()`` returns, for the same ``seed``, the batches of (a test checks them
+    batch by batch, values and keys):
+
+    =====================================  ==============================================================
+    arguments                              same batches as
+    =====================================  ==============================================================
+    ``delays=None``                        ``BaseBatchSampler(demos, horizon=, batch_size=, seed=, weights=)``
+    ``delays=law``                         ``HandoffSampler(demos, horizon=, delays=, batch_size=, seed=, weights=)``
+    ``delays=law, bank=b``                 the above plus ``TEACHER_CHUNK = b.sample(starts[e] + t,
+                                           generator=Generator().manual_seed(seed + 1), num_samples=bank_samples)``
+                                           (``fit_student``'s batch function)
+    =====================================  ==============================================================
+
+    ``(e, t)`` is drawn with probability proportional to ``weights[starts[e] + t]`` (the
+    weight of ``o+``, one per stored step; ``None``: uniform) among the valid pairs of the
+    drawn ``d`` (``d = 0`` for base batches). The sampler's generator is seeded with
+    ``seed`` and the teacher's with ``seed + 1``; both are exposed as
+    :attr:`TrainingReplayBuffer.generators` for checkpoints. A bank with ``delays=None``
+    attaches ``B_V`` at ``o_t``.
+
+    Speed: faster than the direct samplers in every run. ``python benchmarks/bench_replay.py``
+    (256 episodes of 280-320 steps, 7-d observations, 2-d actions, ``H = 50``,
+    ``d ~ U{0..10}``, batch 256, 1 thread, interleaved repeats, two runs in RAM and one
+    memory-mapped) measured this buffer's batches/s over the direct route's at
+    1.24-1.27x for base batches (``BaseBatchSampler``), 1.07-1.12x for TT-RTC handoffs
+    (``HandoffSampler``) and 1.09-1.12x for RFD / TSS handoffs with an ``M = 8`` bank
+    (``HandoffSampler`` plus ``fit_student``'s ``bank.sample``); the
+    :class:`~torchrl.data.TensorStorage` route of
+    :func:`~rfd_torchrl.data.handoff.make_handoff_buffer` measured 0.47-0.52x (why:
+    module docstring).
+
+    Args:
+        demos: the demonstration set.
+
+    Keyword Args:
+        horizon: chunk length ``H`` (``> d_max``).
+        batch_size: examples per :meth:`~torchrl.data.ReplayBuffer.sample`.
+        delays: the law of ``d`` for handoff tuples; ``None`` gives base-policy batches.
+        weights: optional non-negative ``[num_steps]`` weights of ``o+``
+            (e.g. :func:`~rfd_torchrl.data.weights.event_window_weights`).
+        bank: a teacher bank at every stored step ``[num_steps, M, H, A]``, or ``None``.
+        bank_samples: draw among the first ``m`` bank chunks only (needs ``bank``).
+        seed: seed of the sampler (``seed``) and of the teacher draws (``seed + 1``).
+        obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
+
+    Example:
+        >>> from rfd_torchrl.data.handoff import HandoffSampler
+        >>> acts = torch.arange(6.0)[:, None]
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": 10 + acts, "action": acts}, [6])])
+        >>> rb = make_training_buffer(demos, horizon=3, delays=DelayDistribution.uniform(2), batch_size=4, seed=0)
+        >>> ref = HandoffSampler(demos, horizon=3, delays=DelayDistribution.uniform(2), batch_size=4, seed=0)
+        >>> all(bool((rb.sample() == ref.sample()).all()) for _ in range(3))
+        True
+        >>> base = make_training_buffer(demos, horizon=3, batch_size=2, seed=0).sample()
+        >>> base["observation"][:, 0].tolist() == (10 + base["step"]).tolist()
+        True
+    """
+    if not isinstance(demos, Demonstrations):
+        raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
+    horizon = check_int("horizon", horizon, 1)
+    batch_size = check_int("batch_size", batch_size, 1)
+    seed = check_int("seed", seed, 0)
+    if delays is not None and not isinstance(delays, DelayDistribution):
+        raise TypeError(f"delays must be a DelayDistribution or None (base-policy batches), got "
+                        f"{type(delays).__name__}")
+    if bank_samples is not None and bank is None:
+        raise ValueError(f"bank_samples={bank_samples!r} needs a teacher bank (bank=None)")
+    base = delays is None
+    law = DelayDistribution.fixed(0) if base else delays
+    sampler = _LeanWindowSampler(demos.starts, demos.lengths, horizon=horizon, delays=law, seed=seed, weights=weights)
+    storage = DemoWindowStorage(demos, horizon=horizon, d_max=sampler.d_max, base=base, obs_key=obs_key)
+    transforms = []
+    if bank is not None:
+        if not isinstance(bank, TeacherBank):
+            raise TypeError(f"bank must be a TeacherBank, got {type(bank).__name__}")
+        shape = tuple(bank.chunks.shape)
+        if shape[0] != demos.num_steps or shape[2:] != (horizon, demos.action_dim):
+            raise ValueError(f"the bank must hold [num_steps={demos.num_steps}, M, H={horizon}, A={demos.action_dim}] "
+                             f"chunks (one row per stored step), got {list(shape)}")
+        transforms.append(TeacherChunkTransform(bank, demos.starts, seed=seed + 1, num_samples=bank_samples))
+    transform = Compose(*transforms) if transforms else None
+    return TrainingReplayBuffer(storage=storage, sampler=sampler, transform=transform, batch_size=batch_size)
