@@ -15,12 +15,23 @@ def _python_blocks(path: Path) -> list[str]:
 
 def test_rfd_loss_example_runs(tmp_path, monkeypatch, capsys):
     blocks = _python_blocks(DOCS / "rfd_loss.md")
-    assert len(blocks) == 1
-    monkeypatch.chdir(tmp_path)  # the example writes its teacher bank under ./outputs
+    assert len(blocks) == 2  # the TorchRL trainer, then "your own loop" in the same namespace
+    monkeypatch.chdir(tmp_path)  # the example writes its bank, logs and checkpoints under ./outputs
     namespace: dict = {}
-    exec(compile(blocks[0], "docs/rfd_loss.md", "exec"), namespace)
+    for i, block in enumerate(blocks):
+        exec(compile(block, f"docs/rfd_loss.md[{i}]", "exec"), namespace)
     out = capsys.readouterr().out
-    assert "RFD loss:" in out and "proposals: (4, 32, 20, 2)" in out
+    assert "RFD loss:" in out and "executed chunk: (4, 20, 2)" in out and "proposals: (4, 32, 20, 2)" in out
+    assert "own loop RFD loss:" in out
+    # TorchRL's trainer, replay buffer and logger did the training.
+    from torchrl.data import ReplayBuffer
+    from torchrl.trainers import Trainer
+
+    assert isinstance(namespace["trainer"], Trainer) and isinstance(namespace["buffer"], ReplayBuffer)
+    assert [h["step"] for h in namespace["history"]] == [10, 20, 30]
+    scalars = list((tmp_path / "outputs" / "doc_logs").rglob("rfd/loss_rfd.csv"))
+    assert scalars and len(scalars[0].read_text().splitlines()) == 3
+    assert namespace["trainer"].latest_checkpoint().name.endswith("30")
     # The teacher stayed frozen through the loop.
     teacher = namespace["rfd_loss"].teacher
     assert not any(p.requires_grad for p in teacher.parameters()) and not teacher.training
