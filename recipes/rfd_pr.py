@@ -61,7 +61,7 @@ def main(cfg: DictConfig) -> dict:
     # Stages 3-7 that do not depend on each other run side by side in `workers` processes
     # (rfd_torchrl/pipeline/lanes.py); every stage seeds its own randomness, so the results
     # are those of the sequential job (workers=1).
-    lanes = StageLanes(cfg.workers, log_dir=out_dir / "logs" / "stages")
+    lanes = StageLanes(cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     # 3. Teacher banks: M chunks of the frozen VLA at every logged observation.
     banks_f = lanes.submit("teacher_banks", lambda: stage_banks(
         store, task, demos, vla, rfd_samples=cfg.banks.rfd_samples, resolver_samples=cfg.banks.resolver_samples,

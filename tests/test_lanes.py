@@ -48,6 +48,18 @@ def test_two_workers_give_the_sequential_outputs(tmp_path):
     assert par_lanes.peak_rss_mb > 0
 
 
+def test_finished_stages_are_reused_without_a_worker(tmp_path):
+    store = StageStore(tmp_path / "s", log=lambda msg: None)
+    first = _graph(store, StageLanes(2, store=store, log_dir=tmp_path / "logs", log=lambda msg: None))
+    messages = []
+    again = _graph(store, StageLanes(2, store=store, log_dir=tmp_path / "logs", log=messages.append))
+    assert messages == [] and {n: s.key for n, s in again.items()} == {n: s.key for n, s in first.items()}
+    # Without the store the lanes cannot tell, and start a worker that finds the cache.
+    messages.clear()
+    _graph(store, StageLanes(2, log_dir=tmp_path / "logs", log=messages.append))
+    assert sum("running in a worker" in m for m in messages) == 3
+
+
 def test_workers_overlap_in_time_and_start_by_priority(tmp_path):
     store = StageStore(tmp_path / "s", log=lambda msg: None)
     messages = []

@@ -34,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: then the first of the banks and the TT-RTC student) -> killed while the other trains;
 #: 3 + 5 = 8 -> among the alignment and closed-loop stages; 8 + 3 = 11 -> in the closed loops.
 KILLS = (3, 5, 3)
-#: Keys whose values are wall-clock times, memory or the output folder, compared by presence only.
-VOLATILE = ("timings", "seconds", "out_root")
+#: Keys whose values are wall-clock times, memory, the output folder or the worker count, compared by presence only.
+VOLATILE = ("timings", "seconds", "out_root", "workers")
 VOLATILE_SUFFIXES = ("_seconds", "_ms", "_mb")
 
 

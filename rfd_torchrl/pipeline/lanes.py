@@ -58,6 +58,7 @@ class StageFuture:
     pid: int | None = None
     process: Any = field(default=None, repr=False)
     started: float = 0.0
+    probed: bool = False
     _value: Any = field(default=None, repr=False)
     _has_value: bool = False
 
@@ -90,6 +91,9 @@ class StageLanes:
 
     Args:
         workers: number of worker processes (``1``: no worker, thunks run at submission).
+        store: the :class:`~rfd_torchrl.pipeline.store.StageStore` the thunks run their
+            stages in; given, a thunk whose stages are all finished is reused here
+            (:meth:`StageStore.cached_only`) instead of starting a worker.
         log_dir: folder of the workers' logs (``<name>.log``).
         log: where the start/finish lines go.
         poll: seconds between checks of the workers (and memory samples).
@@ -107,8 +111,8 @@ class StageLanes:
         {'y': 2}
     """
 
-    def __init__(self, workers: int = 1, *, log_dir: str | Path | None = None, log: Callable[[str], None] = print,
-                 poll: float = 0.1):
+    def __init__(self, workers: int = 1, *, store=None, log_dir: str | Path | None = None,
+                 log: Callable[[str], None] = print, poll: float = 0.1):
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers must be an int >= 1, got {workers!r}")
         if workers > 1 and not hasattr(os, "fork"):
@@ -116,6 +120,7 @@ class StageLanes:
         if workers > 1 and log_dir is None:
             raise ValueError("workers > 1 needs a log_dir for the workers' output")
         self.workers = workers
+        self.store = store
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.log = log
         self.poll = float(poll)
@@ -207,8 +212,26 @@ class StageLanes:
         return ", ".join(f"{d.name} ({d.state})" for d in fut.after if not d.done) or "no pending dependency"
 
     def _start_ready(self) -> None:
-        for fut in self._ready()[: max(0, self.workers - len(self._running()))]:
-            self._fork(fut)
+        for fut in self._ready():
+            if self._reuse(fut):
+                continue
+            if len(self._running()) < self.workers:
+                self._fork(fut)
+
+    def _reuse(self, fut: StageFuture) -> bool:
+        """Whether ``fut``'s stages are all finished: then its value is taken here, without a worker."""
+        if self.store is None or fut.probed:
+            return False
+        from .store import NotCached
+
+        fut.probed = True  # an unfinished stage only finishes by running: probe once
+        try:
+            with self.store.cached_only():
+                fut._value = fut.thunk()
+        except NotCached:
+            return False
+        fut._has_value, fut.state = True, _DONE
+        return True
 
     def _fork(self, fut: StageFuture) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ import torch
 
 from ..utils.io import atomic_write_json
 
-__all__ = ["Stage", "StageStore", "derive_seed", "seeded", "CACHE_VERSION"]
+__all__ = ["Stage", "StageStore", "NotCached", "derive_seed", "seeded", "CACHE_VERSION"]
 
 #: Part of every stage key: bump it when a change of the code alters what stages compute, so
 #: that caches written by the old code are not reused (2: every stage seeds its own randomness).
@@ -89,6 +89,10 @@ def seeded(seed: int) -> Iterator[None]:
         yield
 
 
+class NotCached(LookupError):
+    """Raised by :meth:`StageStore.run` inside :meth:`StageStore.cached_only` for a stage that has not finished."""
+
+
 @dataclass
 class Stage:
     """One stage: its folder, settings, upstream keys and (once finished) its summary."""
@@ -143,6 +147,30 @@ class StageStore:
         self.log = log
         self.timings: dict[str, float] = {}
         self.stages: dict[str, Stage] = {}
+        self._cached_only = False
+
+    @contextlib.contextmanager
+    def cached_only(self) -> Iterator[None]:
+        """Within the block, :meth:`run` returns finished stages and raises :class:`NotCached` for the others.
+
+        :class:`~rfd_torchrl.pipeline.lanes.StageLanes` calls a stage function this way
+        first, so that a finished stage is reused here instead of in a worker process.
+
+        Example:
+            >>> import tempfile
+            >>> store = StageStore(tempfile.mkdtemp(), log=lambda msg: None)
+            >>> with store.cached_only():
+            ...     try:
+            ...         store.run("a", {}, lambda path: {})
+            ...     except NotCached as missing:
+            ...         print(missing)
+            a
+        """
+        previous, self._cached_only = self._cached_only, True
+        try:
+            yield
+        finally:
+            self._cached_only = previous
 
     def stage(self, name: str, config: Mapping, deps: Sequence[Stage] = ()) -> Stage:
         """The stage ``name`` for these settings and upstream stages (finished or not)."""
@@ -163,6 +191,8 @@ class StageStore:
         internally (teacher banks: per-batch completion flags) keep their finished parts.
         """
         stage = self.stage(name, config, deps)
+        if self._cached_only and not stage.done:
+            raise NotCached(name)
         self.stages[name] = stage
         if stage.done:
             self.timings[name] = 0.0
