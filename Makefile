@@ -33,6 +33,9 @@ bench: setup
 	$(PY) benchmarks/bench_sampling.py
 	$(PY) benchmarks/bench_proposers.py
 	$(PY) benchmarks/bench_rfd.py
+	$(PY) benchmarks/bench_replay.py
+	$(PY) benchmarks/bench_trainer.py
+	$(PY) benchmarks/bench_lanes.py
 
 clean:
 	rm -rf $(VENV) outputs multirun

@@ -58,28 +58,27 @@ def main(cfg: DictConfig) -> dict:
     #    Every training stage draws its batches with the same event-window weights (cfg.sampling).
     sampling = OmegaConf.to_container(cfg.sampling)
     vla = stage_base_policy(store, task, demos, {**cfg.base, **sampling}, seed=seed, progress=progress, logger=logger)
-    # Stages 3-7 that do not depend on each other run side by side in `workers` processes
-    # (rfd_torchrl/pipeline/lanes.py); every stage seeds its own randomness, so the results
-    # are those of the sequential job (workers=1).
-    lanes = StageLanes(cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     # 3. Teacher banks: M chunks of the frozen VLA at every logged observation.
-    banks_f = lanes.submit("teacher_banks", lambda: stage_banks(
-        store, task, demos, vla, rfd_samples=cfg.banks.rfd_samples, resolver_samples=cfg.banks.resolver_samples,
-        resolver_observations=cfg.banks.resolver_observations, num_steps=cfg.chunk.N, batch_size=cfg.banks.batch_size,
-        seed=seed, progress=progress), priority=2)
+    banks = stage_banks(store, task, demos, vla, rfd_samples=cfg.banks.rfd_samples,
+                        resolver_samples=cfg.banks.resolver_samples,
+                        resolver_observations=cfg.banks.resolver_observations, num_steps=cfg.chunk.N,
+                        batch_size=cfg.banks.batch_size, seed=seed, progress=progress)
+    # 4-5. The training stages below do not depend on each other: they run side by side in
+    #    `workers` one-thread processes (rfd_torchrl/pipeline/lanes.py, docs/main_job.md); each
+    #    seeds its own randomness, so the results are the sequential job's (workers=1).
+    lanes = StageLanes(cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     # 4. Asynchronous students across delays 0..d_max: TT-RTC (demonstrated continuations),
     #    TSS (teacher samples at o+) and RFD (the teacher's flow field at o+).
     def student(kind: str):
-        return lambda: stage_student(store, task, kind, demos, vla, None if kind == "ttrtc" else banks_f.result(),
+        return lambda: stage_student(store, task, kind, demos, vla, None if kind == "ttrtc" else banks,
                                      {**cfg.students, **sampling}, d_max=cfg.delays.train_max,
                                      delay_law=cfg.delays.law, seed=seed, progress=progress, logger=logger)
 
-    students_f = {kind: lanes.submit(f"student_{kind}", student(kind), after=[] if kind == "ttrtc" else [banks_f],
-                                     priority=1) for kind in ("ttrtc", "tss", "rfd")}
+    students_f = {kind: lanes.submit(f"student_{kind}", student(kind), priority=int(kind == "rfd"))
+                  for kind in ("ttrtc", "tss", "rfd")}  # RFD (the longest) first
     # 5. The resolver: a diagonal Gaussian of the VLA's executed segment at o+.
     resolver_f = lanes.submit("resolver", lambda: stage_resolver(
-        store, task, demos, vla, banks_f.result(), cfg.resolver, s=s, seed=seed, progress=progress, logger=logger),
-        after=[banks_f])
+        store, task, demos, vla, banks, cfg.resolver, s=s, seed=seed, progress=progress, logger=logger))
     students = {kind: f.result() for kind, f in students_f.items()}
     resolver_stage = resolver_f.result()
 
@@ -88,33 +87,30 @@ def main(cfg: DictConfig) -> dict:
     trained = [vla, *students.values(), resolver_stage]
 
     # 6. Distribution alignment at o+: support precision / recall per state.
-    def aligned(split: str, d: int):
-        return lambda: stage_alignment(
-            store, task, policies, trained, demos, split=split, delay=d, methods=cfg.methods.alignment,
-            num_states=cfg.alignment.states if split == "demo" else cfg.alignment.rollout_states,
-            num_samples=cfg.alignment.samples, k=cfg.alignment.k, s=s, horizon=H, seed=seed, progress=progress)
-
-    alignment_f = {(split, d): lanes.submit(f"alignment_{split}_d{d}", aligned(split, d), priority=1)
-                   for split in ("demo", "rollout") for d in cfg.alignment.delays}
-
+    #    (Evaluation runs here, with `threads`: large batched inference gains nothing from
+    #    two one-thread processes on this machine, while it does from a second thread.)
+    alignment = {
+        (split, d): stage_alignment(store, task, policies, trained, demos, split=split, delay=d,
+                                    methods=cfg.methods.alignment,
+                                    num_states=cfg.alignment.states if split == "demo" else cfg.alignment.rollout_states,
+                                    num_samples=cfg.alignment.samples, k=cfg.alignment.k, s=s, horizon=H, seed=seed,
+                                    progress=progress)
+        for split in ("demo", "rollout")
+        for d in cfg.alignment.delays
+    }
     # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR.
-    def closed_loop(method: str, d: int, K: int):
-        return lambda: stage_closed_loop(store, task, policies, None if method == "sync" else resolver, trained,
-                                         method=method, delay=d, num_samples=K, episodes=cfg.closed_loop.episodes,
-                                         s=s, horizon=H, seed=seed, progress=progress)
-
-    runs = [("sync", 0, 1)]
+    closed = {("sync", 0, 1): stage_closed_loop(store, task, policies, None, trained, method="sync", delay=0,
+                                                num_samples=1, episodes=cfg.closed_loop.episodes, s=s, horizon=H,
+                                                seed=seed, progress=progress)}
     #    Every proposer with K proposals + PR at the largest delay (the ablation), RFD+PR at every delay.
     largest = max(cfg.closed_loop.delays)
     for d in cfg.closed_loop.delays:
         for method in cfg.methods.closed_loop:
             with_pr = d == largest or method in cfg.closed_loop.pr_every_delay
-            runs += [(method, d, K) for K in ((1, cfg.closed_loop.K) if with_pr else (1,))]
-    # K proposals cost the most: they start first, so that the two lanes end together.
-    closed_f = {run: lanes.submit(f"closed_loop_{run[0]}_d{run[1]}_K{run[2]}", closed_loop(*run),
-                                  priority=2 if run[2] > 1 else 0) for run in runs}
-    alignment = {key: f.result() for key, f in alignment_f.items()}
-    closed = {key: f.result() for key, f in closed_f.items()}
+            for K in (1, cfg.closed_loop.K) if with_pr else (1,):
+                closed[(method, d, K)] = stage_closed_loop(
+                    store, task, policies, resolver, trained, method=method, delay=d, num_samples=K,
+                    episodes=cfg.closed_loop.episodes, s=s, horizon=H, seed=seed, progress=progress)
     # 8. Latency of proposal (K = 1 .. 32) and of resolution.
     latency = stage_latency(store, task, policies, resolver, trained, demos, method=cfg.methods.latency,
                             ks=cfg.latency.ks, delay=max(cfg.closed_loop.delays), s=s, horizon=H,

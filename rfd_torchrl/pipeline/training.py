@@ -52,6 +52,7 @@ class TrainSettings:
     are drawn ``1 + event_boost`` times as often
     (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
     section sets them identically for the base policy and every student).
+    ``fused``: PyTorch's fused AdamW (:class:`~rfd_torchrl.utils.training.OptimConfig`).
     ``checkpoint_every``: steps between the trainer's checkpoints (when a stage gives a
     ``checkpoint_dir``; one save costs about 0.25 s here).
 
@@ -71,12 +72,13 @@ class TrainSettings:
     event_window: int = 0
     event_boost: float = 0.0
     checkpoint_every: int = 500
+    fused: bool = False
 
     @property
     def optim(self) -> OptimConfig:
         """The stage's :class:`~rfd_torchrl.utils.training.OptimConfig`."""
         return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay,
-                           grad_clip=self.grad_clip, final_lr_fraction=self.final_lr_fraction)
+                           grad_clip=self.grad_clip, final_lr_fraction=self.final_lr_fraction, fused=self.fused)
 
 
 def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:

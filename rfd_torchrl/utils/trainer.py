@@ -653,25 +653,14 @@ def make_trainer(
     return trainer
 
 
-def train_with_trainer(
-    loss_module,
-    batches,
-    *,
-    steps: int,
-    config: OptimConfig = OptimConfig(),
-    desc: str = "train",
-    log_every: int = 50,
-    logger=None,
-    progress: bool = True,
-    callback: Callable[[int], None] | None = None,
-    callback_every: int = 0,
-    **trainer_kwargs,
-) -> list[dict[str, float]]:
+def train_with_trainer(loss_module, batches, **kwargs) -> list[dict[str, float]]:
     """Drop-in replacement of :func:`~rfd_torchrl.utils.training.train` on TorchRL's Trainer; returns the history.
 
-    ``make_trainer(...).train()``; ``trainer_kwargs`` are :func:`make_trainer`'s
-    checkpoint and source options (``checkpoint_dir``, ``checkpoint_every``,
-    ``keep_last``, ``resume``, ``generators``, ``batch_size``, ``stop_after``).
+    ``make_trainer(loss_module, batches, **kwargs).train()``: ``kwargs`` are
+    :func:`make_trainer`'s (``train``'s ``steps``, ``config``, ``desc``, ``log_every``,
+    ``logger``, ``progress``, ``callback``, ``callback_every``, plus the checkpoint and
+    source options ``checkpoint_dir``, ``checkpoint_every``, ``keep_last``, ``resume``,
+    ``generators``, ``batch_size``, ``stop_after``).
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -682,6 +671,4 @@ def train_with_trainer(
         >>> [h["step"] for h in hist], sorted(hist[-1])
         ([4, 6], ['loss_flow', 'lr', 'step'])
     """
-    return make_trainer(loss_module, batches, steps=steps, config=config, desc=desc, log_every=log_every,
-                        logger=logger, progress=progress, callback=callback, callback_every=callback_every,
-                        **trainer_kwargs).train()
+    return make_trainer(loss_module, batches, **kwargs).train()

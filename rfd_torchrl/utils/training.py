@@ -28,7 +28,13 @@ PAPER_VLA_FINAL_LR = 2.5e-6
 class OptimConfig:
     """AdamW with betas ``betas``, linear warm-up over ``warmup_steps``, cosine decay to ``final_lr_fraction * lr``.
 
-    Gradients are clipped to norm ``grad_clip`` (0 disables). The defaults are the
+    Gradients are clipped to norm ``grad_clip`` (0 disables). ``fused=True`` uses PyTorch's
+    fused AdamW kernel (same update up to float rounding): on CPU, where AdamW's default is
+    the per-parameter loop, ``python benchmarks/bench_fused.py`` measured the optimiser step
+    of the main job's backbone at 6-14 ms (loop) against 1 ms (fused), and the whole
+    training step about 1.2x faster. The main job's students and resolver use it; its base
+    policy keeps the loop, so that the VLA the env's parameters were fixed with stays
+    bit for bit the same (docs/embedded_env.md). The defaults are the
     embedded backbone's, not the paper's: weight decay 1e-4, clip 5, terminal lr 10% of
     the peak (the paper's SmolVLA settings are the presets :meth:`paper_vla` for the
     base VLA, TT-RTC and RFD, and :meth:`paper_resolver`). They are kept because they gave
@@ -67,6 +73,7 @@ class OptimConfig:
     grad_clip: float = 5.0
     warmup_steps: int = 100
     final_lr_fraction: float = 0.1
+    fused: bool = False
 
     def __post_init__(self):
         if not self.lr > 0:
@@ -128,7 +135,8 @@ def make_optimizer(params, config: OptimConfig, total_steps: int):
         2.5e-06
     """
     params = [p for p in params if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay)
+    opt = torch.optim.AdamW(params, lr=config.lr, betas=tuple(config.betas), weight_decay=config.weight_decay,
+                            fused=True if config.fused else None)
     warm = max(int(config.warmup_steps), 0)
 
     def factor(step: int) -> float:
