@@ -36,6 +36,7 @@ bench: setup
 	$(PY) benchmarks/bench_replay.py
 	$(PY) benchmarks/bench_trainer.py
 	$(PY) benchmarks/bench_lanes.py
+	$(PY) benchmarks/bench_fused.py
 
 clean:
 	rm -rf $(VENV) outputs multirun
