@@ -55,7 +55,6 @@ class StageFuture:
     order: int
     lanes: "StageLanes" = field(repr=False)
     state: str = _PENDING
-    pid: int | None = None
     process: Any = field(default=None, repr=False)
     started: float = 0.0
     probed: bool = False
@@ -161,7 +160,7 @@ class StageLanes:
     def close(self) -> None:
         """Stops (SIGTERM) and reaps any worker still running."""
         for fut in self.futures:
-            if fut.state == _RUNNING and fut.pid is not None:
+            if fut.state == _RUNNING and fut.process is not None:
                 fut.process.terminate()
                 fut.process.join()
                 fut.state = _PENDING
@@ -243,7 +242,7 @@ class StageLanes:
         proc = multiprocessing.get_context("fork").Process(target=self._worker, args=(fut, log_path),
                                                            name=f"stage-{fut.name}")
         proc.start()
-        fut.process, fut.pid, fut.state, fut.started = proc, proc.pid, _RUNNING, time.perf_counter()
+        fut.process, fut.state, fut.started = proc, _RUNNING, time.perf_counter()
         self.log(f"[{fut.name}] running in a worker (log: {log_path})")
 
     def _worker(self, fut: StageFuture, log_path: Path) -> None:
@@ -285,7 +284,7 @@ class StageLanes:
             self.log(f"[{fut.name}] worker finished in {time.perf_counter() - fut.started:.1f} s")
 
     def _sample_memory(self) -> None:
-        pids = [os.getpid()] + [f.pid for f in self._running()]
+        pids = [os.getpid()] + [f.process.pid for f in self._running()]
         total = sum(_rss_mb(pid) or 0.0 for pid in pids)
         self.peak_rss_mb = max(self.peak_rss_mb, total)
 

@@ -41,7 +41,7 @@ How it sits on TorchRL 0.15's Trainer:
   steps and at the end, restored with ``Trainer.load_from_file`` (newest checkpoint of
   the directory; global RNG last). ``Checkpoint.save`` writes into a hidden staging
   directory and publishes it with ``os.replace``, so a killed run leaves either a whole
-  checkpoint or none; the staged files are ``fsync``-ed before (``_DurableCheckpoint``,
+  checkpoint or none; the staged files are ``fsync``-ed before (:class:`~rfd_torchrl.utils.checkpointing.DurableCheckpoint`,
   as :mod:`rfd_torchrl.utils.io` does), and stale staging directories of killed saves
   are removed at the next start.
 """
@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import weakref
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import asdict
@@ -58,89 +57,16 @@ from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.checkpoint import Checkpoint, CheckpointRotation, StateDictCheckpointAdapter
+from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import LRSchedulerHook, OptimizationStepper, ReplayBufferTrainer, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
+from .checkpointing import CHECKPOINT_PREFIX, DurableCheckpoint, remove_stale_staging
+from .checks import check_int
 from .training import OptimConfig, make_optimizer
 
 __all__ = ["StepTrainer", "StepClock", "BatchSourceHook", "LossSumStepper", "make_trainer", "train_with_trainer"]
-
-#: Filename prefix of the rotated checkpoints (``checkpoint-000000000500``).
-CHECKPOINT_PREFIX = "checkpoint"
-
-
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return value
-
-
-def _fsync_tree(root: Path) -> None:
-    """``fsync`` every file below ``root``, then every directory (deepest first), then ``root``."""
-    dirs = [root]
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in filenames:
-            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        dirs += [Path(dirpath) / d for d in dirnames]
-    for d in reversed(dirs):
-        _fsync_dir(d)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # e.g. platforms without directory file descriptors
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-class _DurableCheckpoint(Checkpoint):
-    """TorchRL's :class:`~torchrl.checkpoint.Checkpoint`, whose staged checkpoint is flushed to disk before it is published.
-
-    ``Checkpoint.save`` writes every component into a hidden staging directory and
-    publishes it with ``os.replace`` (atomic against a killed process); as
-    :mod:`rfd_torchrl.utils.io` does for single files, the staged files and directories
-    are also ``fsync``-ed first and the parent directory after, so that a machine crash
-    cannot leave a published checkpoint with unwritten contents. State-dict components
-    are stored as one consolidated TensorDict file each (TorchRL's ``payload_format=
-    "consolidated"``) rather than one file per tensor, which keeps those syncs cheap.
-    """
-
-    _consolidated = StateDictCheckpointAdapter(payload_format="consolidated")
-
-    def _resolve_adapter(self, component):
-        value = component.value
-        if (component.adapter is None and not any(isinstance(value, t) for t, _ in self._adapter_registry)
-                and callable(getattr(value, "state_dict", None))
-                and callable(getattr(value, "load_state_dict", None))
-                and not (callable(getattr(value, "dump", None)) and callable(getattr(value, "load", None)))):
-            return self._consolidated
-        return super()._resolve_adapter(component)
-
-    @staticmethod
-    def _publish_path(source: Path, destination: Path) -> None:
-        if source.is_dir():
-            _fsync_tree(source)
-        else:  # an archive
-            fd = os.open(source, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        Checkpoint._publish_path(source, destination)
-        _fsync_dir(destination.parent)
-
 
 class StepClock:
     """The :class:`StepTrainer`'s collector: one empty tick per optimisation step, until the trainer's budget.
@@ -262,7 +188,7 @@ class BatchSourceHook(TrainerHookBase):
             raise TypeError("the batch source must be a batches(step) callable, a torchrl ReplayBuffer or an object "
                             f"with .sample(), got {type(source).__name__}: {source!r}")
         if batch_size is not None:
-            _check_int("batch_size", batch_size, 1)
+            check_int("batch_size", batch_size, 1)
         gens: list[torch.Generator] = []
         for i, g in enumerate(generators):
             if not isinstance(g, torch.Generator):
@@ -520,21 +446,12 @@ class StepTrainer(Trainer):
         if self.resume:
             self.load_latest()
         if self.checkpoint_dir is not None:
-            _remove_stale_staging(self.checkpoint_dir)
+            remove_stale_staging(self.checkpoint_dir)
         self._stop_training, self._stop_reason = False, None  # a new call runs again (e.g. after a stop signal)
         self.loss_module.train()
         super().train()
         self.loss_module.eval()
         return self.history
-
-
-def _remove_stale_staging(directory: Path) -> None:
-    """Removes the hidden staging / tombstone entries a killed ``Checkpoint.save`` or prune left behind."""
-    if not directory.is_dir():
-        return
-    for path in directory.glob(f".{CHECKPOINT_PREFIX}-*"):
-        if ".stage-" in path.name or ".delete-" in path.name or ".archive-" in path.name:
-            shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
 
 
 def make_trainer(
@@ -588,9 +505,9 @@ def make_trainer(
         ...     [h["step"] for h in t.train()], sorted(p.name for p in Path(d).iterdir())
         ([3, 6], ['checkpoint-000000000004', 'checkpoint-000000000006'])
     """
-    steps = _check_int("steps", steps, 1)
-    log_every = _check_int("log_every", log_every, 1)
-    callback_every = _check_int("callback_every", callback_every, 0)
+    steps = check_int("steps", steps, 1)
+    log_every = check_int("log_every", log_every, 1)
+    callback_every = check_int("callback_every", callback_every, 0)
     if not isinstance(config, OptimConfig):
         raise TypeError(f"config must be an OptimConfig, got {type(config).__name__}: {config!r}")
     if not isinstance(loss_module, torch.nn.Module):
@@ -599,7 +516,7 @@ def make_trainer(
     if callback is not None and not callable(callback):
         raise TypeError(f"callback must be callable, got {type(callback).__name__}: {callback!r}")
     if stop_after is not None:
-        stop_after = _check_int("stop_after", stop_after, 1)
+        stop_after = check_int("stop_after", stop_after, 1)
         if stop_after > steps:
             raise ValueError(f"stop_after must not exceed steps={steps}, got {stop_after!r}")
     source = BatchSourceHook(batches, generators=generators, batch_size=batch_size)
@@ -609,9 +526,9 @@ def make_trainer(
         checkpoint_dir = Path(checkpoint_dir)
         if checkpoint_dir.exists() and not checkpoint_dir.is_dir():
             raise NotADirectoryError(f"checkpoint_dir must be a directory, got the file {str(checkpoint_dir)!r}")
-        checkpoint_every = _check_int("checkpoint_every", checkpoint_every, 1)
-        keep_last = _check_int("keep_last", keep_last, 1)
-        checkpoint = _DurableCheckpoint()
+        checkpoint_every = check_int("checkpoint_every", checkpoint_every, 1)
+        keep_last = check_int("keep_last", keep_last, 1)
+        checkpoint = DurableCheckpoint()
         rotation = CheckpointRotation(checkpoint_dir, keep_last=keep_last, prefix=CHECKPOINT_PREFIX)
         if not resume and rotation.latest() is not None:
             raise FileExistsError(f"checkpoint_dir {str(checkpoint_dir)!r} already holds checkpoints "
