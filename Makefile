@@ -8,11 +8,14 @@ STAMP := $(VENV)/.rfd-installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt requirements/lerobot.txt
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 needed, found {sys.version.split()[0]}"'
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints.txt -e ".[dev]"
+	# LeRobot without dependency resolution, then its runtime deps (requirements/lerobot.txt says why)
+	$(PY) -m pip install --quiet -c constraints.txt --no-deps lerobot==0.4.4
+	$(PY) -m pip install --quiet -c constraints.txt -r requirements/lerobot.txt
 	touch $(STAMP)
 
 demo: setup
@@ -37,6 +40,7 @@ bench: setup
 	$(PY) benchmarks/bench_trainer.py
 	$(PY) benchmarks/bench_lanes.py
 	$(PY) benchmarks/bench_fused.py
+	$(PY) benchmarks/bench_smolvla.py
 
 clean:
 	rm -rf $(VENV) outputs multirun

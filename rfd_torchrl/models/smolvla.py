@@ -42,6 +42,8 @@ language either as ``"task"`` strings or as ``observation.language.tokens`` /
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 from collections.abc import Mapping, Sequence
 
@@ -197,7 +199,7 @@ class SmolVLAFlowPolicy(FlowPolicy):
             >>> import tempfile
             >>> from rfd_torchrl.models.smolvla_tiny import tiny_smolvla, save_smolvla
             >>> d = tempfile.mkdtemp()
-            >>> save_smolvla(d + "/ckpt", *tiny_smolvla(d + "/vlm", action_dim=2))
+            >>> _ = save_smolvla(d + "/ckpt", *tiny_smolvla(d + "/vlm", action_dim=2))
             >>> SmolVLAFlowPolicy.from_pretrained(d + "/ckpt").action_dim
             2
         """
@@ -206,12 +208,13 @@ class SmolVLAFlowPolicy(FlowPolicy):
         from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 
         try:
-            policy = modeling.SmolVLAPolicy.from_pretrained(repo_or_dir)
+            with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints what it loads
+                policy = modeling.SmolVLAPolicy.from_pretrained(repo_or_dir)
             pre = PolicyProcessorPipeline.from_pretrained(repo_or_dir, config_filename="policy_preprocessor.json")
             post = PolicyProcessorPipeline.from_pretrained(
                 repo_or_dir, config_filename="policy_postprocessor.json",
                 to_transition=policy_action_to_transition, to_output=transition_to_policy_action)
-        except OSError as err:
+        except (OSError, ValueError) as err:  # missing files, unreachable hub, malformed id
             raise OSError(
                 f"could not load SmolVLA {repo_or_dir!r} ({err}). Without network access, download it first "
                 f"(`huggingface-cli download {repo_or_dir}`) and pass the local directory, or set HF_HUB_OFFLINE=1 "

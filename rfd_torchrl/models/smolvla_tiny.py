@@ -125,7 +125,7 @@ def tiny_observation(policy, *batch: int, seed: int = 0, tasks=TASKS) -> TensorD
     Example:
         >>> import tempfile
         >>> td = tiny_observation(tiny_smolvla(tempfile.mkdtemp())[0], 2)
-        >>> td["observation.images.image"].shape, td["task"]
+        >>> td["observation.images.image"].shape, list(td["task"])
         (torch.Size([2, 3, 64, 64]), ['pick up the red block and place it in the bowl', 'open the top drawer'])
     """
     config = policy.config
