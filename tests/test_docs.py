@@ -49,3 +49,18 @@ def test_delay_transform_extension_example_runs(tmp_path, monkeypatch, capsys):
     strategy = namespace["env"].transform.strategy
     draws = strategy.sample((1000,), torch.Generator().manual_seed(0))
     assert int(draws.max()) <= 5 and abs(float((draws == 3).float().mean()) - 0.5) < 0.2
+
+
+def test_smolvla_example_runs(capsys):
+    blocks = _python_blocks(DOCS / "smolvla.md")
+    assert len(blocks) == 1
+    namespace: dict = {}
+    exec(compile(blocks[0], "docs/smolvla.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "RFD loss:" in out and "proposals: (2, 8, 16, 4) executed: (2, 16, 4)" in out
+    # the teacher stayed frozen, the student's backbone too; its expert moved
+    vla, student = namespace["vla"], namespace["student"]
+    assert not any(p.requires_grad for p in vla.parameters())
+    moved = {n for (n, p), q in zip(student.named_parameters(), vla.parameters()) if not torch.equal(p, q)}
+    assert moved and all(".vlm_with_expert.vlm." not in n for n in moved)
+    assert any(".lm_expert." in n for n in moved)

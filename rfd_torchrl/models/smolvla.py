@@ -107,6 +107,21 @@ def _task_list(value, n: int) -> list[str]:
     return flat
 
 
+def _rope_tables(positions: Tensor, head_dim: int, max_wavelength: float = 10_000.0) -> tuple[Tensor, Tensor]:
+    """``sin, cos`` ``[N, L, 1, head_dim / 2]`` of SmolVLA's rotary embedding at integer ``positions [N, L]``."""
+    half = head_dim // 2
+    exponent = (2.0 / head_dim) * torch.arange(half, dtype=torch.float32, device=positions.device)
+    radians = positions[..., None].to(torch.float32) / (max_wavelength ** exponent)
+    return torch.sin(radians).unsqueeze(-2), torch.cos(radians).unsqueeze(-2)
+
+
+def _apply_rope(x: Tensor, sin: Tensor, cos: Tensor) -> Tensor:
+    """Rotates the two halves of ``x [N, L, heads, head_dim]`` (in float32, as SmolVLA's ``apply_rope``)."""
+    dtype = x.dtype
+    x1, x2 = x.to(torch.float32).chunk(2, dim=-1)
+    return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(dtype)
+
+
 def _shared_trailing_dims(context: TensorDictBase) -> int:
     """How many trailing batch dimensions every context leaf broadcasts (stride 0 or size 1)."""
     nd = context.batch_dims
@@ -180,7 +195,6 @@ class SmolVLAFlowPolicy(FlowPolicy):
             raise KeyError(f"key_map names {unknown}, which are not input features of the policy ({self.input_keys})")
         self.key_map = {k: key_map.get(k, k) for k in self.input_keys}
         self.task = task
-        self._rope = lr["expert"].apply_rope
         self._time_embedding = lr["modeling"].create_sinusoidal_pos_embedding
         self._make_att_2d_masks = lr["modeling"].make_att_2d_masks
         self.set_trainable(trainable)
@@ -408,16 +422,19 @@ class SmolVLAFlowPolicy(FlowPolicy):
         n_chunks, H, _ = x.shape
         offset = ctx.get("offset").repeat_interleave(group)
         own = torch.arange(H, device=x.device)
-        positions = {True: offset[:, None] + own, False: own.expand(n_chunks, H)}
+        head_dim = self._expert_layers()[0][1].self_attn.head_dim
+        # rotary tables, once per call: self-attention layers continue the prefix's positions,
+        # cross-attention layers number the action tokens from 0 (as SmolVLA does)
+        rope = {True: _rope_tables(offset[:, None] + own, head_dim), False: _rope_tables(own.expand(n_chunks, H), head_dim)}
         prefix_valid = ctx.get("pad_mask")
         for j, (layer_idx, layer) in enumerate(self._expert_layers()):
             attn = layer.self_attn
             self_attn = self._is_self_attention(layer_idx)
             h = layer.input_layernorm(x).to(attn.q_proj.weight.dtype)
-            q = self._rope(attn.q_proj(h).unflatten(-1, (-1, attn.head_dim)), positions[self_attn])
+            q = _apply_rope(attn.q_proj(h).unflatten(-1, (-1, attn.head_dim)), *rope[self_attn])
             own_kv = None
             if self_attn:
-                k = self._rope(attn.k_proj(h).unflatten(-1, (-1, attn.head_dim)), positions[True])
+                k = _apply_rope(attn.k_proj(h).unflatten(-1, (-1, attn.head_dim)), *rope[True])
                 own_kv = (k, attn.v_proj(h).unflatten(-1, (-1, attn.head_dim)))
             out = self._attention(q, ctx.get("keys")[:, j], ctx.get("values")[:, j], prefix_valid, own_kv, group)
             out = attn.o_proj(out.to(attn.o_proj.weight.dtype)) + x

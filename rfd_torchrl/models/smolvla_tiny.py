@@ -11,6 +11,7 @@ architecture written out by hand, for benchmarks with random weights on a GPU.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 from pathlib import Path
@@ -71,14 +72,15 @@ def write_tiny_vlm(directory: str | os.PathLike, *, hidden: int = 64, layers: in
 
 def tiny_smolvla(directory: str | os.PathLike, *, state_dim: int = 6, action_dim: int = 4,
                  image_keys=("observation.images.image",), image_size: int = 64, chunk_size: int = 16,
-                 n_action_steps: int | None = None, num_steps: int = 10, max_dim: int = 8, seed: int = 0,
-                 dataset_stats: dict | None = None, **config_overrides):
+                 n_action_steps: int | None = None, num_steps: int = 10, max_dim: int = 8, num_vlm_layers: int = 4,
+                 seed: int = 0, dataset_stats: dict | None = None, device: str = "cpu", **config_overrides):
     """A random-weight LeRobot ``SmolVLAPolicy`` on a tiny SmolVLM, and its processors.
 
     Returns ``(policy, preprocessor, postprocessor)``: pass them to
     :class:`~rfd_torchrl.models.smolvla.SmolVLAFlowPolicy`. Weights are seeded by ``seed``
     (the global RNG is left as it was). ``dataset_stats`` defaults to seeded MEAN_STD
-    statistics for state and action.
+    statistics for state and action. ``device`` is where LeRobot's processors put the
+    observations (move the policy there too). Other keywords go to ``SmolVLAConfig``.
 
     Example:
         >>> import tempfile
@@ -92,17 +94,17 @@ def tiny_smolvla(directory: str | os.PathLike, *, state_dim: int = 6, action_dim
     from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
     directory = Path(directory)
-    vlm = write_tiny_vlm(directory / "vlm", image_size=image_size)
+    vlm = write_tiny_vlm(directory / "vlm", image_size=image_size)  # kept if already written (e.g. full size)
     inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))}
     inputs.update({k: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for k in image_keys})
     config = SmolVLAConfig(
-        vlm_model_name=str(vlm), load_vlm_weights=False, device="cpu", resize_imgs_with_padding=(image_size, image_size),
+        vlm_model_name=str(vlm), load_vlm_weights=False, device=device, resize_imgs_with_padding=(image_size, image_size),
         chunk_size=chunk_size, n_action_steps=chunk_size if n_action_steps is None else n_action_steps,
-        num_steps=num_steps, num_vlm_layers=4, max_state_dim=max_dim, max_action_dim=max_dim, input_features=inputs,
+        num_steps=num_steps, num_vlm_layers=num_vlm_layers, max_state_dim=max_dim, max_action_dim=max_dim, input_features=inputs,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}, **config_overrides)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        with contextlib.redirect_stdout(open(os.devnull, "w")):  # LeRobot prints layer counts
+        with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints layer counts
             policy = SmolVLAPolicy(config)
         if dataset_stats is None:
             g = torch.Generator().manual_seed(seed)
@@ -164,20 +166,20 @@ def save_smolvla(directory: str | os.PathLike, policy, preprocessor, postprocess
 
 
 def smolvla_base_config(**overrides) -> dict:
-    """The keyword arguments of ``SmolVLAConfig`` for the full-size ``smolvla_base`` architecture.
+    """Keyword arguments of :func:`tiny_smolvla` for the full-size ``smolvla_base`` architecture.
 
     SmolVLM2-500M (16 of its 32 text layers, hidden 960, 15 heads / 5 key-value heads of
     64), an action expert at 0.75 width with cross-attention and self-attention every
-    second layer, chunk 50, 10 Euler steps, 512-pixel images. With random weights this
-    needs the SmolVLM2-500M ``config.json`` written by :func:`write_smolvlm2_500m_config`.
+    second layer, chunk 50, 10 Euler steps, 512-pixel images, state and action padded to 32.
+    Write the SmolVLM2-500M architecture first (:func:`write_smolvlm2_500m_config` into
+    ``directory / "vlm"``), then call ``tiny_smolvla(directory, **smolvla_base_config())``.
 
     Example:
         >>> smolvla_base_config()["num_vlm_layers"]
         16
     """
-    config = dict(chunk_size=50, n_action_steps=50, num_steps=10, num_vlm_layers=16, expert_width_multiplier=0.75,
-                  attention_mode="cross_attn", self_attn_every_n_layers=2, max_state_dim=32, max_action_dim=32,
-                  resize_imgs_with_padding=(512, 512), tokenizer_max_length=48, load_vlm_weights=False)
+    config = dict(chunk_size=50, num_steps=10, num_vlm_layers=16, expert_width_multiplier=0.75, max_dim=32,
+                  attention_mode="cross_attn", self_attn_every_n_layers=2, image_size=512, tokenizer_max_length=48)
     config.update(overrides)
     return config
 
