@@ -221,7 +221,8 @@ def probe_r2(features: Tensor, target: Tensor, *, ridge: float = 1e-3, test_frac
     return float(1 - resid.pow(2).sum() / total.pow(2).sum())
 
 
-def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int = 50) -> tuple[Tensor, Tensor]:
+def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int = 50,
+                         max_steps: int | None = None) -> tuple[Tensor, Tensor]:
     """Success and failure ``[N]`` of each env's first episode under the demonstrator, with stale plans.
 
     ``d=None``: the demonstrator acts every step (synchronous). Otherwise chunked
@@ -230,6 +231,10 @@ def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int 
     the ``d`` actions still to run as its committed prefix (``demo.plan(horizon,
     prefix)``), and its positions ``d : d + s`` run over ``[t, t + s)``. ``d = 0`` is
     synchronous chunking. A hazard that appears after ``t - d`` is unknown to the plan.
+    ``max_steps`` defaults to the env's ``config.max_steps`` (the embedded env); any env
+    whose demonstrator has ``plan(horizon, prefix)`` works (the robosuite demonstrators
+    plan in the simulator). Failures are read from ``("info", "failure")`` when the env
+    writes it.
 
     Example:
         >>> from rfd_torchrl.envs.demonstrator import ScriptedDemonstrator
@@ -246,7 +251,8 @@ def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int 
     over = torch.zeros(n, dtype=torch.bool)
     success, failure = torch.zeros(n, dtype=torch.bool), torch.zeros(n, dtype=torch.bool)
     chunk = pending = None
-    for t in range(env.config.max_steps):
+    max_steps = env.config.max_steps if max_steps is None else int(max_steps)
+    for t in range(max_steps):
         if d is None:
             action = demo(td)["action"]
         else:
@@ -264,7 +270,8 @@ def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int 
         td["action"] = action
         nxt = env.step(td)["next"]
         success |= nxt["success"].reshape(n) & ~over
-        failure |= nxt["info", "failure"].reshape(n) & ~over
+        if ("info", "failure") in nxt.keys(True):
+            failure |= nxt["info", "failure"].reshape(n) & ~over
         over |= nxt["done"].reshape(n)
         td = nxt
         if bool(over.all()):
