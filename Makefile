@@ -8,7 +8,7 @@ STAMP := $(VENV)/.rfd-installed
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml constraints.txt requirements/lerobot.txt
+$(STAMP): pyproject.toml constraints.txt requirements/lerobot.txt requirements/robosuite.txt
 	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), f"Python 3.11 needed, found {sys.version.split()[0]}"'
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
@@ -16,6 +16,9 @@ $(STAMP): pyproject.toml constraints.txt requirements/lerobot.txt
 	# LeRobot without dependency resolution, then its runtime deps (requirements/lerobot.txt says why)
 	$(PY) -m pip install --quiet -c constraints.txt --no-deps lerobot==0.4.4
 	$(PY) -m pip install --quiet -c constraints.txt -r requirements/lerobot.txt
+	# robosuite likewise (requirements/robosuite.txt)
+	$(PY) -m pip install --quiet -c constraints.txt --no-deps robosuite==1.5.2
+	$(PY) -m pip install --quiet -c constraints.txt -r requirements/robosuite.txt
 	touch $(STAMP)
 
 demo: setup

@@ -1,0 +1,293 @@
+"""RoboMimic tasks in robosuite (MuJoCo) as a batched TorchRL env.
+
+:class:`RobosuiteEnv` steps ``N`` robosuite environments of one task in one process
+(``batch_size [N]``, partial resets and the ``"_step"`` mask supported, like the embedded
+env), with RoboMimic's low-dimensional observations concatenated into ``"observation"``
+and, optionally, camera images. For multi-process evaluation, put ``RobosuiteEnv(task, 1)``
+workers in TorchRL's ``ParallelEnv``; every episode's initial state comes from its own
+seed (:meth:`RobosuiteEnv.episode_seeds`), so it does not depend on how episodes are
+spread over workers.
+
+Per step it writes ``"observation"`` ``[N, D]``, ``"reward"`` (robosuite's sparse reward:
+1 on success), ``"success"`` (the task's ``_check_success``; terminates the episode when
+``terminate_on_success``), ``"truncated"`` after ``horizon`` steps, ``("info", "event")``
+(a handoff-time event fired, see ``events``), ``("info", "seam")`` (largest action jump)
+and ``"step_count"``.
+
+Why a direct :class:`~torchrl.envs.EnvBase` rather than TorchRL's ``GymWrapper`` around
+robosuite's gymnasium wrapper (both pass ``check_env_specs``): the direct env steps ``N``
+simulators without a vectorised-gym layer, reseeds robosuite's placement RNG per episode,
+reads success and applies events between steps; ``benchmarks/bench_robosuite.py``
+measures both.
+
+Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``../shared/docs/stack.md``).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "reseed"]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A RoboMimic task: robosuite env name, robots, low-dim observation keys, episode length."""
+
+    env_name: str
+    robots: tuple[str, ...]
+    object_key: str = "object-state"
+    horizon: int = 400
+
+    @property
+    def low_dim_keys(self) -> tuple[str, ...]:
+        """RoboMimic's low-dim keys: object state, then each arm's eef position, eef quaternion, gripper."""
+        arms = tuple(k for i in range(len(self.robots)) for k in (
+            f"robot{i}_eef_pos", f"robot{i}_eef_quat", f"robot{i}_gripper_qpos"))
+        return (self.object_key, *arms)
+
+
+#: The RoboMimic tasks (robomimic's env names map to these robosuite environments).
+TASKS = {
+    "Lift": TaskSpec("Lift", ("Panda",), horizon=200),
+    "PickPlaceCan": TaskSpec("PickPlaceCan", ("Panda",), horizon=400),
+    "NutAssemblySquare": TaskSpec("NutAssemblySquare", ("Panda",), horizon=400),
+    "ToolHang": TaskSpec("ToolHang", ("Panda",), horizon=700),
+    "TwoArmTransport": TaskSpec("TwoArmTransport", ("Panda", "Panda"), horizon=700),
+}
+
+
+def _quiet():
+    """robosuite logs every controller load at INFO and prints warnings; keep them out of progress bars."""
+    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
+    return contextlib.redirect_stdout(io.StringIO())
+
+
+def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon: int | None = None,
+                   cameras: tuple[str, ...] = (), image_size: int = 84, **kwargs):
+    """One robosuite environment of a RoboMimic ``task`` (low-dim; cameras optional), seeded.
+
+    ``kwargs`` go to ``robosuite.make`` (e.g. ``env_configuration`` for Transport).
+
+    Example:
+        >>> env = make_robosuite("Lift", seed=0)
+        >>> sorted(env.reset())[:2]
+        ['cube_pos', 'cube_quat']
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown RoboMimic task {task!r}; expected one of {sorted(TASKS)}")
+    spec = TASKS[task]
+    import robosuite
+
+    options = dict(robots=list(spec.robots) if len(spec.robots) > 1 else spec.robots[0], has_renderer=False,
+                   has_offscreen_renderer=bool(cameras), use_camera_obs=bool(cameras), use_object_obs=True,
+                   reward_shaping=False, control_freq=control_freq, horizon=horizon or spec.horizon, ignore_done=True,
+                   seed=int(seed))
+    if cameras:
+        options.update(camera_names=list(cameras), camera_heights=image_size, camera_widths=image_size)
+    if task == "TwoArmTransport":
+        options.setdefault("env_configuration", "opposed")
+    options.update(kwargs)
+    with _quiet():
+        return robosuite.make(spec.env_name, **options)
+
+
+def reseed(env, seed: int) -> None:
+    """Reseeds robosuite's own RNG in place (its placement samplers hold a reference to it).
+
+    Example:
+        >>> env = make_robosuite("Lift")
+        >>> reseed(env, 3); a = env.reset()["cube_pos"]
+        >>> reseed(env, 3); bool(np.allclose(a, env.reset()["cube_pos"]))
+        True
+    """
+    env.rng.bit_generator.state = np.random.default_rng(int(seed)).bit_generator.state
+
+
+class RobosuiteEnv(EnvBase):
+    """``N`` robosuite environments of one RoboMimic task as one batched TorchRL env.
+
+    Args:
+        task: a key of :data:`TASKS`.
+        num_envs: ``N``.
+
+    Keyword Args:
+        obs_keys: robosuite observation keys concatenated into ``"observation"`` (default
+            the task's RoboMimic low-dim keys).
+        cameras: camera names whose images are added as ``("pixels", name)`` uint8
+            ``[N, 3, S, S]`` (off by default; needs a GL backend: ``MUJOCO_GL=egl``).
+        image_size: ``S``.
+        horizon: episode length (default the task's).
+        terminate_on_success: end the episode at success (RoboMimic's evaluation).
+        events: optional factory of per-env event models (e.g.
+            :class:`~rfd_torchrl.envs.robosuite_demos.DisplaceObject`): ``reset(rng)`` at each
+            reset, then ``event(sim_env, rng) -> bool`` before every step; it may perturb the
+            scene and says whether it did (``("info", "event")``). ``rng`` is seeded by the
+            episode's seed.
+        miss_fails: a grasp that closes the gripper on nothing (finger opening below
+            ``miss_width`` metres) fails the episode (``("info", "failure")``, terminated).
+        seed: seeds the episode seeds (:meth:`episode_seeds`).
+
+    Example:
+        >>> env = RobosuiteEnv("Lift", 2, horizon=5, seed=0)
+        >>> td = env.rollout(5, break_when_any_done=False)
+        >>> td["next", "observation"].shape, bool(td["next", "truncated"][:, -1].all())
+        (torch.Size([2, 5, 19]), True)
+    """
+
+    batch_locked = True
+
+    def __init__(self, task: str, num_envs: int = 1, *, obs_keys: tuple[str, ...] | None = None,
+                 cameras: tuple[str, ...] = (), image_size: int = 84, horizon: int | None = None,
+                 terminate_on_success: bool = True, events=None, miss_fails: bool = False, miss_width: float = 0.01,
+                 control_freq: int = 20, seed: int = 0, device=None, **robosuite_kwargs):
+        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if task not in TASKS:
+            raise ValueError(f"unknown RoboMimic task {task!r}; expected one of {sorted(TASKS)}")
+        super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
+        self.task, self.spec = task, TASKS[task]
+        self.num_envs = int(num_envs)
+        self.horizon = int(horizon or self.spec.horizon)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.cameras, self.image_size = tuple(cameras), int(image_size)
+        self.miss_fails, self.miss_width = bool(miss_fails), float(miss_width)
+        self.events = None if events is None else [events() for _ in range(int(num_envs))]
+        self.sims = [make_robosuite(task, seed=i, control_freq=control_freq, horizon=self.horizon + 1,
+                                    cameras=self.cameras, image_size=self.image_size, **robosuite_kwargs)
+                     for i in range(self.num_envs)]
+        raw = self.sims[0].reset()
+        self.obs_keys = tuple(obs_keys or self.spec.low_dim_keys)
+        missing = [k for k in self.obs_keys if k not in raw]
+        if missing:
+            raise KeyError(f"robosuite {task} has no observation {missing}; it has {sorted(raw)}")
+        self.obs_sizes = {k: int(np.asarray(raw[k]).size) for k in self.obs_keys}
+        low, high = self.sims[0].action_spec
+        n, dim = self.num_envs, sum(self.obs_sizes.values())
+        flag = lambda: Categorical(2, shape=(n, 1), dtype=torch.bool)  # noqa: E731
+        obs = dict(observation=Unbounded((n, dim)), success=flag(), step_count=Unbounded((n, 1), dtype=torch.long),
+                   info=Composite(event=flag(), failure=flag(), seam=Unbounded((n, 1)), shape=(n,)))
+        if self.cameras:
+            obs["pixels"] = Composite({c: Bounded(0, 255, (n, 3, self.image_size, self.image_size), dtype=torch.uint8)
+                                       for c in self.cameras}, shape=(n,))
+        self.observation_spec = Composite(**obs, shape=(n,))
+        self.action_spec = Bounded(torch.as_tensor(low, dtype=torch.float32).expand(n, -1),
+                                   torch.as_tensor(high, dtype=torch.float32).expand(n, -1), shape=(n, low.shape[0]))
+        self.reward_spec = Unbounded((n, 1))
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,))
+        self._generator = torch.Generator()
+        self._set_seed(seed)
+        self._obs = torch.zeros(n, dim)
+        self._pixels = {c: torch.zeros(n, 3, self.image_size, self.image_size, dtype=torch.uint8) for c in self.cameras}
+        self._steps = torch.zeros(n, 1, dtype=torch.long)
+        self._reset_count = torch.zeros(n, dtype=torch.long)
+        self._done = torch.zeros(n, 1, dtype=torch.bool)
+        self._last_action = torch.zeros(n, low.shape[0])
+        self._rngs = [np.random.default_rng(0) for _ in range(n)]
+        self.last_episode_seeds = torch.zeros(n, dtype=torch.long)
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(0 if seed is None else int(seed))
+
+    def episode_seeds(self, count: int) -> torch.Tensor:
+        """Draws the next ``count`` episode seeds from the env's generator (used at every reset).
+
+        Each reset draws one seed per env of the batch (whatever the reset mask), so a fixed
+        env seed fixes every episode's initial state and event whatever the actor does.
+        """
+        return torch.randint(0, 2**31 - 1, (count,), generator=self._generator)
+
+    # ------------------------------------------------------------------ observations
+    def _read(self, i: int, raw: dict) -> None:
+        self._obs[i] = torch.from_numpy(np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1)
+                                                        for k in self.obs_keys]))
+        for c in self.cameras:  # robosuite renders upside down (OpenGL); flip to the usual orientation
+            img = np.ascontiguousarray(raw[f"{c}_image"][::-1])
+            self._pixels[c][i] = torch.from_numpy(img).permute(2, 0, 1)
+
+    def _out(self, extra: dict) -> TensorDict:
+        td = {"observation": self._obs.clone(), "step_count": self._steps.clone(), **extra}
+        if self.cameras:
+            td["pixels"] = {c: v.clone() for c, v in self._pixels.items()}
+        return TensorDict(td, batch_size=self.batch_size)
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
+        n = self.num_envs
+        mask = torch.ones(n, dtype=torch.bool)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n)
+        seeds = self.episode_seeds(n)
+        with _quiet():
+            for i in torch.nonzero(mask).flatten().tolist():
+                seed = int(seeds[i])
+                reseed(self.sims[i], seed)
+                self._rngs[i] = np.random.default_rng([seed, 1])
+                self._read(i, self.sims[i].reset())
+                if self.events is not None:
+                    self.events[i].reset(self._rngs[i])
+                self.last_episode_seeds[i] = seed
+                self._reset_count[i] += 1
+        m = mask[:, None]
+        self._steps = torch.where(m, 0, self._steps)
+        self._done = self._done & ~m
+        self._last_action = torch.where(m, 0.0, self._last_action)
+        false = torch.zeros(n, 1, dtype=torch.bool)
+        return self._out({"success": false.clone(),
+                          "info": {"event": false.clone(), "failure": false.clone(), "seam": torch.zeros(n, 1)},
+                          "done": self._done.clone(), "terminated": self._done.clone(), "truncated": false.clone()})
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = self.num_envs
+        live = tensordict.get("_step", None)
+        live = torch.ones(n, dtype=torch.bool) if live is None else live.reshape(n)
+        action = tensordict.get("action").to(torch.float32)
+        success = torch.zeros(n, 1, dtype=torch.bool)
+        event = torch.zeros(n, 1, dtype=torch.bool)
+        failure = torch.zeros(n, 1, dtype=torch.bool)
+        seam = torch.zeros(n, 1)
+        actions = action.clamp(self.action_spec.space.low, self.action_spec.space.high).numpy()
+        with _quiet():
+            for i in torch.nonzero(live).flatten().tolist():
+                sim = self.sims[i]
+                step = int(self._steps[i]) + 1
+                if self.events is not None:
+                    event[i] = bool(self.events[i](sim, self._rngs[i]))
+                raw, _, _, _ = sim.step(actions[i])
+                self._read(i, raw)
+                success[i] = bool(sim._check_success())
+                if self.miss_fails and not success[i]:
+                    failure[i] = bool(self._missed_grasp(raw))
+                if step > 1:
+                    seam[i] = (action[i] - self._last_action[i]).abs().max()
+        m = live[:, None]
+        self._steps = torch.where(m, self._steps + 1, self._steps)
+        self._last_action = torch.where(m, action, self._last_action)
+        terminated = ((success & self.terminate_on_success) | failure) & m
+        truncated = (self._steps >= self.horizon) & ~terminated & m
+        self._done = torch.where(m, terminated | truncated, self._done)
+        return self._out({"reward": success.float(), "success": success,
+                          "info": {"event": event, "failure": failure, "seam": seam},
+                          "done": self._done.clone(), "terminated": torch.where(m, terminated, self._done),
+                          "truncated": truncated})
+
+    def _missed_grasp(self, raw: dict) -> bool:
+        """Every gripper closed to below ``miss_width`` (nothing between its fingers)."""
+        widths = [float(np.abs(np.diff(np.asarray(raw[f"robot{i}_gripper_qpos"])))[0])
+                  for i in range(len(self.spec.robots))]
+        return min(widths) < self.miss_width
+
+    def close(self, *, raise_if_closed: bool = True):
+        for sim in getattr(self, "sims", []):
+            sim.close()
+        self.sims = []
+        return super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,220 @@
+"""The robosuite tier: the env, its seeding and events, the scripted demonstrator and its plans,
+DelayTransform at d = 0 against plain chunked execution, and RoboMimic HDF5 files."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rfd_torchrl import keys
+from rfd_torchrl.data.robomimic import env_from_robomimic, load_robomimic, write_robomimic
+from rfd_torchrl.envs.delay import DelayTransform
+from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv
+from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LiftDemonstrator
+from rfd_torchrl.eval import evaluate
+
+
+def test_versions_are_the_verified_pair():
+    import mujoco
+    import robosuite
+
+    assert robosuite.__version__ == "1.5.2" and mujoco.__version__ == "3.9.0"  # other MuJoCo versions break 1.5.2
+
+
+@pytest.mark.parametrize("task", ["Lift", "NutAssemblySquare"])
+def test_check_env_specs_alone_and_under_delay(task):
+    env = RobosuiteEnv(task, 2, horizon=30, seed=0)
+    check_env_specs(env, seed=0)
+    delayed = TransformedEnv(RobosuiteEnv(task, 2, horizon=30, seed=0), DelayTransform(3, s=5, H=10))
+    check_env_specs(delayed, seed=0)
+    assert env.observation_spec["observation"].shape[-1] == sum(env.obs_sizes.values())
+    assert env.obs_keys == TASKS[task].low_dim_keys
+
+
+def test_episode_initial_states_depend_only_on_the_seed():
+    a = RobosuiteEnv("Lift", 3, seed=7)
+    b = RobosuiteEnv("Lift", 3, seed=7)
+    first = a.reset()["observation"]
+    torch.testing.assert_close(b.reset()["observation"], first)
+    # whatever the actor did in between, the next episodes start alike
+    td = a.reset()
+    b.reset()
+    for _ in range(5):
+        td["action"] = torch.rand(3, 7) * 2 - 1
+        td = a.step(td)["next"]
+    torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"])
+    c = RobosuiteEnv("Lift", 3, seed=8)
+    assert not torch.allclose(c.reset()["observation"][:, :3], first[:, :3])  # another seed, other cube places
+
+
+def test_partial_reset_leaves_other_envs_alone():
+    env = RobosuiteEnv("Lift", 2, seed=0)
+    td = env.reset()
+    td["action"] = torch.zeros(2, 7)
+    td["action"][:, 2] = 1.0
+    nxt = env.step(td)["next"]
+    out = env.reset(nxt.clone().set("_reset", torch.tensor([[True], [False]])))
+    assert out["step_count"].tolist() == [[0], [1]]
+    out["action"] = torch.zeros(2, 7)
+    after = env.step(out)["next"]
+    assert after["step_count"].tolist() == [[1], [2]]
+    # env 1 went on from where it was (its arm keeps rising); env 0 started a new episode
+    assert float(after["observation"][1, 12]) > float(nxt["observation"][1, 12]) - 1e-3
+    assert not torch.allclose(out["observation"][0, :3], nxt["observation"][0, :3])
+
+
+def test_lift_demonstrator_succeeds_and_its_latent_bends_the_route():
+    env = RobosuiteEnv("Lift", 6, seed=0, horizon=120)
+    demo = LiftDemonstrator(env)
+    td = env.rollout(120, demo, break_when_any_done=False, break_when_all_done=True)
+    assert bool(td["next", "success"].any(1).all())
+    sides = [demo.mem[i]["side"] for i in range(6)]
+    assert set(sides) == {-1.0, 1.0}
+    # the route bends to the episode's side: mid-approach lateral position (eef minus cube, across the approach)
+    eef, cube = td["observation"][:, 6, 10:12], td["observation"][:, 6, 0:2]
+    start = td["observation"][:, 0, 10:12]
+    along = cube - start
+    across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
+    lateral = ((eef - start) * across).sum(-1)
+    for i, side in enumerate(sides):
+        assert lateral[i] * side > 0.01, (i, side, float(lateral[i]))
+
+
+def test_plan_is_what_the_demonstrator_then_does_and_leaves_the_sim_alone():
+    env = RobosuiteEnv("Lift", 2, seed=3)
+    demo = LiftDemonstrator(env)
+    td = env.reset()
+    for _ in range(4):
+        td = env.step(demo(td))["next"]
+    obs = td["observation"].clone()
+    plan = demo.plan(6)
+    torch.testing.assert_close(env._obs, obs)
+    done = []
+    for _ in range(6):
+        td = demo(td)
+        done.append(td["action"].clone())
+        td = env.step(td)["next"]
+    torch.testing.assert_close(torch.stack(done, 1), plan)
+    # with a prefix the plan starts with it
+    prefix = torch.zeros(2, 2, 7)
+    assert torch.equal(demo.plan(5, prefix)[:, :2], prefix)
+
+
+def test_displace_object_moves_the_cube_before_the_grasp():
+    env = RobosuiteEnv("Lift", 4, seed=1, horizon=130, miss_fails=True,
+                       events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0))
+    demo = LiftDemonstrator(env)
+    td = env.rollout(130, demo, break_when_any_done=False, break_when_all_done=True)
+    fired = td["next", "info", "event"].squeeze(-1)
+    assert fired.sum(1).tolist() == [1, 1, 1, 1]
+    step = fired.float().argmax(1)
+    for i in range(4):
+        before, after = td["observation"][i, step[i], :2], td["next", "observation"][i, step[i], :2]
+        assert float((after - before).norm()) > 0.04
+    # reacting at once, the demonstrator still lifts every cube
+    assert bool(td["next", "success"].any(1).all())
+
+
+def test_missed_grasp_fails_the_episode():
+    env = RobosuiteEnv("Lift", 1, seed=0, miss_fails=True)
+    td = env.reset()
+    td["action"] = torch.tensor([[0, 0, 0, 0, 0, 0, 1.0]])  # close on nothing, far above the cube
+    for _ in range(10):
+        nxt = env.step(td)["next"]
+        if bool(nxt["done"]):
+            break
+        td["step_count"] = nxt["step_count"]
+    assert bool(nxt["info", "failure"]) and bool(nxt["terminated"]) and not bool(nxt["success"])
+
+
+def test_delay_transform_at_d0_is_plain_chunked_execution():
+    """Same seed, same chunks: DelayTransform(0) executes exactly the s-step chunked loop."""
+    s, H, steps = 5, 10, 40
+    ref_env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps)
+    ref_demo = LiftDemonstrator(ref_env, noise_std=0.0)
+    td = ref_env.reset()
+    ref_actions, ref_success = [], torch.zeros(2, dtype=torch.bool)
+    for t in range(steps):
+        if t % s == 0:
+            chunk = ref_demo.plan(H, noise=False)
+        td["action"] = chunk[:, t % s]
+        ref_actions.append(td["action"].clone())
+        nxt = ref_env.step(td)["next"]
+        ref_success |= nxt["success"].reshape(2)
+        td = nxt
+
+    env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps)
+    demo = LiftDemonstrator(env, noise_std=0.0)
+    executed = []
+
+    def actor(td):
+        chunk = demo.plan(H, noise=False)
+        executed.append(chunk[:, :s])
+        return td.set(keys.ACTION_CHUNK, chunk)
+
+    result = evaluate(lambda n: env, actor, episodes=2, delay=0, s=s, H=H, seed=11, progress=False)
+    got = torch.cat(executed, 1)[:, : len(ref_actions)]
+    torch.testing.assert_close(got, torch.stack(ref_actions, 1))
+    assert result.per_episode["success"].bool().tolist() == ref_success.tolist()
+
+
+def _recorded(env, demo, steps):
+    """Per-key observations, actions and MuJoCo states of one rollout per env (RoboMimic's layout)."""
+    episodes = [{"obs": {k: [] for k in env.obs_keys}, "actions": [], "states": []} for _ in range(env.num_envs)]
+    td = env.reset()
+    for _ in range(steps):
+        td = demo(td)
+        for i, ep in enumerate(episodes):
+            start = 0
+            for k in env.obs_keys:
+                size = env.obs_sizes[k]
+                ep["obs"][k].append(td["observation"][i, start:start + size].numpy())
+                start += size
+            ep["actions"].append(td["action"][i].numpy())
+            ep["states"].append(env.sims[i].sim.get_state().flatten())
+        td = env.step(td)["next"]
+    out = []
+    for ep in episodes:
+        obs = {("object" if k == "object-state" else k): np.stack(v) for k, v in ep["obs"].items()}
+        out.append({"obs": obs, "actions": np.stack(ep["actions"]), "states": np.stack(ep["states"]),
+                    "dones": np.zeros(steps, dtype=np.int64)})
+    return out
+
+
+def test_robomimic_hdf5_round_trip_and_mismatches(tmp_path):
+    env = RobosuiteEnv("Lift", 2, seed=0)
+    episodes = _recorded(env, LiftDemonstrator(env), 12)
+    env_args = {"env_name": "Lift", "type": 1, "env_kwargs": {"control_freq": 20}}
+    path = write_robomimic(tmp_path / "lift.hdf5", episodes, env_args)
+    demos = load_robomimic(path, storage_dir=tmp_path / "memmap")
+    assert demos.num_episodes == 2 and demos.data["observation"].shape == (24, 19)
+    flat = np.concatenate([episodes[0]["obs"][k] for k in ("object", "robot0_eef_pos", "robot0_eef_quat",
+                                                            "robot0_gripper_qpos")], -1)
+    torch.testing.assert_close(demos.data["observation"][:12], torch.as_tensor(flat, dtype=torch.float32))
+    torch.testing.assert_close(demos.actions[12:], torch.as_tensor(episodes[1]["actions"], dtype=torch.float32))
+    rebuilt = env_from_robomimic(path, 1)
+    assert rebuilt.obs_keys == env.obs_keys and rebuilt.task == "Lift"
+
+    # a dataset recorded with another key name (robosuite 1.4's eef_quat_site-style mismatch)
+    bad = [dict(ep, obs={("robot0_eef_quat_site" if k == "robot0_eef_quat" else k): v for k, v in ep["obs"].items()})
+           for ep in episodes]
+    bad_path = write_robomimic(tmp_path / "bad.hdf5", bad, env_args)
+    with pytest.raises(KeyError, match="robot0_eef_quat"):
+        load_robomimic(bad_path)
+    with pytest.raises(KeyError, match="robot0_eef_quat"):
+        env_from_robomimic(bad_path, 1)
+    # a key of the wrong size
+    wrong = [dict(ep, obs={**ep["obs"], "robot0_gripper_qpos": np.zeros((12, 3))}) for ep in episodes]
+    with pytest.raises(ValueError, match="robot0_gripper_qpos.*size 3.*size 2"):
+        env_from_robomimic(write_robomimic(tmp_path / "wrong.hdf5", wrong, env_args), 1)
+    # a flat observation array instead of named keys
+    import h5py
+
+    with h5py.File(tmp_path / "flat.hdf5", "w") as f:
+        f.create_group("data").attrs["env_args"] = '{"env_name": "Lift", "type": 1, "env_kwargs": {}}'
+        f.create_dataset("data/demo_0/obs", data=np.zeros((3, 19)))
+        f.create_dataset("data/demo_0/actions", data=np.zeros((3, 7)))
+    with pytest.raises(ValueError, match="flat"):
+        load_robomimic(tmp_path / "flat.hdf5")
