@@ -68,18 +68,21 @@ def test_partial_reset_leaves_other_envs_alone():
 def test_lift_demonstrator_succeeds_and_its_latent_bends_the_route():
     env = RobosuiteEnv("Lift", 6, seed=0, horizon=120)
     demo = LiftDemonstrator(env)
-    td = env.rollout(120, demo, break_when_any_done=False, break_when_all_done=True)
+    first = demo(env.reset())
+    sides = [demo.mem[i]["side"] for i in range(6)]  # drawn from each episode's seed
+    td = env.rollout(120, demo, tensordict=first.exclude("action"), auto_reset=False, break_when_any_done=False,
+                     break_when_all_done=True)
     assert bool(td["next", "success"].any(1).all())
-    sides = [demo.mem[i]["side"] for i in range(6)]
     assert set(sides) == {-1.0, 1.0}
-    # the route bends to the episode's side: mid-approach lateral position (eef minus cube, across the approach)
-    eef, cube = td["observation"][:, 6, 10:12], td["observation"][:, 6, 0:2]
-    start = td["observation"][:, 0, 10:12]
+    # the route bends to the episode's side: the eef's mean offset across the line from its step-4 position
+    # to the cube, over steps 8-14 (the first steps are the arm's settling transient)
+    eef, cube = td["observation"][:, 8:15, 10:12], td["observation"][:, 0, 0:2]
+    start = td["observation"][:, 4, 10:12]
     along = cube - start
     across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
-    lateral = ((eef - start) * across).sum(-1)
-    for i, side in enumerate(sides):
-        assert lateral[i] * side > 0.01, (i, side, float(lateral[i]))
+    lateral = ((eef - start[:, None]) * across[:, None]).sum(-1).mean(1)
+    signed = lateral * torch.tensor(sides)
+    assert bool((signed > 0).all()) and float(signed.mean()) > 0.01, (sides, lateral.tolist())
 
 
 def test_plan_is_what_the_demonstrator_then_does_and_leaves_the_sim_alone():

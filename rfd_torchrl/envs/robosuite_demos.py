@@ -26,7 +26,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-__all__ = ["DisplaceObject", "LiftDemonstrator", "ScriptedDemonstrator", "SimSnapshot", "DEMONSTRATORS"]
+__all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
+           "DEMONSTRATORS"]
 
 
 class SimSnapshot:
@@ -58,15 +59,16 @@ class DisplaceObject:
     """Moves an object's free joint horizontally shortly before the grasp (a handoff-time event).
 
     Armed at reset with probability ``prob``; fires once, ``delay`` control steps (drawn in
-    ``[0, max_delay]``) after the gripper is first above the object (horizontal distance
-    below ``trigger_distance``, at least ``min_height`` higher: the descent to the grasp has
-    begun), moving it by a distance in ``displacement`` in a random direction (clipped to
+    ``[0, max_delay]``) after the gripper is first just above the object (horizontal distance
+    below ``trigger_distance``, between ``min_height`` and ``max_height`` higher: the last
+    centimetres of the descent to the grasp), moving it by a distance in ``displacement`` in a random direction (clipped to
     ``bounds`` around the table centre).
 
     Example:
         >>> from rfd_torchrl.envs.robosuite import make_robosuite
         >>> env = make_robosuite("Lift"); _ = env.reset()
-        >>> ev = DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0, trigger_distance=10.0, max_delay=0)
+        >>> ev = DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0, trigger_distance=10.0, max_height=10.0,
+        ...                     max_delay=0)
         >>> ev.reset(np.random.default_rng(0)); before = env.sim.data.body_xpos[env.cube_body_id].copy()
         >>> ev(env, np.random.default_rng(1)), bool(np.linalg.norm(env.sim.data.body_xpos[env.cube_body_id] - before) > 0.03)
         (True, True)
@@ -77,10 +79,13 @@ class DisplaceObject:
     prob: float = 0.5
     trigger_distance: float = 0.02
     min_height: float = 0.02
+    max_height: float = 0.04
     max_delay: int = 2
     displacement: tuple[float, float] = (0.05, 0.08)
     bounds: float = 0.12
     gripper_site: str = "gripper0_right_grip_site"
+    trigger_site: str | None = None  # where the gripper must be above (default the body itself)
+    centre: tuple[float, float] | None = None  # of the allowed region (default the table centre)
 
     def reset(self, rng: np.random.Generator) -> None:
         self.armed = bool(rng.uniform() < self.prob)
@@ -92,9 +97,11 @@ class DisplaceObject:
         if not getattr(self, "armed", False):
             return False
         sim = env.sim
-        obj = sim.data.body_xpos[sim.model.body_name2id(self.body)]
+        obj = (sim.data.body_xpos[sim.model.body_name2id(self.body)] if self.trigger_site is None
+               else sim.data.site_xpos[sim.model.site_name2id(self.trigger_site)])
         grip = sim.data.site_xpos[sim.model.site_name2id(self.gripper_site)]
-        above = np.linalg.norm((obj - grip)[:2]) < self.trigger_distance and grip[2] - obj[2] > self.min_height
+        gap = grip[2] - obj[2]
+        above = np.linalg.norm((obj - grip)[:2]) < self.trigger_distance and self.min_height < gap < self.max_height
         if self.countdown is None and above:
             self.countdown = self.delay
         if self.countdown is None:
@@ -106,7 +113,7 @@ class DisplaceObject:
         qpos = sim.data.get_joint_qpos(self.joint).copy()
         angle = rng.uniform(0, 2 * np.pi)
         dist = rng.uniform(*self.displacement)
-        centre = np.asarray(env.model.mujoco_arena.table_offset[:2])
+        centre = np.asarray(self.centre if self.centre is not None else env.model.mujoco_arena.table_offset[:2])
         xy = qpos[:2] + dist * np.array([np.cos(angle), np.sin(angle)])
         qpos[:2] = centre + np.clip(xy - centre, -self.bounds, self.bounds)
         sim.data.set_joint_qpos(self.joint, qpos)
@@ -121,7 +128,9 @@ class ScriptedDemonstrator(TensorDictModuleBase):
     Reads ``"observation"`` ``[N, D]`` and ``"step_count"``, writes ``"action"`` ``[N, A]``.
     Subclasses implement :meth:`act` (one env, one step, from the parsed observation and the
     episode's memory ``mem``) and :meth:`new_episode` (the memory drawn from the episode's
-    seed: the latent and the noise stream).
+    seed: the latent and the noise stream). ``act`` must not change ``mem`` (beyond drawing
+    noise): everything else is read from the observation, so that a plan simulated ahead
+    and the chunk later executed from it agree.
     """
 
     in_keys = ["observation", "step_count"]
@@ -131,6 +140,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         super().__init__()
         self.env = env
         self.non_markovian, self.noise_std, self.seed = bool(non_markovian), float(noise_std), int(seed)
+        self.table_z = float(env.sims[0].model.mujoco_arena.table_offset[2])
         self.mem = [None] * env.num_envs
         self._episode = [None] * env.num_envs
         offsets, start = {}, 0
@@ -174,16 +184,13 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         With ``prefix`` ``[N, d, A]`` the first ``d`` actions are the prefix and the plan
         continues from where they lead. Events are not applied inside a plan.
         """
-        import copy
-
         n = self.env.num_envs
         d = 0 if prefix is None else prefix.shape[1]
         out = np.zeros((n, int(horizon), self.env.action_spec.shape[-1]), dtype=np.float32)
         std = self.noise_std
         for i, sim in enumerate(self.env.sims):
             self._refresh(i)
-            snap, mem = SimSnapshot(sim), self.mem[i]
-            saved = copy.deepcopy(mem)
+            snap, noise_state = SimSnapshot(sim), self.mem[i]["noise"].bit_generator.state
             if not noise:
                 self.noise_std = 0.0
             obs = self.env._obs[i].numpy()
@@ -194,7 +201,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
                 obs = np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1) for k in self.env.obs_keys])
             self.noise_std = std
             snap.restore()
-            self.mem[i] = saved
+            self.mem[i]["noise"].bit_generator.state = noise_state  # a plan is what it would do next
         return torch.from_numpy(out)
 
 
@@ -204,9 +211,9 @@ class LiftDemonstrator(ScriptedDemonstrator):
     Route: the target is above the cube, raised and shifted sideways (perpendicular to the
     horizontal eef-to-cube direction, to the episode's side ``c = +-1``) in proportion to the
     remaining distance, so routes are arcs that bend left or right and meet above the cube.
-    Everything but the side and the closing counter is a function of the observation, so
-    after an event the demonstrator re-approaches the cube where it now is (if the cube
-    leaves the fingers while they close, it opens again).
+    Everything but the side is a function of the observation (the demonstrator keeps no
+    other memory), so after an event it re-approaches the cube where it now is, and its
+    plans stay valid under chunked execution.
 
     Example:
         >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
@@ -220,39 +227,135 @@ class LiftDemonstrator(ScriptedDemonstrator):
     gain = 10.0
     side_offset = 0.6
     descent_speed = 0.1  # action units (x 5 cm per step): the last 5 cm take about 10 steps
+    grasp_width = 0.046  # finger opening (m) once closed on the 4.0-4.4 cm cube
+    yaw_gain = 2.0
 
     def new_episode(self, rng):
-        return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0,
-                "closing": 0, "rest_z": None, "noise": rng}
+        return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
 
     def act(self, o, mem):
-        cube = o["object-state"][:3]
+        cube, cube_yaw = o["object-state"][:3], _yaw(o["object-state"][3:7])
         eef = o["robot0_eef_pos"]
+        width = _width(o["robot0_gripper_qpos"])
         a = np.zeros(7)
+        turn = _wrap(cube_yaw - _yaw(o["robot0_eef_quat"]), np.pi / 2)  # fingers square to the cube's faces
+        a[5] = np.clip(self.yaw_gain * turn, -1.0, 1.0)
         rel = cube - eef
         xy = float(np.linalg.norm(rel[:2]))
-        if mem["rest_z"] is None:
-            mem["rest_z"] = float(cube[2])  # the cube's resting height
-        if mem["closing"] >= 8 or cube[2] > mem["rest_z"] + 0.01:  # grasped: lift straight up
-            a[2], a[6] = 1.0, 1.0
-            mem["closing"] += 1
+        between = xy < 0.012 and rel[2] > -0.015
+        if cube[2] > self.table_z + 0.035 and width < 0.05:  # lifted: keep lifting
+            a[2], a[5], a[6] = 1.0, 0.0, 1.0
             return a
-        if xy < 0.012 and rel[2] > -0.015:  # the cube is between the fingers: close and hold still
-            a[6] = 1.0
-            mem["closing"] += 1
+        if between:  # the cube is between the fingers: close, and lift once they hold it
+            a[5], a[6] = 0.0, 1.0
+            if width < self.grasp_width:
+                a[2] = 1.0
             return a
-        mem["closing"] = 0  # (the cube moved away while closing: open and re-approach)
         if xy < 0.015:
             target = cube + np.array([0.0, 0.0, -0.005])
             a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
             a[2] = max(a[2], -self.descent_speed)
-            a[6] = -1.0
-            return a
         else:
             perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
             target = cube + np.array([0.0, 0.0, 0.05 + 0.5 * min(xy, 0.1)]) \
                 + mem["side"] * self.side_offset * min(xy, 0.15) * perp
-        a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
+            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
+        a[6] = -1.0  # open (if the cube left the fingers while they closed, they open again)
+        return a
+
+
+def _yaw(quat_xyzw: np.ndarray) -> float:
+    """Heading of a frame's x axis in the world (robosuite quaternions are ``x, y, z, w``)."""
+    x, y, z, w = quat_xyzw
+    return float(np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
+
+
+def _width(gripper_qpos: np.ndarray) -> float:
+    """Finger opening in metres from the two finger joints."""
+    return float(abs(gripper_qpos[0] - gripper_qpos[1]))
+
+
+def _wrap(angle: float, period: float = 2 * np.pi) -> float:
+    """``angle`` wrapped to ``[-period / 2, period / 2)``."""
+    return float((angle + period / 2) % period - period / 2)
+
+
+class SquareDemonstrator(ScriptedDemonstrator):
+    """NutAssemblySquare (**unfinished**): grasp the handle, carry the nut over the square peg, lower, release.
+
+    Status (2026-12-15): it approaches, turns to the handle, grasps, lifts and carries the
+    nut square over the peg, but the nut comes to rest on the peg's top instead of sliding
+    down it (0 of 8 episodes succeed), so it is not registered in :data:`DEMONSTRATORS`
+    and the robosuite tier's Square task is still open (``docs/robomimic.md``).
+
+    The handle lies ``handle_offset`` along the nut's own x axis; the gripper turns so its
+    fingers close across it (yaw = the nut's, modulo a half turn), descends, closes and
+    lifts; it then carries the nut so that its centre is over the peg while turning it to
+    the peg's square (the nut's yaw to a multiple of a quarter turn), lowers it onto the peg
+    and releases. The approach route bends to the episode's side (the latent), as in
+    :class:`LiftDemonstrator`; a nut that is dropped or moved is approached again. As for
+    Lift, the side is its only memory.
+
+    Example:
+        >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
+        >>> env = RobosuiteEnv("NutAssemblySquare", 1, seed=0)
+        >>> td = env.rollout(5, SquareDemonstrator(env))
+        >>> td["action"].shape
+        torch.Size([1, 5, 7])
+    """
+
+    gain = 10.0
+    yaw_gain = 2.0
+    side_offset = 0.6
+    descent_speed = 0.1
+    handle_offset = 0.054  # metres along the nut's x axis (robosuite's square nut model)
+    peg = np.array([0.23, 0.10])  # robosuite's square peg (peg1), fixed
+    carry_height = 0.12  # above the resting height of the nut
+    nut_rest_height = 0.01  # the nut's centre above the table top when it lies flat
+    release_height = 0.115  # the nut is let go this high above the table, over the peg
+    grasp_width = 0.035  # finger opening (m) once closed on the handle
+
+    def new_episode(self, rng):
+        return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
+
+    def act(self, o, mem):
+        obj = o["object-state"]  # robosuite's order: nut-to-eef position and quaternion, nut position and quaternion
+        nut, nut_yaw = obj[7:10], _yaw(obj[10:14])
+        eef, eef_yaw = o["robot0_eef_pos"], _yaw(o["robot0_eef_quat"])
+        width = _width(o["robot0_gripper_qpos"])
+        handle = nut + self.handle_offset * np.array([np.cos(nut_yaw), np.sin(nut_yaw), 0.0])
+        rest_z = self.table_z + self.nut_rest_height
+        a = np.zeros(7)
+        rel = handle - eef
+        xy = float(np.linalg.norm(rel[:2]))
+        if np.linalg.norm(nut[:2] - self.peg) < 0.012 and nut[2] < self.table_z + self.release_height:
+            # over the peg and low enough to slide down it: open and rise
+            a[2], a[6] = 0.5, -1.0
+            return a
+        if width < self.grasp_width and np.linalg.norm(rel) < 0.03:  # holding the handle: carry, align, lower
+            a[6] = 1.0
+            quarter = _wrap(-nut_yaw, np.pi / 2)
+            a[5] = np.clip(self.yaw_gain * quarter, -1.0, 1.0)
+            target = eef + np.r_[self.peg - nut[:2], 0.0]
+            aligned = np.linalg.norm(self.peg - nut[:2]) < 0.004 and abs(quarter) < 0.03
+            target[2] = rest_z + (0.0 if aligned else self.carry_height) + (eef[2] - nut[2])
+            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
+            if aligned:
+                a[2] = max(a[2], -self.descent_speed)
+            return a
+        a[5] = np.clip(self.yaw_gain * _wrap(nut_yaw - eef_yaw, np.pi), -1.0, 1.0)
+        if xy < 0.008 and rel[2] > -0.01 and abs(_wrap(nut_yaw - eef_yaw, np.pi)) < 0.1:
+            a[5], a[6] = 0.0, 1.0  # at the handle: close and hold still
+            return a
+        if xy < 0.012:
+            target = handle + np.array([0.0, 0.0, -0.005])
+            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
+            a[2] = max(a[2], -self.descent_speed)
+        else:
+            perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
+            target = handle + np.array([0.0, 0.0, 0.05 + 0.5 * min(xy, 0.1)]) \
+                + mem["side"] * self.side_offset * min(xy, 0.15) * perp
+            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
         a[6] = -1.0
         return a
 
@@ -261,3 +364,6 @@ class LiftDemonstrator(ScriptedDemonstrator):
 DEMONSTRATORS = {
     "Lift": (LiftDemonstrator, lambda: DisplaceObject(body="cube_main", joint="cube_joint0")),
 }
+# NutAssemblySquare joins when SquareDemonstrator completes the task, with
+# DisplaceObject(body="SquareNut_main", joint="SquareNut_joint0", trigger_site="SquareNut_handle_site",
+#                centre=(-0.11, 0.17), bounds=0.06).

@@ -1,0 +1,104 @@
+"""The scripted robosuite demonstrators' success: synchronous, chunked (s = 10), and with stale plans.
+
+This is the first measurement of the robosuite tier, made before any learned method runs
+(``docs/robomimic.md``): it fixes the env's parameters (events, horizon, missed-grasp
+rule) from the demonstrator alone. For each task and condition the same episodes are run
+(episode ``e`` of batch ``b`` has the same initial state and event in every condition), so
+the conditions are paired. Conditions: ``sync`` (the demonstrator acts every step),
+``d=0`` (chunks of ``s`` actions, planned when they start), and ``d=5..10`` (each chunk
+planned ``d`` steps before its handoff, with the ``d`` actions still to run as its prefix).
+
+Usage::
+
+    python benchmarks/robosuite_demonstrators.py                      # Lift and Square, 50 episodes
+    python benchmarks/robosuite_demonstrators.py --episodes 10 --delays 10
+    python benchmarks/robosuite_demonstrators.py --no-events          # control: no handoff-time events
+
+Writes ``outputs/robomimic/demonstrators[_noevents].json`` (with library versions) and prints
+a table. Conditions run in ``--workers`` processes (one simulator thread each).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import torch
+
+from rfd_torchrl.eval.stats import wilson_interval
+from rfd_torchrl.utils.io import atomic_write_text
+from rfd_torchrl.utils.versions import library_versions
+
+HORIZON = {"Lift": 150, "NutAssemblySquare": 400}
+
+
+def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
+                  seed: int) -> dict:
+    torch.set_num_threads(1)
+    from rfd_torchrl.envs.robosuite import RobosuiteEnv
+    from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
+    from rfd_torchrl.eval.hazards import demonstrator_success
+
+    demo_cls, event = DEMONSTRATORS[task]
+    successes, failures = [], []
+    t0 = time.perf_counter()
+    for b, start in enumerate(range(0, episodes, batch)):
+        n = min(batch, episodes - start)
+        env = RobosuiteEnv(task, n, seed=seed + b, horizon=HORIZON[task], miss_fails=True,
+                           events=event if events else None)
+        demo = demo_cls(env, non_markovian=not markovian, seed=seed)
+        ok, failed = demonstrator_success(env, demo, d=d, s=s, horizon=s + (d or 0) if d is not None else s,
+                                          max_steps=HORIZON[task])
+        successes += ok.tolist()
+        failures += failed.tolist()
+        env.close()
+    return {"task": task, "condition": "sync" if d is None else f"d={d}", "success": successes,
+            "missed_grasp": failures, "seconds": time.perf_counter() - t0}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=["Lift", "NutAssemblySquare"])
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--batch", type=int, default=25, help="simulators per env (about 100 MB each)")
+    ap.add_argument("--delays", type=int, nargs="+", default=[5, 6, 7, 8, 9, 10])
+    ap.add_argument("--s", type=int, default=10)
+    ap.add_argument("--no-events", action="store_true")
+    ap.add_argument("--markovian", action="store_true", help="control: no route latent")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    jobs = [(task, d) for task in args.tasks for d in [None, 0, *args.delays]]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_condition, task, d, args.episodes, args.batch, args.s, not args.no_events,
+                               args.markovian, args.seed) for task, d in jobs]
+        rows = [f.result() for f in futures]
+    for row in rows:
+        ok = torch.tensor(row["success"], dtype=torch.float32)
+        row["success_rate"] = float(ok.mean())
+        row["success_ci"] = list(wilson_interval(int(ok.sum()), len(ok)))
+        row["missed_grasp_rate"] = float(torch.tensor(row["missed_grasp"], dtype=torch.float32).mean())
+    result = {"episodes": args.episodes, "s": args.s, "events": not args.no_events, "markovian": args.markovian,
+              "seed": args.seed, "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
+              "wall_seconds": time.perf_counter() - t0, "versions": library_versions()}
+    print(f"{'task':<20}{'condition':<10}{'success':>9}   95% interval    missed grasp   seconds")
+    for row in rows:
+        lo, hi = row["success_ci"]
+        print(f"{row['task']:<20}{row['condition']:<10}{100 * row['success_rate']:>8.1f}%   "
+              f"[{100 * lo:5.1f}, {100 * hi:5.1f}]   {100 * row['missed_grasp_rate']:>8.1f}%   {row['seconds']:>7.1f}")
+    suffix = ("_noevents" if args.no_events else "") + ("_markovian" if args.markovian else "")
+    out = Path(args.out or f"outputs/robomimic/demonstrators{suffix}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(result, indent=2))
+    print(f"wrote {out} ({result['wall_seconds']:.0f} s)")
+    return result
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    main()
