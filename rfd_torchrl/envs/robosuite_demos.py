@@ -158,6 +158,31 @@ class ScriptedDemonstrator(TensorDictModuleBase):
     def act(self, o: dict[str, np.ndarray], mem: dict) -> np.ndarray:
         raise NotImplementedError
 
+    gain = 10.0
+    side_offset = 0.6
+    descent_speed = 0.1  # action units (x 5 cm per step): the last 5 cm take about 10 steps
+
+    def approach(self, a: np.ndarray, point: np.ndarray, eef: np.ndarray, mem: dict, *, near: float) -> np.ndarray:
+        """Fills ``a`` (gripper open) to reach ``point``: down slowly once within ``near`` horizontally,
+        otherwise above it along the route bent to the episode's side ``mem["side"]``.
+
+        The target is raised by half the horizontal distance and shifted perpendicular to the
+        eef-to-point direction by ``side_offset`` times it, so routes are arcs meeting above
+        the point.
+        """
+        rel = point - eef
+        xy = float(np.linalg.norm(rel[:2]))
+        if xy < near:
+            a[:3] = np.clip((point + np.array([0.0, 0.0, -0.005]) - eef) * self.gain, -1.0, 1.0)
+            a[2] = max(a[2], -self.descent_speed)
+        else:
+            perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
+            target = point + np.array([0.0, 0.0, 0.05 + 0.5 * min(xy, 0.1)]) \
+                + mem["side"] * self.side_offset * min(xy, 0.15) * perp
+            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
+        a[6] = -1.0
+        return a
+
     def _refresh(self, i: int) -> None:
         seed = int(self.env.last_episode_seeds[i])
         key = (seed, int(self.env._reset_count[i]))
@@ -224,9 +249,6 @@ class LiftDemonstrator(ScriptedDemonstrator):
         True
     """
 
-    gain = 10.0
-    side_offset = 0.6
-    descent_speed = 0.1  # action units (x 5 cm per step): the last 5 cm take about 10 steps
     grasp_width = 0.046  # finger opening (m) once closed on the 4.0-4.4 cm cube
     yaw_gain = 2.0
 
@@ -251,17 +273,7 @@ class LiftDemonstrator(ScriptedDemonstrator):
             if width < self.grasp_width:
                 a[2] = 1.0
             return a
-        if xy < 0.015:
-            target = cube + np.array([0.0, 0.0, -0.005])
-            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
-            a[2] = max(a[2], -self.descent_speed)
-        else:
-            perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
-            target = cube + np.array([0.0, 0.0, 0.05 + 0.5 * min(xy, 0.1)]) \
-                + mem["side"] * self.side_offset * min(xy, 0.15) * perp
-            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
-        a[6] = -1.0  # open (if the cube left the fingers while they closed, they open again)
-        return a
+        return self.approach(a, cube, eef, mem, near=0.015)  # (fingers open again if the cube left them)
 
 
 def _yaw(quat_xyzw: np.ndarray) -> float:
@@ -304,10 +316,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
         torch.Size([1, 5, 7])
     """
 
-    gain = 10.0
     yaw_gain = 2.0
-    side_offset = 0.6
-    descent_speed = 0.1
     handle_offset = 0.054  # metres along the nut's x axis (robosuite's square nut model)
     peg = np.array([0.23, 0.10])  # robosuite's square peg (peg1), fixed
     carry_height = 0.12  # above the resting height of the nut
@@ -347,17 +356,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
         if xy < 0.008 and rel[2] > -0.01 and abs(_wrap(nut_yaw - eef_yaw, np.pi)) < 0.1:
             a[5], a[6] = 0.0, 1.0  # at the handle: close and hold still
             return a
-        if xy < 0.012:
-            target = handle + np.array([0.0, 0.0, -0.005])
-            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
-            a[2] = max(a[2], -self.descent_speed)
-        else:
-            perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
-            target = handle + np.array([0.0, 0.0, 0.05 + 0.5 * min(xy, 0.1)]) \
-                + mem["side"] * self.side_offset * min(xy, 0.15) * perp
-            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
-        a[6] = -1.0
-        return a
+        return self.approach(a, handle, eef, mem, near=0.012)
 
 
 #: Task -> (demonstrator class, event factory).
