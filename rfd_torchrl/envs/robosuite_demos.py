@@ -78,8 +78,8 @@ class DisplaceObject:
     joint: str
     prob: float = 0.5
     trigger_distance: float = 0.02
-    min_height: float = 0.02
-    max_height: float = 0.04
+    min_height: float = 0.012
+    max_height: float = 0.025
     max_delay: int = 2
     displacement: tuple[float, float] = (0.05, 0.08)
     bounds: float = 0.12
