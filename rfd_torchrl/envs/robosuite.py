@@ -207,9 +207,12 @@ class RobosuiteEnv(EnvBase):
         return torch.randint(0, 2**31 - 1, (count,), generator=self._generator)
 
     # ------------------------------------------------------------------ observations
+    def flat_observation(self, raw: dict) -> np.ndarray:
+        """robosuite's observation dict as this env's ``"observation"`` vector (``obs_keys`` concatenated)."""
+        return np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1) for k in self.obs_keys])
+
     def _read(self, i: int, raw: dict) -> None:
-        self._obs[i] = torch.from_numpy(np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1)
-                                                        for k in self.obs_keys]))
+        self._obs[i] = torch.from_numpy(self.flat_observation(raw))
         for c in self.cameras:  # robosuite renders upside down (OpenGL); flip to the usual orientation
             img = np.ascontiguousarray(raw[f"{c}_image"][::-1])
             self._pixels[c][i] = torch.from_numpy(img).permute(2, 0, 1)

@@ -190,11 +190,11 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             self._episode[i] = key
             self.mem[i] = self.new_episode(np.random.default_rng([self.seed, seed]))
 
-    def _action(self, i: int, obs: np.ndarray) -> np.ndarray:
+    def _action(self, i: int, obs: np.ndarray, noise: bool = True) -> np.ndarray:
         self._refresh(i)
         mem = self.mem[i]
         a = self.act(self.parse(obs), mem)
-        if self.noise_std > 0:
+        if noise and self.noise_std > 0:
             a[:-1] = a[:-1] + self.noise_std * mem["noise"].standard_normal(len(a) - 1)
         return np.clip(a, -1.0, 1.0)
 
@@ -212,19 +212,15 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         n = self.env.num_envs
         d = 0 if prefix is None else prefix.shape[1]
         out = np.zeros((n, int(horizon), self.env.action_spec.shape[-1]), dtype=np.float32)
-        std = self.noise_std
         for i, sim in enumerate(self.env.sims):
             self._refresh(i)
             snap, noise_state = SimSnapshot(sim), self.mem[i]["noise"].bit_generator.state
-            if not noise:
-                self.noise_std = 0.0
             obs = self.env._obs[i].numpy()
             for j in range(int(horizon)):
-                a = prefix[i, j].numpy() if j < d else self._action(i, obs)
+                a = prefix[i, j].numpy() if j < d else self._action(i, obs, noise)
                 out[i, j] = a
                 raw, *_ = sim.step(a)
-                obs = np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1) for k in self.env.obs_keys])
-            self.noise_std = std
+                obs = self.env.flat_observation(raw)
             snap.restore()
             self.mem[i]["noise"].bit_generator.state = noise_state  # a plan is what it would do next
         return torch.from_numpy(out)

@@ -350,9 +350,9 @@ class SmolVLAFlowPolicy(FlowPolicy):
         (prefix_out, _), cache = vlm.forward(attention_mask=att_2d, position_ids=position_ids, past_key_values=None,
                                              inputs_embeds=[embs, None], use_cache=True, fill_kv_cache=True)
         keys, values = [], []
-        for layer_idx, layer in self._expert_layers():
+        for layer_idx, layer, self_attn in self._expert_layers():
             k, v = cache[layer_idx]["key_states"], cache[layer_idx]["value_states"]
-            if not self._is_self_attention(layer_idx):  # cross-attention: the expert projects the cache
+            if not self_attn:  # cross-attention: the expert projects the cache
                 attn = layer.self_attn
                 k = attn.k_proj(k.to(attn.k_proj.weight.dtype).flatten(-2)).unflatten(-1, (-1, attn.head_dim))
                 v = attn.v_proj(v.to(attn.v_proj.weight.dtype).flatten(-2)).unflatten(-1, (-1, attn.head_dim))
@@ -395,10 +395,13 @@ class SmolVLAFlowPolicy(FlowPolicy):
 
     # ------------------------------------------------------------------ the expert
     def _expert_layers(self):
-        """``(vlm_layer_index, expert_layer)`` for the layers the expert runs."""
-        vlm = self.policy.model.vlm_with_expert
-        layers = vlm.get_model_layers([vlm.get_vlm_model().text_model, vlm.lm_expert])[1]
-        return [(i, layer) for i, layer in enumerate(layers) if layer is not None]
+        """``(vlm_layer_index, expert_layer, self_attention)`` for the layers the expert runs (fixed: built once)."""
+        if getattr(self, "_layer_plan", None) is None:
+            vlm = self.policy.model.vlm_with_expert
+            layers = vlm.get_model_layers([vlm.get_vlm_model().text_model, vlm.lm_expert])[1]
+            self._layer_plan = [(i, layer, self._is_self_attention(i)) for i, layer in enumerate(layers)
+                                if layer is not None]
+        return self._layer_plan
 
     def _is_self_attention(self, layer_idx: int) -> bool:
         vlm = self.policy.model.vlm_with_expert
@@ -427,9 +430,8 @@ class SmolVLAFlowPolicy(FlowPolicy):
         # cross-attention layers number the action tokens from 0 (as SmolVLA does)
         rope = {True: _rope_tables(offset[:, None] + own, head_dim), False: _rope_tables(own.expand(n_chunks, H), head_dim)}
         prefix_valid = ctx.get("pad_mask")
-        for j, (layer_idx, layer) in enumerate(self._expert_layers()):
+        for j, (_, layer, self_attn) in enumerate(self._expert_layers()):
             attn = layer.self_attn
-            self_attn = self._is_self_attention(layer_idx)
             h = layer.input_layernorm(x).to(attn.q_proj.weight.dtype)
             q = _apply_rope(attn.q_proj(h).unflatten(-1, (-1, attn.head_dim)), *rope[self_attn])
             own_kv = None
