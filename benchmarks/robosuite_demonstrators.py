@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import replace
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -36,13 +37,14 @@ HORIZON = {"Lift": 150, "NutAssemblySquare": 400}
 
 
 def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
-                  seed: int) -> dict:
+                  seed: int, event_prob: float | None = None) -> dict:
     torch.set_num_threads(1)
     from rfd_torchrl.envs.robosuite import RobosuiteEnv
     from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
     from rfd_torchrl.eval.hazards import demonstrator_success
 
-    demo_cls, event = DEMONSTRATORS[task]
+    demo_cls, default_event = DEMONSTRATORS[task]
+    event = default_event if event_prob is None else (lambda: replace(default_event(), prob=event_prob))
     successes, failures = [], []
     t0 = time.perf_counter()
     for b, start in enumerate(range(0, episodes, batch)):
@@ -68,6 +70,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--s", type=int, default=10)
     ap.add_argument("--no-events", action="store_true")
     ap.add_argument("--markovian", action="store_true", help="control: no route latent")
+    ap.add_argument("--event-prob", type=float, default=None, help="the event's arming probability (default: the task's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
@@ -76,7 +79,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(run_condition, task, d, args.episodes, args.batch, args.s, not args.no_events,
-                               args.markovian, args.seed) for task, d in jobs]
+                               args.markovian, args.seed, args.event_prob) for task, d in jobs]
         rows = [f.result() for f in futures]
     for row in rows:
         ok = torch.tensor(row["success"], dtype=torch.float32)
@@ -84,7 +87,7 @@ def main(argv=None) -> dict:
         row["success_ci"] = list(wilson_interval(int(ok.sum()), len(ok)))
         row["missed_grasp_rate"] = float(torch.tensor(row["missed_grasp"], dtype=torch.float32).mean())
     result = {"episodes": args.episodes, "s": args.s, "events": not args.no_events, "markovian": args.markovian,
-              "seed": args.seed, "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
+              "seed": args.seed, "event_prob": args.event_prob, "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
               "wall_seconds": time.perf_counter() - t0, "versions": library_versions()}
     print(f"{'task':<20}{'condition':<10}{'success':>9}   95% interval    missed grasp   seconds")
     for row in rows:

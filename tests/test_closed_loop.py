@@ -154,3 +154,26 @@ def test_skipping_finished_envs_changes_no_scored_episode(delay):
     assert full.event_counts == live.event_counts
     # the actor saw fewer rows once the first episodes had ended
     assert calls[0] == E and min(calls) < E and sorted(calls, reverse=True) == calls
+
+
+@pytest.mark.parametrize("delay", [0, 2])
+def test_waves_are_the_runs_of_their_seeds_concatenated(delay):
+    """``batch_size``: episodes in waves of at most that many envs, wave ``w`` seeded with ``wave_seed(seed, w)``."""
+    from rfd_torchrl.eval.closed_loop import wave_seed
+
+    waved = evaluate(factory, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=5, progress=False, batch_size=5)
+    parts = [evaluate(factory, Gain(1.0), episodes=n, delay=delay, s=S, H=H, seed=wave_seed(5, w), progress=False)
+             for w, n in enumerate((5, 5, 2))]
+    for key in ("success", "ret", "length", "handoffs", "seam_max"):
+        torch.testing.assert_close(waved.per_episode[key], torch.cat([p.per_episode[key] for p in parts]))
+    assert waved.episodes == E and waved.event_counts == {
+        k: sum(p.event_counts[k] for p in parts) for k in parts[0].event_counts}
+    handoffs = sum(int(p.per_episode["handoffs"].sum()) for p in parts)
+    assert math.isclose(waved.seam_mean, sum(p.seam_mean * int(p.per_episode["handoffs"].sum()) for p in parts)
+                        / handoffs, rel_tol=1e-5)
+    # one wave of every episode is the unbatched run
+    whole = evaluate(factory, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=5, progress=False, batch_size=E)
+    assert whole.as_dict() == evaluate(factory, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=5,
+                                       progress=False).as_dict()
+    with pytest.raises(ValueError, match="batch_size=5 < episodes=12"):
+        evaluate(factory(E), Gain(1.0), episodes=E, delay=delay, s=S, H=H, batch_size=5)

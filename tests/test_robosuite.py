@@ -208,6 +208,20 @@ def test_robomimic_hdf5_round_trip_and_mismatches(tmp_path):
         load_robomimic(bad_path)
     with pytest.raises(KeyError, match="robot0_eef_quat"):
         env_from_robomimic(bad_path, 1)
+    # the recipe's `dataset=` task: its demonstrations stage loads the file, its env is the file's
+    from rfd_torchrl.pipeline.stages import load_demonstrations, stage_demonstrations
+    from rfd_torchrl.pipeline.store import StageStore
+    from rfd_torchrl.pipeline.task import robomimic_dataset_task
+
+    small = {"width": 8, "depth": 1, "patch": 5}
+    task = robomimic_dataset_task(str(path), small, horizon=10, max_steps=30)
+    stage = stage_demonstrations(StageStore(tmp_path / "stages", log=lambda msg: None), task, episodes=2,
+                                 num_envs=1, seed=0, progress=False)
+    torch.testing.assert_close(load_demonstrations(stage).data["observation"][:], demos.data["observation"][:])
+    assert stage.summary["episodes"] == 2 and stage.summary["steps"] == 24
+    assert task.make_env(1, 0).obs_keys == env.obs_keys and task.make_policy().obs_dim == 19
+    with pytest.raises(KeyError, match="robot0_eef_quat"):
+        robomimic_dataset_task(str(bad_path), small, horizon=10, max_steps=30)
     # a key of the wrong size
     wrong = [dict(ep, obs={**ep["obs"], "robot0_gripper_qpos": np.zeros((12, 3))}) for ep in episodes]
     with pytest.raises(ValueError, match="robot0_gripper_qpos.*size 3.*size 2"):

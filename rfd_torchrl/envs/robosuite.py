@@ -72,9 +72,13 @@ def _quiet():
 
 
 def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon: int | None = None,
-                   cameras: tuple[str, ...] = (), image_size: int = 84, **kwargs):
+                   cameras: tuple[str, ...] = (), image_size: int = 84, hard_reset: bool = True, **kwargs):
     """One robosuite environment of a RoboMimic ``task`` (low-dim; cameras optional), seeded.
 
+    ``hard_reset=True`` (robosuite's default) rebuilds the model at every reset, about
+    300 ms here; ``False`` resets it in place (3 ms) but keeps what the model draws when it
+    is built, e.g. Lift's cube size (2.0-2.2 cm half-width, drawn per episode otherwise),
+    so it changes the initial-state distribution.
     ``kwargs`` go to ``robosuite.make`` (e.g. ``env_configuration`` for Transport).
 
     Example:
@@ -90,7 +94,7 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
     options = dict(robots=list(spec.robots) if len(spec.robots) > 1 else spec.robots[0], has_renderer=False,
                    has_offscreen_renderer=bool(cameras), use_camera_obs=bool(cameras), use_object_obs=True,
                    reward_shaping=False, control_freq=control_freq, horizon=horizon or spec.horizon, ignore_done=True,
-                   seed=int(seed))
+                   hard_reset=bool(hard_reset), seed=int(seed))
     if cameras:
         options.update(camera_names=list(cameras), camera_heights=image_size, camera_widths=image_size)
     if task == "TwoArmTransport":

@@ -38,7 +38,7 @@ from rfd_torchrl.envs.latency import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.utils.checks import check_int
 
-__all__ = ["EvalResult", "DelayedRollout", "evaluate", "live_only"]
+__all__ = ["EvalResult", "DelayedRollout", "evaluate", "live_only", "wave_seed"]
 
 SEAM, SEAM_VIOLATION = ("info", "seam"), ("info", "seam_violation")
 
@@ -221,12 +221,13 @@ def evaluate(
     progress: bool = True,
     transform_kwargs: dict | None = None,
     skip_finished: bool = True,
+    batch_size: int | None = None,
 ) -> EvalResult:
     """Runs ``actor`` for ``episodes`` episodes at delay ``delay`` and summarises them.
 
     Args:
-        env: a control-rate env with ``batch_size [episodes]``, or a factory
-            ``num_envs -> env``; it is seeded with ``seed`` here.
+        env: a control-rate env with ``batch_size [episodes]`` (or ``[batch_size]``), or a
+            factory ``num_envs -> env``; it is seeded here.
         actor: writes :data:`keys.ACTION_CHUNK` ``[E, H, A]`` from the handoff entries.
 
     Keyword Args:
@@ -237,6 +238,12 @@ def evaluate(
             counted in ``unfinished`` and scored as they stand.
         progress: show a tqdm bar over finished episodes.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
+        batch_size: at most this many envs at once (simulators that hold a lot of memory
+            each, e.g. robosuite's ~140 MB): the episodes run in consecutive waves of
+            ``batch_size`` (the last one smaller), wave ``w`` built from ``env`` (a factory)
+            and seeded with :func:`wave_seed` ``(seed, w)``. Waves depend only on
+            ``episodes``, ``batch_size`` and ``seed``, so methods stay paired episode by
+            episode. ``None`` (default): one wave of ``E`` envs seeded with ``seed``.
 
     The episodes are collected by :class:`DelayedRollout` (TorchRL's ``Collector``);
     the return is the env's own :class:`~torchrl.envs.transforms.RewardSum` at the
@@ -255,9 +262,55 @@ def evaluate(
     """
     check_int("episodes", episodes)
     check_int("max_macro_steps", max_macro_steps)
-    rollout = DelayedRollout(env, num_envs=episodes, delay=delay, s=s, H=H, seed=seed,
+    size = episodes if batch_size is None else check_int("batch_size", batch_size)
+    waves = [(w, min(size, episodes - start)) for w, start in enumerate(range(0, episodes, size))]
+    if len(waves) > 1 and isinstance(env, EnvBase):
+        raise ValueError(f"batch_size={batch_size} < episodes={episodes} needs an env factory, got an env instance")
+    runs = []
+    with tqdm(total=episodes, disable=not progress, desc=f"eval d={delay}") as bar:
+        for w, n in waves:
+            runs.append(_run_wave(env, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
+                                  max_macro_steps=max_macro_steps, transform_kwargs=transform_kwargs,
+                                  skip_finished=skip_finished, bar=bar))
+    per_episode = {k: torch.cat([r[0][k] for r in runs]) for k in runs[0][0]}
+    events = {k: sum(float(r[1].get(k, 0.0)) for r in runs) for k in dict.fromkeys(k for r in runs for k in r[1])}
+    handoffs, finished = per_episode["handoffs"], per_episode["finished"]
+    seam_sum = per_episode.pop("seam_sum")
+    violations = per_episode["violation_rate"] * handoffs.clamp_min(1)
+    k = int(per_episode["success"].sum())
+    return EvalResult(
+        episodes=episodes,
+        delay=repr(delay),
+        success_rate=k / episodes,
+        success_ci=wilson_interval(k, episodes),
+        mean_return=float(per_episode["ret"].mean()),
+        mean_length=float(per_episode["length"].float().mean()),
+        seam_mean=float(seam_sum.sum() / handoffs.sum().clamp_min(1)),
+        seam_max=float(per_episode["seam_max"].max()),
+        seam_violation_rate=float(violations.sum() / handoffs.sum().clamp_min(1)),
+        event_counts=events,
+        unfinished=int((~finished).sum()),
+        per_episode=per_episode,
+    )
+
+
+def wave_seed(seed: int, wave: int) -> int:
+    """The seed of wave ``wave`` of :func:`evaluate` (wave 0 keeps ``seed``).
+
+    Example:
+        >>> wave_seed(3, 0), wave_seed(3, 1) != wave_seed(3, 2)
+        (3, True)
+    """
+    return int(seed) + 7919 * int(wave)
+
+
+def _run_wave(env, actor, *, num_envs: int, delay, s: int, H: int, seed: int, max_macro_steps: int,
+              transform_kwargs, skip_finished: bool, bar) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+    """One batch of ``num_envs`` episodes: their per-episode tensors and the summed ``("info", *)`` counts."""
+    rollout = DelayedRollout(env, num_envs=num_envs, delay=delay, s=s, H=H, seed=seed,
                              transform_kwargs=transform_kwargs)
-    finished = torch.zeros(episodes, dtype=torch.bool)
+    E = num_envs
+    finished = torch.zeros(E, dtype=torch.bool)
     if skip_finished:
         actor = live_only(actor, lambda: ~finished)
     spec_keys = set(rollout.env.full_observation_spec.keys(True, True))
@@ -265,49 +318,33 @@ def evaluate(
     # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)
     info_keys += sorted(k for k in spec_keys if isinstance(k, tuple) and k[:2] == (keys.HANDOFF, "window"))
 
-    E = episodes
     ret, length, handoffs = torch.zeros(E), torch.zeros(E, dtype=torch.long), torch.zeros(E, dtype=torch.long)
     success = torch.zeros(E, dtype=torch.bool)
     seam_sum, seam_max, violations = torch.zeros(E), torch.zeros(E), torch.zeros(E)
     events = {k: torch.zeros(E) for k in info_keys}
-
-    with tqdm(total=E, disable=not progress, desc=f"eval d={delay}") as bar:
-        for nxt in rollout.steps(actor, max_macro_steps=max_macro_steps):
-            live = ~finished
-            ret = torch.where(live, rollout.episode_return(nxt), ret)
-            length += torch.where(live, nxt[EXECUTED_STEPS].reshape(E), 0)
-            handoffs += live.long()
-            if "success" in spec_keys:
-                success |= live & _flat(nxt["success"], E).any(-1)
-            if SEAM in spec_keys:
-                seam = _flat(nxt[SEAM], E).float().sum(-1)
-                seam_sum += torch.where(live, seam, 0.0)
-                seam_max = torch.where(live, torch.maximum(seam_max, seam), seam_max)
-            if SEAM_VIOLATION in spec_keys:
-                violations += (live & _flat(nxt[SEAM_VIOLATION], E).any(-1)).float()
-            for k in info_keys:
-                events[k] += torch.where(live, _flat(nxt[k], E).float().sum(-1), 0.0)
-            newly = live & rollout.done(nxt)
-            finished |= newly
-            bar.update(int(newly.sum()))
-            if bool(finished.all()):
-                break
-
+    for nxt in rollout.steps(actor, max_macro_steps=max_macro_steps):
+        live = ~finished
+        ret = torch.where(live, rollout.episode_return(nxt), ret)
+        length += torch.where(live, nxt[EXECUTED_STEPS].reshape(E), 0)
+        handoffs += live.long()
+        if "success" in spec_keys:
+            success |= live & _flat(nxt["success"], E).any(-1)
+        if SEAM in spec_keys:
+            seam = _flat(nxt[SEAM], E).float().sum(-1)
+            seam_sum += torch.where(live, seam, 0.0)
+            seam_max = torch.where(live, torch.maximum(seam_max, seam), seam_max)
+        if SEAM_VIOLATION in spec_keys:
+            violations += (live & _flat(nxt[SEAM_VIOLATION], E).any(-1)).float()
+        for k in info_keys:
+            events[k] += torch.where(live, _flat(nxt[k], E).float().sum(-1), 0.0)
+        newly = live & rollout.done(nxt)
+        finished |= newly
+        bar.update(int(newly.sum()))
+        if bool(finished.all()):
+            break
+    if not isinstance(env, EnvBase) and not rollout.env.is_closed:  # a factory's env is ours: free its simulators
+        rollout.env.close()
     n_handoffs = handoffs.clamp_min(1).float()
-    k = int(success.sum())
     per_episode = dict(success=success, ret=ret, length=length, handoffs=handoffs, seam_mean=seam_sum / n_handoffs,
-                       seam_max=seam_max, violation_rate=violations / n_handoffs, finished=finished)
-    return EvalResult(
-        episodes=E,
-        delay=repr(delay),
-        success_rate=k / E,
-        success_ci=wilson_interval(k, E),
-        mean_return=float(ret.mean()),
-        mean_length=float(length.float().mean()),
-        seam_mean=float(seam_sum.sum() / handoffs.sum().clamp_min(1)),
-        seam_max=float(seam_max.max()),
-        seam_violation_rate=float(violations.sum() / handoffs.sum().clamp_min(1)),
-        event_counts={"/".join(k): float(v.sum()) for k, v in events.items()},
-        unfinished=int((~finished).sum()),
-        per_episode=per_episode,
-    )
+                       seam_max=seam_max, violation_rate=violations / n_handoffs, finished=finished, seam_sum=seam_sum)
+    return per_episode, {"/".join(k): float(v.sum()) for k, v in events.items()}

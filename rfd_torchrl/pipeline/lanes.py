@@ -27,6 +27,7 @@ their proportional set sizes, so pages shared copy-on-write count once) and repo
 """
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import signal
@@ -90,9 +91,10 @@ class StageLanes:
 
     Args:
         workers: number of worker processes (``1``: no worker, thunks run at submission).
-        store: the :class:`~rfd_torchrl.pipeline.store.StageStore` the thunks run their
-            stages in; given, a thunk whose stages are all finished is reused here
-            (:meth:`StageStore.cached_only`) instead of starting a worker.
+        store: the :class:`~rfd_torchrl.pipeline.store.StageStore` (or a list of them,
+            e.g. one per task) the thunks run their stages in; given, a thunk whose stages
+            are all finished is reused here (:meth:`StageStore.cached_only`) instead of
+            starting a worker.
         log_dir: folder of the workers' logs (``<name>.log``).
         log: where the start/finish lines go.
         poll: seconds between checks of the workers (and memory samples).
@@ -225,7 +227,9 @@ class StageLanes:
 
         fut.probed = True  # an unfinished stage only finishes by running: probe once
         try:
-            with self.store.cached_only():
+            with contextlib.ExitStack() as stack:
+                for store in self.store if isinstance(self.store, (list, tuple)) else (self.store,):
+                    stack.enter_context(store.cached_only())
                 fut._value = fut.thunk()
         except NotCached:
             return False

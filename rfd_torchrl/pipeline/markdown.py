@@ -69,13 +69,17 @@ def _header(res: Results) -> list[str]:
     env, demo = res.env, res.demonstrations
     total = sum(res.timings.values())
     out = ["# Real-time execution report: RFD + Propose-Resolve", "",
-           f"- variant: **{res.variant}** (non-Markovian demonstrator: {env.non_markovian}, events: {env.events})",
+           f"- task: **{res.task}**; variant: **{res.variant}** (non-Markovian demonstrator: {env.non_markovian}, events: {env.events})",
            f"- seed: {res.seed}; chunk: H = {res.chunk.H}, s = {res.chunk.s}; delays d = {list(res.delays)} "
            f"(d_max = {res.d_max})",
            f"- demonstrations: {demo.episodes} episodes, {demo.steps} steps (mean length {demo.mean_length:.1f}; "
            f"demonstrator success {100 * demo.demonstrator_success_rate:.1f}%)",
            f"- stage time (sum of the stages' times when they ran; with `workers` > 1 they overlap): {total:.1f} s; "
-           f"elapsed in this process: {res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB", ""]
+           f"elapsed in this process: {res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB"]
+    if res.versions:
+        out.append("- versions: " + ", ".join(f"{k} {v}" for k, v in res.versions.items()
+                                              if v is not None and k not in ("platform",)))
+    out.append("")
     if res.timings:
         out += [table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in res.timings.items()]), ""]
     return out

@@ -13,6 +13,7 @@ from typing import Mapping
 
 import torch
 
+from ..utils.versions import library_versions
 from .schema import VARIANTS, ReportArrays, Results, SchemaError
 from .store import Stage, StageStore
 
@@ -90,6 +91,8 @@ def assemble_results(
     latency: Stage | None,
     wall_seconds: float,
     peak_memory_mb: float,
+    task: str = "embedded",
+    versions: Mapping[str, str | None] | None = None,
 ) -> tuple[Results, ReportArrays]:
     """Builds ``(results, arrays)`` for :func:`~rfd_torchrl.pipeline.report.write_report` from finished stages.
 
@@ -146,6 +149,8 @@ def assemble_results(
         "alignment": aligned,
         "closed_loop": closed,
         "latency": None if latency is None else latency.summary,
+        "task": task,
+        "versions": dict(library_versions() if versions is None else versions),
     })
     return results, ReportArrays(handoff, note)
 

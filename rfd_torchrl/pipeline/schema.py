@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -204,8 +204,8 @@ NUMBER, INTEGER, BOOLEAN, STRING = _Codec(_number), _Codec(_integer), _Codec(_bo
 STR_KEY, DELAY_KEY, K_KEY, METHOD_KEY = _Codec(_string), _int_key(), _int_key("K"), _choice(METHODS)
 
 
-def _f(codec: _Codec):
-    return field(metadata={"codec": codec})
+def _f(codec: _Codec, **default):
+    return field(metadata={"codec": codec}, **default)
 
 
 class _Record:
@@ -231,12 +231,14 @@ class _Record:
         if not isinstance(data, Mapping):
             raise _fail(where, f"a mapping for {cls.__name__}", data)
         names = [f.name for f in fields(cls)]
-        unknown, missing = sorted(set(data) - set(names)), [n for n in names if n not in data]
+        optional = {f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING}
+        unknown = sorted(set(data) - set(names))
+        missing = [n for n in names if n not in data and n not in optional]
         if unknown or missing:
             raise SchemaError(f"{where}: {cls.__name__} got unknown field(s) {unknown} and lacks {missing}; "
                               f"expected exactly {names}")
         try:
-            return cls(**{n: data[n] for n in names})
+            return cls(**{n: data[n] for n in names if n in data})
         except SchemaError as err:  # re-anchor the path at this record
             msg = str(err)
             raise SchemaError(where + msg[len(cls.__name__):] if msg.startswith(cls.__name__) else msg) from None
@@ -470,7 +472,9 @@ class Results(_Record):
 
     ``delays`` are the asynchronous delays evaluated (``d_max`` the largest),
     ``timings`` each stage's seconds when it ran, ``wall_seconds`` this process's time,
-    ``latency`` ``None`` when the stage did not run.
+    ``latency`` ``None`` when the stage did not run, ``task`` the task's name and
+    ``versions`` the library and simulator versions the run used
+    (:func:`~rfd_torchrl.utils.versions.library_versions`); both may be absent from older files.
 
     Example:
         >>> res = Results(seed=0, config={}, variant="default", env=EnvSwitches(True, True), chunk=Chunk(50, 10),
@@ -481,7 +485,7 @@ class Results(_Record):
         >>> Results.from_dict({**res.to_dict(), "sed": 0})
         Traceback (most recent call last):
         ...
-        rfd_torchrl.pipeline.schema.SchemaError: Results: Results got unknown field(s) ['sed'] and lacks []; expected exactly ['seed', 'config', 'variant', 'env', 'chunk', 'delays', 'demonstrations', 'timings', 'wall_seconds', 'peak_memory_mb', 'alignment', 'closed_loop', 'latency']
+        rfd_torchrl.pipeline.schema.SchemaError: Results: Results got unknown field(s) ['sed'] and lacks []; expected exactly ['seed', 'config', 'variant', 'env', 'chunk', 'delays', 'demonstrations', 'timings', 'wall_seconds', 'peak_memory_mb', 'alignment', 'closed_loop', 'latency', 'task', 'versions']
     """
 
     seed: int = _f(INTEGER)
@@ -497,6 +501,8 @@ class Results(_Record):
     alignment: dict[str, dict[int, dict[str, MethodAlignment]]] = _f(_ALIGNMENT)
     closed_loop: dict[str, dict[int, dict[int, ClosedLoopRecord]]] = _f(_CLOSED_LOOP)
     latency: Latency | None = _f(_optional(_record(Latency)))
+    task: str = _f(STRING, default="embedded")
+    versions: dict[str, str | None] = _f(_mapping(STR_KEY, _optional(STRING)), default_factory=dict)
 
     def _validate(self):
         if not self.delays or list(self.delays) != sorted(set(self.delays)) or self.delays[0] < 1:

@@ -68,11 +68,23 @@ def _generator(policy: FlowPolicy, seed: int, *labels) -> torch.Generator:
 # (1) ---------------------------------------------------------------------------------
 def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_envs: int, seed: int,
                          successful_only: bool = True, progress: bool = True) -> Stage:
-    """Records ``episodes`` scripted demonstrations (successful ones only, by default)."""
+    """Records ``episodes`` scripted demonstrations (successful ones only, by default).
+
+    A task with recorded data (``task.load_demos``, e.g. a RoboMimic file) loads its first
+    ``episodes`` instead; their success rate is reported as 1 (the data is taken as given).
+    """
 
     extra = ["success"] + ([task.event_key] if task.event_key is not None else [])
 
     def run(path: Path) -> dict:
+        if task.load_demos is not None:  # recorded data (e.g. a RoboMimic file): taken as it is
+            loaded = task.load_demos(episodes)
+            if loaded.num_episodes < episodes:
+                raise RuntimeError(f"the task's data has {loaded.num_episodes} episodes; {episodes} requested")
+            loaded.save(path / "demos")
+            return {"episodes": loaded.num_episodes, "steps": loaded.num_steps,
+                    "mean_length": float(loaded.lengths.float().mean()), "demonstrator_success_rate": 1.0,
+                    "seed": seed}
         env = task.make_env(num_envs, seed)
         demo = task.make_demonstrator(env, seed)
         want = episodes if not successful_only else int(episodes * 1.25) + num_envs
@@ -230,7 +242,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
                                           num_states=num_states, seed=seed)
         else:
             states = rollout_states(lambda n: task.make_env(n, seed), vla, delay=delay, s=s, horizon=horizon,
-                                    num_states=num_states, seed=seed)
+                                    num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64))
         # One generator per method: a method's proposals do not depend on which others are listed.
         proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
                                       generator=_generator(vla, seed, stage_name, m)) for m in methods}
@@ -244,9 +256,11 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
             summary[m] = {name: {key: float(v) for key, v in stats.items()} for name, stats in summarize_support(out[m]).items()}
         return summary
 
-    return store.run(stage_name,
-                     {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
-                      "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples}, run, deps=list(deps))
+    settings = {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
+                "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples}
+    if split == "rollout" and task.max_envs is not None:  # fewer rollout envs: other states
+        settings["max_envs"] = task.max_envs
+    return store.run(stage_name, settings, run, deps=list(deps))
 
 
 # (7) ---------------------------------------------------------------------------------
@@ -254,6 +268,9 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
                       deps: Sequence[Stage], *, method: str, delay: int, num_samples: int, episodes: int, s: int,
                       horizon: int, seed: int, progress: bool = True) -> Stage:
     """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``.
+
+    With ``task.max_envs`` the episodes run in waves of at most that many envs
+    (:func:`~rfd_torchrl.eval.closed_loop.evaluate`'s ``batch_size``), the same for every method.
 
     The proposals' noise comes from a generator of this stage alone (seeded with ``seed``
     and the stage's name).
@@ -265,16 +282,17 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
                            generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
             result = evaluate(lambda n: task.make_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon,
-                              seed=seed, progress=progress)
+                              seed=seed, progress=progress, batch_size=task.max_envs)
         out = result.as_dict()
         out.pop("per_episode", None)
         out["handoffs"] = int(result.per_episode["handoffs"].sum())
         atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
-    return store.run(stage_name,
-                     {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method},
-                     run, deps=list(deps))
+    settings = {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method}
+    if task.max_envs is not None:  # episodes in waves (other seeds): part of what the stage computed
+        settings["max_envs"] = task.max_envs
+    return store.run(stage_name, settings, run, deps=list(deps))
 
 
 # (8) ---------------------------------------------------------------------------------

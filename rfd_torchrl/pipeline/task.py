@@ -9,12 +9,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Mapping
 
+import numpy as np  # noqa: F401  (doctest namespace)
+
 from torchrl.envs import EnvBase
 
 from ..models.interface import FlowPolicy
 from ..models.mixer import MixerFlowPolicy
 
-__all__ = ["Task", "embedded_task"]
+__all__ = ["Task", "embedded_task", "robosuite_task", "robomimic_dataset_task"]
 
 
 @dataclass
@@ -34,6 +36,11 @@ class Task:
             ``None`` when the env has no events.
         action_key: the demonstrator's entry recorded as the demonstrated action (its
             label, which may differ from the executed ``"action"``).
+        max_envs: the most envs of this task built at once (``None``: no limit); simulators
+            that hold much memory each (robosuite's ~140 MB) evaluate in waves of this size.
+        load_demos: for a task whose demonstrations come from a file, ``(episodes) ->
+            Demonstrations`` (the first ``episodes``); the demonstrations stage then loads
+            instead of recording (``make_demonstrator`` is not called).
     """
 
     name: str
@@ -44,6 +51,8 @@ class Task:
     settings: Mapping[str, Any] = field(default_factory=dict)
     event_key: Any = None
     action_key: Any = "action"
+    max_envs: int | None = None
+    load_demos: Callable[[int], Any] | None = None
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
@@ -101,6 +110,128 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         event_key=("info", "event"),
         action_key=LABEL_KEY if late else "action",
     )
+
+
+def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
+                   max_steps: int, event_prob: float | None = None, noise_std: float = 0.05,
+                   max_envs: int | None = 16) -> Task:
+    """A RoboMimic task in robosuite (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) with its scripted demonstrator.
+
+    ``name`` is a task of :data:`~rfd_torchrl.envs.robosuite_demos.DEMONSTRATORS` (Lift,
+    NutAssemblySquare); ``env`` holds the two switches of the control experiments,
+    ``non_markovian`` (the demonstrator's route latent) and ``events`` (its handoff-time
+    event, armed with probability ``event_prob``, the event's default when ``None``);
+    ``policy`` holds :class:`~rfd_torchrl.models.MixerFlowPolicy` keyword arguments (the
+    low-dimensional observation, raw). Episodes end at success, at a missed grasp
+    (``miss_fails``) or after ``max_steps`` control steps; at most ``max_envs`` simulators
+    (about 140 MB each) are built at once (``docs/robomimic.md``).
+
+    Example:
+        >>> task = robosuite_task("Lift", {"events": False}, {"width": 16, "depth": 1, "patch": 5}, horizon=10,
+        ...                       max_steps=20)
+        >>> env = task.make_env(2, 0)
+        >>> tuple(env.batch_size), task.make_policy().obs_dim
+        ((2,), 19)
+    """
+    import dataclasses
+
+    from ..envs.robosuite import RobosuiteEnv
+    from ..envs.robosuite_demos import DEMONSTRATORS
+
+    if name not in DEMONSTRATORS:
+        raise ValueError(f"no scripted demonstrator for robosuite task {name!r}; expected one of {sorted(DEMONSTRATORS)}")
+    unknown = set(env) - {"non_markovian", "events"}
+    if unknown:
+        raise ValueError(f"unknown robosuite env settings {sorted(unknown)}; expected non_markovian, events")
+    if event_prob is not None and not 0.0 <= float(event_prob) <= 1.0:
+        raise ValueError(f"event_prob must be in [0, 1], got {event_prob!r}")
+    non_markovian, events = bool(env.get("non_markovian", True)), bool(env.get("events", True))
+    demo_cls, event_factory = DEMONSTRATORS[name]
+    event = event_factory() if event_prob is None else dataclasses.replace(event_factory(), prob=float(event_prob))
+
+    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
+        return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, horizon=max_steps, miss_fails=True,
+                            events=(lambda: dataclasses.replace(event)) if events else None)
+
+    def make_demonstrator(env_: EnvBase, seed: int = 0):
+        return demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
+
+    obs_dim = _robosuite_obs_dim(name)
+
+    def make_policy() -> FlowPolicy:
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
+
+    return Task(
+        name=name,
+        make_env=make_env,
+        make_demonstrator=make_demonstrator,
+        make_policy=make_policy,
+        max_steps=int(max_steps),
+        settings={"task": name, "env": {"non_markovian": non_markovian, "events": events},
+                  "event": _plain(dataclasses.asdict(event)), "noise_std": noise_std, "max_steps": int(max_steps),
+                  "policy": dict(policy), "horizon": horizon},
+        event_key=("info", "event"),
+        max_envs=max_envs,
+    )
+
+
+def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int, max_steps: int,
+                           max_envs: int | None = 16) -> Task:
+    """A downloaded RoboMimic HDF5 file as a task: its demonstrations, and the env it was recorded in.
+
+    The env is built from the file's ``env_args`` and checked against its observation keys
+    (:func:`~rfd_torchrl.data.robomimic.env_from_robomimic`: a mismatched key is named);
+    the demonstrations stage loads the file's first ``episodes`` demos
+    (:func:`~rfd_torchrl.data.robomimic.load_robomimic`). Such data has no scripted
+    events, so the env has none.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.data.robomimic import write_robomimic
+        >>> ep = {"obs": {"object": np.ones((4, 10)), "robot0_eef_pos": np.zeros((4, 3)),
+        ...               "robot0_eef_quat": np.zeros((4, 4)), "robot0_gripper_qpos": np.zeros((4, 2))},
+        ...       "actions": np.zeros((4, 7))}
+        >>> p = write_robomimic(tempfile.mkdtemp() + "/d.hdf5", [ep, ep], {"env_name": "Lift", "type": 1, "env_kwargs": {}})
+        >>> task = robomimic_dataset_task(str(p), {"width": 8, "depth": 1, "patch": 5}, horizon=10, max_steps=50)
+        >>> task.name, task.load_demos(1).num_episodes
+        ('Lift', 1)
+    """
+    from ..data.robomimic import env_from_robomimic, load_robomimic, read_env_args
+
+    path = str(path)
+    name = read_env_args(path).get("env_name")
+    env_from_robomimic(path, 1, horizon=max_steps).close()  # the file's keys match its env, or a named error
+
+    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
+        return env_from_robomimic(path, num_envs, seed=0 if seed is None else seed, horizon=max_steps)
+
+    def make_demonstrator(env_: EnvBase, seed: int = 0):
+        raise RuntimeError(f"task {name!r} from {path} has recorded demonstrations, no demonstrator")
+
+    obs_dim = _robosuite_obs_dim(name)
+
+    def make_policy() -> FlowPolicy:
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
+
+    return Task(name=name, make_env=make_env, make_demonstrator=make_demonstrator, make_policy=make_policy,
+                max_steps=int(max_steps),
+                settings={"task": name, "dataset": path, "max_steps": int(max_steps), "policy": dict(policy),
+                          "horizon": horizon},
+                max_envs=max_envs, load_demos=lambda episodes: load_robomimic(path, max_episodes=episodes))
+
+
+def _robosuite_obs_dim(name: str) -> int:
+    """The size of a robosuite task's low-dim ``"observation"`` (from one simulator, built once per process)."""
+    if name not in _OBS_DIMS:
+        from ..envs.robosuite import RobosuiteEnv
+
+        env = RobosuiteEnv(name, 1)
+        _OBS_DIMS[name] = int(env.observation_spec["observation"].shape[-1])
+        env.close()
+    return _OBS_DIMS[name]
+
+
+_OBS_DIMS: dict[str, int] = {}
 
 
 def _plain(config: dict) -> dict:

@@ -1,0 +1,100 @@
+"""The main job on RoboMimic tasks in robosuite (MuJoCo), on a CPU: Lift and Square by default.
+
+    python recipes/rfd_pr_robomimic.py                        # default run (both cores simulate)
+    python recipes/rfd_pr_robomimic.py size=smoke             # reduced sizes (CI): Lift, every stage
+    python recipes/rfd_pr_robomimic.py tasks=[Lift]           # one task
+    python recipes/rfd_pr_robomimic.py env.events=false       # control: no handoff-time events
+    python recipes/rfd_pr_robomimic.py env.non_markovian=false    # control: no route latent
+    python recipes/rfd_pr_robomimic.py dataset=path/to/low_dim.hdf5  # a downloaded RoboMimic dataset
+
+The same stages as ``recipes/rfd_pr.py`` (:func:`rfd_torchrl.pipeline.job.submit_job`) on
+:func:`~rfd_torchrl.pipeline.task.robosuite_task`: scripted demonstrations, the built-in
+flow backbone on the low-dimensional observation as the VLA, students, resolver,
+alignment, closed loop and latency. Every task's stages go to one set of ``workers``
+processes, so the simulation of one task overlaps the other's training. Each task is cached
+under ``out_root/<variant>/<task>/`` with its ``results.json`` and ``report.md`` (the
+main job's report, with the MuJoCo / robosuite / torch versions in its header); ``report.md``
+in ``out_root/<variant>/`` lists the tasks side by side.
+"""
+from __future__ import annotations
+
+import resource
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from rfd_torchrl.pipeline.job import submit_job
+from rfd_torchrl.pipeline.lanes import StageLanes
+from rfd_torchrl.pipeline.report import write_report
+from rfd_torchrl.pipeline.results import assemble_results, variant_name
+from rfd_torchrl.pipeline.store import StageStore
+from rfd_torchrl.data.robomimic import read_env_args
+from rfd_torchrl.envs.robosuite import TASKS
+from rfd_torchrl.pipeline.task import robomimic_dataset_task, robosuite_task
+from rfd_torchrl.pipeline.tasks_report import write_tasks_report
+from rfd_torchrl.utils.io import atomic_write_json
+from rfd_torchrl.utils.versions import library_versions
+
+
+@hydra.main(version_base=None, config_path="config/robomimic", config_name="rfd_pr_robomimic")
+def main(cfg: DictConfig) -> dict:
+    start = time.perf_counter()
+    torch.set_num_threads(cfg.threads)
+    plain = OmegaConf.to_container(cfg, resolve=True)
+    variant = variant_name(plain["env"])
+    root = Path(cfg.out_root) / variant
+    unknown = [t for t in plain["tasks"] if t not in plain["robomimic"]]
+    if unknown:
+        raise ValueError(f"tasks {unknown} have no settings under robomimic: (known: {sorted(plain['robomimic'])})")
+    if plain.get("dataset"):
+        plain["tasks"] = [read_env_args(plain["dataset"])["env_name"]]  # the file's task only
+        plain["robomimic"].setdefault(plain["tasks"][0], {"max_steps": TASKS[plain["tasks"][0]].horizon})
+        variant, root = "custom", Path(cfg.out_root) / "dataset"  # not a control variant of the scripted data
+    stores = {name: StageStore(root / name / "stages") for name in plain["tasks"]}
+    lanes = StageLanes(cfg.workers, store=list(stores.values()), log_dir=root / "logs" / "stages")
+    jobs = {}
+    for i, name in enumerate(plain["tasks"]):
+        settings = plain["robomimic"][name]
+        if plain.get("dataset"):  # a downloaded RoboMimic file instead of the scripted demonstrator
+            task = robomimic_dataset_task(plain["dataset"], plain["policy"], horizon=cfg.chunk.H,
+                                          max_steps=settings["max_steps"], max_envs=cfg.max_envs)
+        else:
+            task = robosuite_task(name, plain["env"], plain["policy"], horizon=cfg.chunk.H,
+                                  max_steps=settings["max_steps"], event_prob=settings.get("event_prob"),
+                                  max_envs=cfg.max_envs)
+        # Later tasks' simulation stages first: they are the longest (Square), so they start early.
+        jobs[name] = (task, submit_job(lanes, stores[name], task, plain, logger=_logger(root / name, name),
+                                       prefix=f"{name}.", simulation_priority=float(i)))
+    versions = library_versions()
+    results = {}
+    for name, (task, job) in jobs.items():
+        out = job.results()
+        store = stores[name]
+        peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      lanes.peak_rss_mb)
+        res, arrays = assemble_results(cfg=plain, variant=variant, store=store, demos=out["demos"],
+                                       alignment=out["alignment"], closed_loop=out["closed_loop"],
+                                       latency=out["latency"], wall_seconds=time.perf_counter() - start,
+                                       peak_memory_mb=peak_mb, task=name, versions=versions)
+        atomic_write_json(root / name / "results.json", res.to_dict())
+        report = write_report(res, arrays, root / name)
+        print(f"{name}: {report}")
+        results[name] = res
+    lanes.wait()
+    index = write_tasks_report(results, root, wall_seconds=time.perf_counter() - start)
+    print(f"report: {index}  ({time.perf_counter() - start:.0f} s, peak {lanes.peak_rss_mb:.0f} MiB)")
+    return {name: res.to_dict() for name, res in results.items()}
+
+
+def _logger(out_dir: Path, name: str):
+    """TorchRL's CSV logger (the default); wandb/tensorboard loggers plug into the same calls."""
+    from torchrl.record.loggers import CSVLogger
+
+    return CSVLogger(exp_name=name, log_dir=str(out_dir / "logs"))
+
+
+if __name__ == "__main__":
+    main()

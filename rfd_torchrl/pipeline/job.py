@@ -1,0 +1,192 @@
+"""The main job's stage graph for any :class:`~.task.Task`, submitted to :class:`~.lanes.StageLanes`.
+
+:func:`submit_job` submits the paper's stages in order, each with the stages it needs
+(``after=``): (1) demonstrations, (2) base policy ("VLA"), (3) teacher banks, (4) the
+TT-RTC / TSS / RFD students across delays ``0..d_max``, (5) the resolver, (6) support
+alignment at ``o+`` on demonstration and rollout states, (7) closed-loop success for
+every ``(method, d, K)``, (8) latency. With ``StageLanes(workers=1)`` every stage runs
+where it is submitted, in that order; with more workers, ready stages run side by side in
+one-thread processes (several tasks' jobs may share the lanes, e.g. Lift and Square in
+``recipes/rfd_pr_robomimic.py``, so both cores simulate). Every stage seeds its own
+randomness (:meth:`~.store.StageStore.run`), so the outputs are those of the sequential
+job whatever the schedule.
+
+``cfg`` is the recipe's composed config as plain containers, in the layout of
+``recipes/config/rfd_pr.yaml`` (``chunk``, ``demos``, ``base``, ``sampling``, ``banks``,
+``students``, ``delays``, ``resolver``, ``alignment``, ``closed_loop``, ``methods``,
+``latency``, ``seed``, ``progress``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from .lanes import StageFuture, StageLanes
+from .stages import (
+    load_policy,
+    load_resolver,
+    stage_alignment,
+    stage_banks,
+    stage_base_policy,
+    stage_closed_loop,
+    stage_demonstrations,
+    stage_latency,
+    stage_resolver,
+    stage_student,
+)
+from .store import StageStore
+from .task import Task
+
+__all__ = ["JobFutures", "submit_job", "closed_loop_conditions"]
+
+STUDENTS = ("ttrtc", "tss", "rfd")
+
+
+@dataclass
+class JobFutures:
+    """The futures of one job's stages (:meth:`~.lanes.StageFuture.result` gives each :class:`~.store.Stage`)."""
+
+    demos: StageFuture
+    vla: StageFuture
+    banks: StageFuture
+    students: dict[str, StageFuture]
+    resolver: StageFuture
+    alignment: dict[tuple[str, int], StageFuture] = field(default_factory=dict)
+    closed_loop: dict[tuple[str, int, int], StageFuture] = field(default_factory=dict)
+    latency: StageFuture | None = None
+
+    def results(self) -> dict[str, Any]:
+        """Every stage, waited for: ``demos``, ``alignment`` ``{(split, d): Stage}``, ``closed_loop``
+        ``{(method, d, K): Stage}``, ``latency`` (the arguments of
+        :func:`~.results.assemble_results`)."""
+        return {"demos": self.demos.result(),
+                "alignment": {k: f.result() for k, f in self.alignment.items()},
+                "closed_loop": {k: f.result() for k, f in self.closed_loop.items()},
+                "latency": None if self.latency is None else self.latency.result()}
+
+
+def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
+    """The ``(method, d, K)`` of the closed-loop table: sync at ``d = 0``; every method with ``K = 1`` at
+    every delay, and with ``K`` proposals + PR at the largest delay (the ablation) and, for
+    ``closed_loop.pr_every_delay``, at every delay.
+
+    Example:
+        >>> closed_loop_conditions({"methods": {"closed_loop": ["naive", "rfd"]},
+        ...     "closed_loop": {"delays": [5, 10], "K": 32, "pr_every_delay": ["rfd"]}})
+        [('sync', 0, 1), ('naive', 5, 1), ('rfd', 5, 1), ('rfd', 5, 32), ('naive', 10, 1), ('naive', 10, 32), ('rfd', 10, 1), ('rfd', 10, 32)]
+    """
+    loop = cfg["closed_loop"]
+    largest = max(loop["delays"])
+    out = [("sync", 0, 1)]
+    for d in loop["delays"]:
+        for method in cfg["methods"]["closed_loop"]:
+            with_pr = d == largest or method in loop["pr_every_delay"]
+            out += [(method, d, K) for K in ((1, loop["K"]) if with_pr else (1,))]
+    return out
+
+
+def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *, logger=None,
+               prefix: str = "", simulation_priority: float = 0.0) -> JobFutures:
+    """Submits the job's stages for ``task`` into ``lanes`` (caching in ``store``) and returns their futures.
+
+    ``prefix`` names the stages' lane logs (several tasks in one lanes object). Training
+    stages run first among ready stages (RFD, the longest, before the other students);
+    ``simulation_priority`` orders the evaluation stages against other jobs' stages.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.pipeline.task import embedded_task
+        >>> from rfd_torchrl.pipeline.lanes import StageLanes
+        >>> cfg = {"seed": 0, "progress": False, "chunk": {"H": 10, "s": 5, "N": 2}, "sampling": {},
+        ...        "demos": {"episodes": 4, "num_envs": 4}, "base": {"steps": 2, "batch_size": 8},
+        ...        "banks": {"rfd_samples": 2, "resolver_samples": 4, "resolver_observations": 8, "batch_size": 64},
+        ...        "students": {"steps": 2, "batch_size": 8}, "delays": {"train_max": 3, "law": "uniform"},
+        ...        "resolver": {"steps": 2, "batch_size": 8, "hidden": [8]},
+        ...        "alignment": {"delays": [3], "states": 2, "rollout_states": 2, "samples": 4, "k": 2},
+        ...        "closed_loop": {"delays": [3], "episodes": 2, "K": 2, "pr_every_delay": []},
+        ...        "methods": {"alignment": ["rfd"], "closed_loop": ["rfd"], "latency": "rfd"},
+        ...        "latency": {"ks": [1], "repeats": 1, "warmup": 0}}
+        >>> task = embedded_task({"events": False}, {"width": 8, "depth": 1, "patch": 5}, horizon=10)
+        >>> store = StageStore(tempfile.mkdtemp(), log=lambda msg: None)
+        >>> job = submit_job(StageLanes(1), store, task, cfg)
+        >>> sorted(job.results()["closed_loop"])
+        [('rfd', 3, 1), ('rfd', 3, 2), ('sync', 0, 1)]
+    """
+    seed, H, s, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["progress"]
+    sampling = dict(cfg.get("sampling") or {})
+
+    def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0) -> StageFuture:
+        return lanes.submit(prefix + name, thunk, after=after, priority=priority)
+
+    # 1. Demonstrations from the task's scripted demonstrator.
+    demos = submit("demonstrations", lambda: stage_demonstrations(
+        store, task, episodes=cfg["demos"]["episodes"], num_envs=cfg["demos"]["num_envs"], seed=seed,
+        progress=progress), priority=simulation_priority)
+    # 2. The base policy ("VLA"): flow matching on (o_t, a_{t:t+H}); every training stage
+    #    draws its batches with the same event-window weights (cfg.sampling).
+    vla = submit("base_policy", lambda: stage_base_policy(
+        store, task, demos.result(), {**cfg["base"], **sampling}, seed=seed, progress=progress, logger=logger),
+        after=[demos], priority=2.0)
+    # 3. Teacher banks: M chunks of the frozen VLA at every logged observation.
+    banks_cfg = cfg["banks"]
+    banks = submit("teacher_banks", lambda: stage_banks(
+        store, task, demos.result(), vla.result(), rfd_samples=banks_cfg["rfd_samples"],
+        resolver_samples=banks_cfg["resolver_samples"], resolver_observations=banks_cfg["resolver_observations"],
+        num_steps=cfg["chunk"]["N"], batch_size=banks_cfg["batch_size"], seed=seed, progress=progress),
+        after=[demos, vla], priority=2.0)
+
+    # 4. Students across delays 0..d_max: TT-RTC (demonstrated continuations), TSS (teacher
+    #    samples at o+) and RFD (the teacher's flow field at o+).
+    def student(kind: str):
+        return lambda: stage_student(store, task, kind, demos.result(), vla.result(),
+                                     None if kind == "ttrtc" else banks.result(), {**cfg["students"], **sampling},
+                                     d_max=cfg["delays"]["train_max"], delay_law=cfg["delays"]["law"], seed=seed,
+                                     progress=progress, logger=logger)
+
+    students = {kind: submit(f"student_{kind}", student(kind), after=[demos, vla, banks],
+                             priority=1.0 + int(kind == "rfd")) for kind in STUDENTS}  # RFD (the longest) first
+    # 5. The resolver: a diagonal Gaussian of the VLA's executed segment at o+.
+    resolver = submit("resolver", lambda: stage_resolver(
+        store, task, demos.result(), vla.result(), banks.result(), cfg["resolver"], s=s, seed=seed,
+        progress=progress, logger=logger), after=[demos, vla, banks], priority=1.0)
+    job = JobFutures(demos=demos, vla=vla, banks=banks, students=students, resolver=resolver)
+    trained_f = [vla, *students.values(), resolver]
+    loaded: dict = {}
+
+    def models():
+        """The trained policies and resolver, loaded once per process (workers load their own)."""
+        if not loaded:
+            policies = {"vla": load_policy(task, vla.result()),
+                        **{k: load_policy(task, f.result()) for k, f in students.items()}}
+            loaded.update(policies=policies, trained=[f.result() for f in trained_f],
+                          resolver=load_resolver(task, resolver.result(), policies["vla"], s=s,
+                                                 hidden=cfg["resolver"].get("hidden", (754, 512, 256))))
+        return loaded
+
+    # 6. Distribution alignment at o+: support precision / recall per state.
+    align = cfg["alignment"]
+    for split in ("demo", "rollout"):
+        for d in align["delays"]:
+            job.alignment[(split, d)] = submit(f"alignment_{split}_d{d}", lambda split=split, d=d: stage_alignment(
+                store, task, models()["policies"], models()["trained"], demos.result(), split=split, delay=d,
+                methods=cfg["methods"]["alignment"],
+                num_states=align["states"] if split == "demo" else align["rollout_states"],
+                num_samples=align["samples"], k=align["k"], s=s, horizon=H, seed=seed, progress=progress),
+                after=[demos, *trained_f], priority=simulation_priority)
+    # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR.
+    loop = cfg["closed_loop"]
+    for method, d, K in closed_loop_conditions(cfg):
+        job.closed_loop[(method, d, K)] = submit(
+            f"closed_loop_{method}_d{d}_K{K}", lambda method=method, d=d, K=K: stage_closed_loop(
+                store, task, models()["policies"], None if method == "sync" else models()["resolver"],
+                models()["trained"], method=method, delay=d, num_samples=K, episodes=loop["episodes"], s=s,
+                horizon=H, seed=seed, progress=progress),
+            after=trained_f, priority=simulation_priority)
+    # 8. Latency of proposal (K = 1 .. 32) and of resolution (after everything else: a quiet machine).
+    lat = cfg["latency"]
+    job.latency = submit("latency", lambda: stage_latency(
+        store, task, models()["policies"], models()["resolver"], models()["trained"], demos.result(),
+        method=cfg["methods"]["latency"], ks=lat["ks"], delay=max(loop["delays"]), s=s, horizon=H,
+        repeats=lat["repeats"], warmup=lat["warmup"], seed=seed),
+        after=[demos, *trained_f, *job.alignment.values(), *job.closed_loop.values()], priority=-10.0)
+    return job

@@ -1,0 +1,101 @@
+"""End to end through the real simulator: ``python recipes/rfd_pr_robomimic.py size=smoke`` (robosuite Lift).
+
+Runs every kind of stage of the main job on the robosuite tier (scripted demonstrations,
+base policy, teacher banks, students, resolver, alignment on demonstration and rollout
+states, closed loop with K = 1 and K + PR, latency) in two worker processes, then checks
+that the reports' numbers are the stages' outputs, that the versions of the simulator
+stack are stamped into ``results.json`` and the report headers, and that a second run
+reuses every stage. The configuration the default run composes is checked too.
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(out_root: Path, *overrides: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "recipes/rfd_pr_robomimic.py", "size=smoke", f"out_root={out_root}", "progress=false",
+           f"hydra.run.dir={out_root}/hydra", *overrides]
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out_root = tmp_path_factory.mktemp("robomimic_job")
+    return out_root, _run(out_root)
+
+
+def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run):
+    out_root, _ = smoke_run
+    run_dir = out_root / "default" / "Lift"
+    results = json.loads((run_dir / "results.json").read_text())
+    report = (run_dir / "report.md").read_text()
+    stages = run_dir / "stages"
+    assert results["task"] == "Lift"
+    for package, version in (("mujoco", "3.9.0"), ("robosuite", "1.5.2")):
+        assert results["versions"][package] == version == importlib.metadata.version(package)
+        assert f"{package} {version}" in report
+    assert results["versions"]["torch"] == importlib.metadata.version("torch")
+    # demonstrations: the scripted demonstrator's successful episodes, as recorded by the stage
+    (demo_stage,) = stages.glob("demonstrations-*")
+    assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
+    assert results["demonstrations"]["episodes"] == 6 and results["demonstrations"]["mean_length"] <= 120
+    # closed loop: the reported rates are the per-episode outcomes the stages saved
+    expected = {("sync", "0", "K1"), ("naive", "10", "K1"), ("naive", "10", "K8"), ("rfd", "10", "K1"),
+                ("rfd", "10", "K8")}
+    got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
+    assert got == expected
+    for method, d, k in expected:
+        r = results["closed_loop"][method][d][k]
+        (stage,) = stages.glob(f"closed_loop_{method}_d{d}_{k}-*")
+        per_episode = torch.load(stage / "per_episode.pt", weights_only=False)
+        assert r["episodes"] == 4 == len(per_episode["success"])
+        assert r["success_rate"] == pytest.approx(float(per_episode["success"].float().mean()))
+        assert r["episode_success"] == per_episode["success"].tolist()
+        assert 0 < r["mean_length"] <= 120
+    # alignment on demonstration and rollout states: means of the saved per-state values
+    for split in ("demo", "rollout"):
+        (stage,) = stages.glob(f"alignment_{split}_d10-*")
+        saved = torch.load(stage / "alignment.pt", weights_only=False)["per_state"]
+        for method, metrics in results["alignment"][split]["10"].items():
+            assert metrics["recall"]["mean"] == pytest.approx(float(saved[method]["recall"].mean()), abs=1e-6)
+            assert len(metrics["recall"]["per_state"]) == 4
+    assert set(results["latency"]["propose"]) == {"1", "8"}
+    # the index report lists the task and links its report
+    index = (out_root / "default" / "report.md").read_text()
+    assert "[Lift](Lift/report.md)" in index and "robosuite 1.5.2" in index
+    sync = results["closed_loop"]["sync"]["0"]["K1"]
+    assert f"{100 * sync['success_rate']:.0f}%" in index
+
+
+def test_second_run_reuses_every_stage(smoke_run):
+    out_root, first = smoke_run
+    second = _run(out_root)
+    assert re.findall(r"\] running in a worker", first.stdout)
+    assert not re.findall(r"\] running in a worker", second.stdout), second.stdout[-2000:]
+    assert len(re.findall(r"\[[\w.]+\] reusing", second.stdout)) >= 15
+
+
+def test_default_configuration_is_the_issue_protocol():
+    """The default run: Lift and Square, H = 50, s = 10, every method with K = 1 and K = 32 + PR at d = 10."""
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config" / "robomimic"), version_base=None):
+        cfg = compose(config_name="rfd_pr_robomimic")
+    assert list(cfg.tasks) == ["Lift", "NutAssemblySquare"]
+    assert (cfg.chunk.H, cfg.chunk.s, cfg.closed_loop.K) == (50, 10, 32)
+    assert set(cfg.methods.closed_loop) == {"naive", "rtc", "ttrtc", "paint", "rfd"}
+    assert all(5 <= d <= 10 for d in cfg.closed_loop.delays) and cfg.delays.train_max == 10
+    assert cfg.workers == 2
