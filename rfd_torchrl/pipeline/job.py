@@ -85,13 +85,22 @@ def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
     return out
 
 
+#: The groups of stages :func:`submit_job` can run in the main process (``here=``).
+GROUPS = ("demonstrations", "base_policy", "teacher_banks", "students", "resolver", "evaluation", "latency")
+
+
 def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *, logger=None,
-               prefix: str = "", simulation_priority: float = 0.0) -> JobFutures:
+               prefix: str = "", simulation_priority: float = 0.0, here: tuple[str, ...] = ()) -> JobFutures:
     """Submits the job's stages for ``task`` into ``lanes`` (caching in ``store``) and returns their futures.
 
     ``prefix`` names the stages' lane logs (several tasks in one lanes object). Training
     stages run first among ready stages (RFD, the longest, before the other students);
     ``simulation_priority`` orders the evaluation stages against other jobs' stages.
+    ``here`` lists groups of :data:`GROUPS` that run in this process instead of a worker
+    (:meth:`~.lanes.StageLanes.run_here`; ``"evaluation"`` is alignment and closed loop),
+    waiting for their inputs: the embedded job keeps its batched-inference stages on this
+    process's two threads, where they are faster than in two one-thread workers
+    (``docs/main_job.md``).
 
     Example:
         >>> import tempfile
@@ -115,7 +124,13 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
     seed, H, s, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["progress"]
     sampling = dict(cfg.get("sampling") or {})
 
-    def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0) -> StageFuture:
+    unknown = sorted(set(here) - set(GROUPS))
+    if unknown:
+        raise ValueError(f"unknown stage groups {unknown} in here=; expected some of {list(GROUPS)}")
+
+    def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0, group: str = "") -> StageFuture:
+        if (group or name) in here:
+            return lanes.run_here(prefix + name, thunk, after=after)
         return lanes.submit(prefix + name, thunk, after=after, priority=priority)
 
     # 1. Demonstrations from the task's scripted demonstrator.
@@ -144,7 +159,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                                      progress=progress, logger=logger)
 
     students = {kind: submit(f"student_{kind}", student(kind), after=[demos, vla, banks],
-                             priority=1.0 + int(kind == "rfd")) for kind in STUDENTS}  # RFD (the longest) first
+                             priority=1.0 + int(kind == "rfd"), group="students") for kind in STUDENTS}  # RFD (the longest) first
     # 5. The resolver: a diagonal Gaussian of the VLA's executed segment at o+.
     resolver = submit("resolver", lambda: stage_resolver(
         store, task, demos.result(), vla.result(), banks.result(), cfg["resolver"], s=s, seed=seed,
@@ -172,7 +187,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 methods=cfg["methods"]["alignment"],
                 num_states=align["states"] if split == "demo" else align["rollout_states"],
                 num_samples=align["samples"], k=align["k"], s=s, horizon=H, seed=seed, progress=progress),
-                after=[demos, *trained_f], priority=simulation_priority)
+                after=[demos, *trained_f], priority=simulation_priority, group="evaluation")
     # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR.
     loop = cfg["closed_loop"]
     for method, d, K in closed_loop_conditions(cfg):
@@ -181,7 +196,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 store, task, models()["policies"], None if method == "sync" else models()["resolver"],
                 models()["trained"], method=method, delay=d, num_samples=K, episodes=loop["episodes"], s=s,
                 horizon=H, seed=seed, progress=progress),
-            after=trained_f, priority=simulation_priority)
+            after=trained_f, priority=simulation_priority, group="evaluation")
     # 8. Latency of proposal (K = 1 .. 32) and of resolution (after everything else: a quiet machine).
     lat = cfg["latency"]
     job.latency = submit("latency", lambda: stage_latency(

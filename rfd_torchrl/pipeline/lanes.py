@@ -153,6 +153,21 @@ class StageLanes:
             fut.result()  # sequential: its dependencies were submitted, and ran, before it
         return fut
 
+    def run_here(self, name: str, thunk: Callable[[], Any], *, after: Sequence[StageFuture] = ()) -> StageFuture:
+        """Runs ``thunk`` in this process (with its threads) once ``after`` is done; returns its finished future.
+
+        For stages that gain more from this process's threads than from a worker of their
+        own (large batched inference, ``docs/main_job.md``). Workers already running go on
+        meanwhile; no new one starts until the thunk returns.
+        """
+        for dep in after:
+            dep.result()
+        fut = StageFuture(name=name, thunk=thunk, after=tuple(after), priority=0.0, order=len(self.futures),
+                          lanes=self)
+        self.futures.append(fut)
+        fut.result()
+        return fut
+
     def wait(self) -> None:
         """Runs every submitted stage to completion."""
         for fut in self.futures:
