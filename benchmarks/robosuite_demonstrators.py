@@ -37,7 +37,7 @@ HORIZON = {"Lift": 150, "NutAssemblySquare": 400}
 
 
 def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
-                  seed: int, event_prob: float | None = None) -> dict:
+                  seed: int, event_prob: float | None = None, miss_width: float = 0.01) -> dict:
     torch.set_num_threads(1)
     from rfd_torchrl.envs.robosuite import RobosuiteEnv
     from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
@@ -50,7 +50,7 @@ def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, e
     for b, start in enumerate(range(0, episodes, batch)):
         n = min(batch, episodes - start)
         env = RobosuiteEnv(task, n, seed=seed + b, horizon=HORIZON[task], miss_fails=True,
-                           events=event if events else None)
+                           miss_width=miss_width, events=event if events else None)
         demo = demo_cls(env, non_markovian=not markovian, seed=seed)
         ok, failed = demonstrator_success(env, demo, d=d, s=s, horizon=s + (d or 0) if d is not None else s,
                                           max_steps=HORIZON[task])
@@ -71,6 +71,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-events", action="store_true")
     ap.add_argument("--markovian", action="store_true", help="control: no route latent")
     ap.add_argument("--event-prob", type=float, default=None, help="the event's arming probability (default: the task's)")
+    ap.add_argument("--miss-width", type=float, default=0.01, help="finger opening (m) below which a grasp missed")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
@@ -79,7 +80,7 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(run_condition, task, d, args.episodes, args.batch, args.s, not args.no_events,
-                               args.markovian, args.seed, args.event_prob) for task, d in jobs]
+                               args.markovian, args.seed, args.event_prob, args.miss_width) for task, d in jobs]
         rows = [f.result() for f in futures]
     for row in rows:
         ok = torch.tensor(row["success"], dtype=torch.float32)
@@ -87,7 +88,8 @@ def main(argv=None) -> dict:
         row["success_ci"] = list(wilson_interval(int(ok.sum()), len(ok)))
         row["missed_grasp_rate"] = float(torch.tensor(row["missed_grasp"], dtype=torch.float32).mean())
     result = {"episodes": args.episodes, "s": args.s, "events": not args.no_events, "markovian": args.markovian,
-              "seed": args.seed, "event_prob": args.event_prob, "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
+              "seed": args.seed, "event_prob": args.event_prob, "miss_width": args.miss_width,
+              "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
               "wall_seconds": time.perf_counter() - t0, "versions": library_versions()}
     print(f"{'task':<20}{'condition':<10}{'success':>9}   95% interval    missed grasp   seconds")
     for row in rows:

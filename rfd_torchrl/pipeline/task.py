@@ -113,8 +113,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
 
 
 def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
-                   max_steps: int, event_prob: float | None = None, noise_std: float = 0.05,
-                   max_envs: int | None = 16) -> Task:
+                   max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
+                   noise_std: float = 0.05, max_envs: int | None = 16) -> Task:
     """A RoboMimic task in robosuite (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) with its scripted demonstrator.
 
     ``name`` is a task of :data:`~rfd_torchrl.envs.robosuite_demos.DEMONSTRATORS` (Lift,
@@ -122,8 +122,9 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     ``non_markovian`` (the demonstrator's route latent) and ``events`` (its handoff-time
     event, armed with probability ``event_prob``, the event's default when ``None``);
     ``policy`` holds :class:`~rfd_torchrl.models.MixerFlowPolicy` keyword arguments (the
-    low-dimensional observation, raw). Episodes end at success, at a missed grasp
-    (``miss_fails``) or after ``max_steps`` control steps; at most ``max_envs`` simulators
+    low-dimensional observation, raw). Episodes end at success, at a missed grasp (the
+    fingers closed below ``miss_width`` metres with nothing between them) or after
+    ``max_steps`` control steps; at most ``max_envs`` simulators
     (about 140 MB each) are built at once (``docs/robomimic.md``).
 
     Example:
@@ -151,7 +152,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
 
     def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
         return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, horizon=max_steps, miss_fails=True,
-                            events=(lambda: dataclasses.replace(event)) if events else None)
+                            miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
         return demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
@@ -169,6 +170,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
         max_steps=int(max_steps),
         settings={"task": name, "env": {"non_markovian": non_markovian, "events": events},
                   "event": _plain(dataclasses.asdict(event)), "noise_std": noise_std, "max_steps": int(max_steps),
+                  "miss_width": float(miss_width),
                   "policy": dict(policy), "horizon": horizon},
         event_key=("info", "event"),
         max_envs=max_envs,
