@@ -99,3 +99,26 @@ def test_default_configuration_is_the_issue_protocol():
     assert set(cfg.methods.closed_loop) == {"naive", "rtc", "ttrtc", "paint", "rfd"}
     assert all(5 <= d <= 10 for d in cfg.closed_loop.delays) and cfg.delays.train_max == 10
     assert cfg.workers == 2
+
+
+def test_task_settings_are_checked_and_recorded():
+    from rfd_torchrl.pipeline.job import submit_job
+    from rfd_torchrl.pipeline.lanes import StageLanes
+    from rfd_torchrl.pipeline.store import StageStore
+    from rfd_torchrl.pipeline.task import robosuite_task
+
+    small = {"width": 8, "depth": 1, "patch": 5}
+    with pytest.raises(ValueError, match="'ToolHang'"):
+        robosuite_task("ToolHang", {}, small, horizon=10, max_steps=20)
+    with pytest.raises(ValueError, match="'event'"):
+        robosuite_task("Lift", {"event": True}, small, horizon=10, max_steps=20)
+    with pytest.raises(ValueError, match="1.5"):
+        robosuite_task("Lift", {}, small, horizon=10, max_steps=20, event_prob=1.5)
+    task = robosuite_task("Lift", {"events": True}, small, horizon=10, max_steps=20, event_prob=1.0, miss_width=0.03)
+    env = task.make_env(2, 0)
+    assert env.miss_fails and env.miss_width == 0.03 and env.horizon == 20
+    assert all(ev.prob == 1.0 for ev in env.events) and env.events[0] is not env.events[1]
+    assert task.settings["event"]["prob"] == 1.0 and task.max_envs == 16
+    env.close()
+    with pytest.raises(ValueError, match="'evaluations'"):
+        submit_job(StageLanes(1), StageStore(ROOT / "unused", log=lambda m: None), task, {}, here=("evaluations",))

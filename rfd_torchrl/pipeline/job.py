@@ -121,12 +121,12 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
         >>> sorted(job.results()["closed_loop"])
         [('rfd', 3, 1), ('rfd', 3, 2), ('sync', 0, 1)]
     """
-    seed, H, s, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["progress"]
-    sampling = dict(cfg.get("sampling") or {})
-
     unknown = sorted(set(here) - set(GROUPS))
     if unknown:
         raise ValueError(f"unknown stage groups {unknown} in here=; expected some of {list(GROUPS)}")
+    seed, H, s, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["progress"]
+    sampling = dict(cfg.get("sampling") or {})
+
 
     def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0, group: str = "") -> StageFuture:
         if (group or name) in here:
