@@ -53,7 +53,7 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
     # demonstrations: the scripted demonstrator's successful episodes, as recorded by the stage
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
-    assert results["demonstrations"]["episodes"] == 6 and results["demonstrations"]["mean_length"] <= 120
+    assert results["demonstrations"]["episodes"] == 6 and results["demonstrations"]["mean_length"] <= 150
     # closed loop: the reported rates are the per-episode outcomes the stages saved
     expected = {("sync", "0", "K1"), ("naive", "10", "K1"), ("naive", "10", "K8"), ("rfd", "10", "K1"),
                 ("rfd", "10", "K8")}
@@ -66,7 +66,7 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
         assert r["episodes"] == 4 == len(per_episode["success"])
         assert r["success_rate"] == pytest.approx(float(per_episode["success"].float().mean()))
         assert r["episode_success"] == per_episode["success"].tolist()
-        assert 0 < r["mean_length"] <= 120
+        assert 0 < r["mean_length"] <= 150
     # alignment on demonstration and rollout states: means of the saved per-state values
     for split in ("demo", "rollout"):
         (stage,) = stages.glob(f"alignment_{split}_d10-*")

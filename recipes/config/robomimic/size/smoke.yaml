@@ -3,7 +3,7 @@
 # minutes (CI, tests/test_robomimic_recipe.py). The numbers mean nothing at this size.
 tasks: [Lift]
 robomimic:
-  Lift: {max_steps: 120, event_prob: 1.0, miss_width: 0.03}
+  Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03}
 max_envs: 8
 demos: {episodes: 6, num_envs: 4}
 base: {steps: 60, batch_size: 64, lr: 1.0e-3, warmup_steps: 10}
