@@ -288,77 +288,187 @@ def _wrap(angle: float, period: float = 2 * np.pi) -> float:
     return float((angle + period / 2) % period - period / 2)
 
 
+def _rotation(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix (columns: the frame's axes in the world) of an ``x, y, z, w`` quaternion."""
+    x, y, z, w = np.asarray(quat_xyzw, dtype=np.float64) / max(float(np.linalg.norm(quat_xyzw)), 1e-9)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class _ControllerState:
+    """What :class:`SimSnapshot` leaves out, saved and restored: the full MuJoCo integration state (actuator
+    controls, the solver's warm start) and robosuite's gripper command, which ramps by 0.2 per step toward
+    open or closed (``PandaGripper.format_action``), so that a plan that opens or closes the gripper is exact."""
+
+    def __init__(self, env):
+        import mujoco
+
+        self.env, self.mujoco = env, mujoco
+        model, data = env.sim.model._model, env.sim.data._data
+        self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self.state = np.empty(mujoco.mj_stateSize(model, self.spec))
+        mujoco.mj_getState(model, data, self.state, self.spec)
+        self.grippers = [(g, g.current_action.copy()) for robot in env.robots for g in robot.gripper.values()]
+
+    def restore(self) -> None:
+        model, data = self.env.sim.model._model, self.env.sim.data._data
+        self.mujoco.mj_setState(model, data, self.state, self.spec)
+        self.mujoco.mj_forward(model, data)
+        for gripper, action in self.grippers:
+            gripper.current_action = action.copy()
+
+
 class SquareDemonstrator(ScriptedDemonstrator):
-    """NutAssemblySquare (**unfinished**): grasp the handle, carry the nut over the square peg, lower, release.
+    """NutAssemblySquare (RoboMimic's Square): grasp the nut's handle, carry the nut over the square peg, let go.
 
-    Status (2026-12-15): it approaches, turns to the handle, grasps, lifts and carries the
-    nut square over the peg, but the nut comes to rest on the peg's top instead of sliding
-    down it (0 of 8 episodes succeed), so it is not registered in :data:`DEMONSTRATORS`
-    and the robosuite tier's Square task is still open (``docs/robomimic.md``).
+    Approach: the grasp point lies ``grasp_offset`` along the nut's own x axis, on the handle's outer half (the
+    fingers clear the ring). The gripper turns so that its fingers close across the handle (its yaw = the nut's,
+    modulo a half turn) and comes down on a cone over the grasp point (lower as it gets nearer), along a route
+    bent to the episode's side; it starts closing in the last ``close_height`` of the descent (the fingers take
+    7 steps to reach the handle). Carry: holding the handle, it lifts the nut ``clearance`` above the peg's top
+    (keeping ``keep_off`` away from the peg until then), turns it so that the handle points to -x or -y (square
+    to the peg, where the arm reaches), brings the nut's centre (the hole's) within ``align_tol`` of the peg
+    just above its top, lowers it and lets go once the peg is in the hole: the nut slides to the table
+    (robosuite's success: its centre within 3 cm of the peg, below table + 5 cm, the gripper away). The
+    gripper is kept vertical (robosuite's delta controller lets a tilt add up, and a nut held tilted jams on
+    the peg). Far moves saturate (about 1.25 cm per step); a successful episode takes about 100 steps.
 
-    The handle lies ``handle_offset`` along the nut's own x axis; the gripper turns so its
-    fingers close across it (yaw = the nut's, modulo a half turn), descends, closes and
-    lifts; it then carries the nut so that its centre is over the peg while turning it to
-    the peg's square (the nut's yaw to a multiple of a quarter turn), lowers it onto the peg
-    and releases. The approach route bends to the episode's side (the latent), as in
-    :class:`LiftDemonstrator`; a nut that is dropped or moved is approached again. As for
-    Lift, the side is its only memory.
+    The two properties the analysis needs, as for :class:`LiftDemonstrator`:
+
+    * **the latent**: the approach bends to the episode's side ``mem["side"]``, drawn once from its seed (the
+      only memory besides the noise stream; ``non_markovian=False``: straight). Everything else is read from
+      the observation, so after an event it approaches the nut where it now is, and :meth:`plan` is exact (it
+      also restores robosuite's gripper command ramp and MuJoCo's warm start, which :class:`SimSnapshot`
+      leaves out, since the grasp and the release span gripper ramps).
+    * **the event** (:data:`DEMONSTRATORS`): the nut is moved 5-8 cm when the gripper is 2-3 cm above the
+      handle, just before the fingers start closing. Reacting at once, the demonstrator re-approaches and
+      succeeds; a plan made before the event closes the gripper where the handle was, and the fingers close
+      on nothing within 11 steps: a missed grasp (``RobosuiteEnv(miss_fails=True)``) at delay ``d = 10``.
 
     Example:
         >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
         >>> env = RobosuiteEnv("NutAssemblySquare", 1, seed=0)
-        >>> td = env.rollout(5, SquareDemonstrator(env))
-        >>> td["action"].shape
-        torch.Size([1, 5, 7])
+        >>> demo = SquareDemonstrator(env)
+        >>> td = env.reset()
+        >>> plan = demo.plan(3)  # what it does next, simulated and undone
+        >>> actions = []
+        >>> for _ in range(3):
+        ...     td = demo(td)
+        ...     actions.append(td["action"])
+        ...     td = env.step(td)["next"]
+        >>> bool(torch.allclose(torch.stack(actions, 1), plan)), demo.mem[0]["side"] in (-1.0, 1.0)
+        (True, True)
     """
 
+    gain = 10.0  # far moves (saturated beyond 10 cm)
+    near_gain = 25.0  # the last 3 cm to the handle and over the peg
+    lift_gain = 25.0
     yaw_gain = 2.0
-    handle_offset = 0.054  # metres along the nut's x axis (robosuite's square nut model)
+    level_gain = 2.0  # keeps the gripper's axis vertical
+    grasp_offset = 0.062  # grasp point along the nut's x axis: the handle's outer half (ring edge 0.044, end 0.079)
+    grasp_height = 0.002  # grip site above the grasp point when closing
+    close_height = 0.012  # the fingers start closing this high above the grasp point, still going down
+    grasp_width = 0.04  # finger opening (m) below which the fingers hold the 3.2 cm handle (0.031 measured)
+    cone = 2.0  # approach: height above the grasp point per metre of horizontal distance
     peg = np.array([0.23, 0.10])  # robosuite's square peg (peg1), fixed
-    carry_height = 0.12  # above the resting height of the nut
-    nut_rest_height = 0.01  # the nut's centre above the table top when it lies flat
-    release_height = 0.115  # the nut is let go this high above the table, over the peg
-    grasp_width = 0.035  # finger opening (m) once closed on the handle
+    peg_top = 0.13  # the peg's top above the table (peg1 spans table - 0.07 .. table + 0.13)
+    nut_half = 0.01  # half the nut's thickness
+    clearance = 0.03  # the nut's bottom above the peg top while it is carried over
+    keep_off = 0.09  # horizontal nut-to-peg distance kept until the nut is that high
+    hover = 0.006  # the nut's bottom above the peg top while it is aligned over it
+    align_tol = 0.004  # horizontal nut-to-peg error (m) below which the nut goes down (the hole leaves 6.75 mm)
+    descent_max = 0.6  # action units: the nut goes down at up to 7 mm per step
+    sink = 0.02  # target of the nut's centre above the table when going down the peg
+    release_depth = 0.003  # the nut is let go once its bottom is this far below the peg's top
+    rise_speed = 0.3
+    handle_yaws = (np.pi, -np.pi / 2)  # the handle's heading over the peg: -x or -y (the arm reaches there)
 
     def new_episode(self, rng):
         return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
 
+    def plan(self, horizon: int, prefix: torch.Tensor | None = None, *, noise: bool = True) -> torch.Tensor:
+        """:meth:`ScriptedDemonstrator.plan`, also restoring what :class:`SimSnapshot` leaves out (the gripper's
+        command ramp, MuJoCo's warm start): without it a plan across the close or the release changes the
+        gripper's next steps, and a stale plan differs from the demonstrator even when nothing happens."""
+        saved = [_ControllerState(sim) for sim in self.env.sims]
+        try:
+            return super().plan(horizon, prefix, noise=noise)
+        finally:
+            for state in saved:
+                state.restore()
+
     def act(self, o, mem):
         obj = o["object-state"]  # robosuite's order: nut-to-eef position and quaternion, nut position and quaternion
-        nut, nut_yaw = obj[7:10], _yaw(obj[10:14])
-        eef, eef_yaw = o["robot0_eef_pos"], _yaw(o["robot0_eef_quat"])
+        nut, rot = obj[7:10].astype(np.float64), _rotation(obj[10:14])
+        nut_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        eef, eef_rot = o["robot0_eef_pos"].astype(np.float64), _rotation(o["robot0_eef_quat"])
         width = _width(o["robot0_gripper_qpos"])
-        handle = nut + self.handle_offset * np.array([np.cos(nut_yaw), np.sin(nut_yaw), 0.0])
-        rest_z = self.table_z + self.nut_rest_height
+        grasp = nut + self.grasp_offset * rot[:, 0]  # on the handle, tilt included
         a = np.zeros(7)
-        rel = handle - eef
+        held = width < self.grasp_width and np.linalg.norm(grasp - eef) < 0.025  # holding the handle
+        # keep the gripper's axis vertical (robosuite's delta control lets a tilt add up)
+        a[3:5] = np.clip(self.level_gain * np.array([-eef_rot[1, 2], eef_rot[0, 2]]), -1.0, 1.0)
+        top = self.table_z + self.peg_top  # of the peg
+        if np.linalg.norm(nut[:2] - self.peg) < 0.015 and nut[2] - self.nut_half < top - self.release_depth:
+            a[6] = -1.0  # around the peg: let go (it slides down); down with it while the fingers open, then up
+            a[2] = self.rise_speed if width > self.grasp_width + 0.008 else -self.descent_max
+            return a
+        if held:
+            return self._carry(a, nut, nut_yaw, top)
+        yaw_err = _wrap(nut_yaw - _yaw(o["robot0_eef_quat"]), np.pi)  # fingers across the handle (closing along
+        a[5] = np.clip(self.yaw_gain * yaw_err, -1.0, 1.0)  # the nut's y axis)
+        point = grasp + np.array([0.0, 0.0, self.grasp_height])
+        # the lower finger (they sit along the gripper's y axis) stays above the table when the gripper tilts
+        point[2] = max(point[2], self.table_z + 0.011 + (width / 2 + 0.01) * abs(eef_rot[2, 1]))
+        rel = point - eef
         xy = float(np.linalg.norm(rel[:2]))
-        if np.linalg.norm(nut[:2] - self.peg) < 0.012 and nut[2] < self.table_z + self.release_height:
-            # over the peg and low enough to slide down it: open and rise
-            a[2], a[6] = 0.5, -1.0
+        along, across = float(rel[:2] @ rot[:2, 0]), abs(float(rel[:2] @ rot[:2, 1]))  # > 0: eef nearer the ring
+        # at the handle (within the last 1.2 cm of the descent: the fingers take 7 steps to close on it)
+        at = -0.01 < along < 0.005 and across < 0.012 and -self.close_height < rel[2] < 0.004 and abs(yaw_err) < 0.1
+        closing = (width < 0.0775 and -0.013 < along < 0.0075 and across < 0.016
+                   and rel[2] > -self.close_height - 0.003)  # closing began: go on while the handle stays there
+        if at or closing:  # at the handle: close
+            a[:3] = np.clip(rel * self.near_gain, -1.0, 1.0)
+            a[5], a[6] = 0.0, 1.0
             return a
-        if width < self.grasp_width and np.linalg.norm(rel) < 0.03:  # holding the handle: carry, align, lower
-            a[6] = 1.0
-            quarter = _wrap(-nut_yaw, np.pi / 2)
-            a[5] = np.clip(self.yaw_gain * quarter, -1.0, 1.0)
-            target = eef + np.r_[self.peg - nut[:2], 0.0]
-            aligned = np.linalg.norm(self.peg - nut[:2]) < 0.004 and abs(quarter) < 0.03
-            target[2] = rest_z + (0.0 if aligned else self.carry_height) + (eef[2] - nut[2])
-            a[:3] = np.clip((target - eef) * self.gain, -1.0, 1.0)
-            if aligned:
-                a[2] = max(a[2], -self.descent_speed)
-            return a
-        a[5] = np.clip(self.yaw_gain * _wrap(nut_yaw - eef_yaw, np.pi), -1.0, 1.0)
-        if xy < 0.008 and rel[2] > -0.01 and abs(_wrap(nut_yaw - eef_yaw, np.pi)) < 0.1:
-            a[5], a[6] = 0.0, 1.0  # at the handle: close and hold still
-            return a
-        return self.approach(a, handle, eef, mem, near=0.012)
+        perp = np.array([-rel[1], rel[0], 0.0]) / max(xy, 1e-6)
+        up = min(0.1, self.cone * max(xy - 0.004, 0.0) + 0.15 * max(abs(yaw_err) - 0.05, 0.0))
+        bend = self.side_offset * min(xy, 0.15) * min(1.0, max(0.0, xy - 0.03) / 0.05)  # straight in the last 3 cm
+        target = point + np.array([0.0, 0.0, up]) + mem["side"] * bend * perp
+        gain = self.near_gain if xy < 0.03 else self.gain
+        a[:3] = np.clip((target - eef) * gain, -1.0, 1.0)
+        a[6] = -1.0
+        return a
+
+    def _carry(self, a, nut, nut_yaw, top):
+        """Holding the handle: nut over the peg (its hole square to the peg) above the peg's top, then down."""
+        a[6] = 1.0
+        turn = min((_wrap(f - nut_yaw) for f in self.handle_yaws), key=abs)  # to the nearest allowed heading
+        a[5] = np.clip(self.yaw_gain * turn, -1.0, 1.0)  # (the peg's faces are along the world axes)
+        off = nut[:2] - self.peg
+        e = float(np.linalg.norm(off))
+        high = top + self.nut_half + self.clearance  # nut centre height to pass over the peg
+        goal = self.peg
+        if e < self.align_tol and abs(turn) < 0.1:  # over the peg and square to it: down
+            z = self.table_z + self.sink
+        elif e < 0.015:  # nearly over it: align just above its top (or where it is, if already around it)
+            z = top + self.nut_half + self.hover if nut[2] - self.nut_half > top - 0.002 else float(nut[2])
+        else:
+            z = high
+            if nut[2] < high - 0.01 and e < self.keep_off:  # too low to pass over the peg yet
+                goal = self.peg + off / e * self.keep_off
+        err = goal - nut[:2]
+        gain = self.near_gain if e < 0.03 else self.gain
+        a[:2] = np.clip(err * gain, -1.0, 1.0)
+        a[2] = np.clip((z - nut[2]) * self.lift_gain, -self.descent_max, 1.0)
+        return a
 
 
 #: Task -> (demonstrator class, event factory).
 DEMONSTRATORS = {
     "Lift": (LiftDemonstrator, lambda: DisplaceObject(body="cube_main", joint="cube_joint0")),
+    "NutAssemblySquare": (SquareDemonstrator, lambda: DisplaceObject(
+        body="SquareNut_main", joint="SquareNut_joint0", trigger_site="SquareNut_handle_site", prob=0.75,
+        trigger_distance=0.03, min_height=0.02, max_height=0.03, max_delay=0, centre=(-0.08, 0.16), bounds=0.08)),
 }
-# NutAssemblySquare joins when SquareDemonstrator completes the task, with
-# DisplaceObject(body="SquareNut_main", joint="SquareNut_joint0", trigger_site="SquareNut_handle_site",
-#                centre=(-0.11, 0.17), bounds=0.06).
