@@ -156,6 +156,26 @@ def test_skipping_finished_envs_changes_no_scored_episode(delay):
     assert calls[0] == E and min(calls) < E and sorted(calls, reverse=True) == calls
 
 
+@pytest.mark.parametrize("delay", [0, 2, RandomDelay(DelayDistribution.uniform(3))])
+def test_finished_envs_are_not_simulated(delay):
+    """With ``skip_finished`` the env steps exactly the scored episodes' steps: none after an episode ends."""
+    simulated = []
+
+    class Tally(IntegratorEnv):
+        def _step(self, tensordict):
+            live = tensordict.get("_step", None)
+            simulated.append(self.num_envs if live is None else int(live.sum()))
+            return super()._step(tensordict)
+
+    make = lambda n: Tally(n, A, **ENV_KW)  # noqa: E731
+    live = evaluate(make, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False)
+    assert sum(simulated) == int(live.per_episode["length"].sum())
+    simulated.clear()
+    full = evaluate(make, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False, skip_finished=False)
+    assert sum(simulated) > int(full.per_episode["length"].sum())
+    assert torch.equal(full.per_episode["success"], live.per_episode["success"])
+
+
 @pytest.mark.parametrize("delay", [0, 2])
 def test_waves_are_the_runs_of_their_seeds_concatenated(delay):
     """``batch_size``: episodes in waves of at most that many envs, wave ``w`` seeded with ``wave_seed(seed, w)``."""

@@ -11,8 +11,8 @@ from torchrl.envs.utils import check_env_specs
 from rfd_torchrl import keys
 from rfd_torchrl.data.robomimic import env_from_robomimic, load_robomimic, write_robomimic
 from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv
-from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LiftDemonstrator
+from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv, make_robosuite
+from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LiftDemonstrator, SimSnapshot
 from rfd_torchrl.eval import evaluate
 
 
@@ -103,6 +103,30 @@ def test_plan_is_what_the_demonstrator_then_does_and_leaves_the_sim_alone():
     # with a prefix the plan starts with it
     prefix = torch.zeros(2, 2, 7)
     assert torch.equal(demo.plan(5, prefix)[:, :2], prefix)
+
+
+def test_snapshot_replays_exactly_across_a_gripper_ramp():
+    """After ``restore`` the same actions give the same trajectory, bit for bit, also when the gripper's
+    command is mid-ramp (robosuite ramps it by 0.2 per step) and the solver's warm start matters."""
+    env = make_robosuite("Lift", seed=0)
+    env.reset()
+    for _ in range(3):  # closing: the gripper command is at 0.6 of its ramp
+        env.step(np.r_[np.zeros(6), 1.0])
+    snap = SimSnapshot(env)
+    rng = np.random.default_rng(0)
+    actions = [np.r_[0.5 * rng.standard_normal(6), g] for g in (-1, -1, 1, 1, 1, 1, 1, 1)]
+
+    def run():
+        out = []
+        for a in actions:
+            obs = env.step(a)[0]
+            out.append(np.concatenate([obs[k].ravel() for k in ("robot0_eef_pos", "robot0_gripper_qpos", "cube_pos")]))
+        return np.stack(out)
+
+    first = run()
+    snap.restore()
+    assert np.array_equal(run(), first)
+    assert env.timestep == snap.counters[0] + len(actions)
 
 
 def test_displace_object_moves_the_cube_before_the_grasp():

@@ -31,7 +31,14 @@ __all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "Scripted
 
 
 class SimSnapshot:
-    """Saves and restores a robosuite env's physics and step counters (exact: MuJoCo is deterministic).
+    """Saves and restores a robosuite env exactly, so that a plan simulated from it can be undone.
+
+    Saved: MuJoCo's full integration state (``mjSTATE_INTEGRATION``: positions, velocities,
+    actuator controls, the solver's warm start), robosuite's step counters and its gripper
+    commands, which ramp by 0.2 per step toward open or closed (``PandaGripper.format_action``).
+    Without the last two, a plan across a close or a release changes the gripper's next steps
+    and the solver's first iterations, so the env after :meth:`restore` would differ from the
+    env before the plan (MuJoCo itself is deterministic).
 
     Example:
         >>> from rfd_torchrl.envs.robosuite import make_robosuite
@@ -43,15 +50,26 @@ class SimSnapshot:
     """
 
     def __init__(self, env):
-        self.env = env
-        self.state = env.sim.get_state().flatten().copy()
+        import mujoco
+
+        self.env, self._mujoco = env, mujoco
+        self._spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        model, data = env.sim.model._model, env.sim.data._data
+        self.state = np.empty(mujoco.mj_stateSize(model, self._spec))
+        mujoco.mj_getState(model, data, self.state, self._spec)
         self.counters = (env.timestep, env.cur_time, env.done)
+        self.grippers = [(g, np.array(g.current_action, copy=True)) for robot in env.robots
+                         for g in robot.gripper.values()]
 
     def restore(self) -> None:
+        """Puts the env back where it was when the snapshot was taken."""
         env = self.env
-        env.sim.set_state_from_flattened(self.state)
-        env.sim.forward()
+        model, data = env.sim.model._model, env.sim.data._data
+        self._mujoco.mj_setState(model, data, self.state, self._spec)
+        self._mujoco.mj_forward(model, data)
         env.timestep, env.cur_time, env.done = self.counters
+        for gripper, action in self.grippers:
+            gripper.current_action = action.copy()
 
 
 @dataclass
@@ -296,29 +314,6 @@ def _rotation(quat_xyzw: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-class _ControllerState:
-    """What :class:`SimSnapshot` leaves out, saved and restored: the full MuJoCo integration state (actuator
-    controls, the solver's warm start) and robosuite's gripper command, which ramps by 0.2 per step toward
-    open or closed (``PandaGripper.format_action``), so that a plan that opens or closes the gripper is exact."""
-
-    def __init__(self, env):
-        import mujoco
-
-        self.env, self.mujoco = env, mujoco
-        model, data = env.sim.model._model, env.sim.data._data
-        self.spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        self.state = np.empty(mujoco.mj_stateSize(model, self.spec))
-        mujoco.mj_getState(model, data, self.state, self.spec)
-        self.grippers = [(g, g.current_action.copy()) for robot in env.robots for g in robot.gripper.values()]
-
-    def restore(self) -> None:
-        model, data = self.env.sim.model._model, self.env.sim.data._data
-        self.mujoco.mj_setState(model, data, self.state, self.spec)
-        self.mujoco.mj_forward(model, data)
-        for gripper, action in self.grippers:
-            gripper.current_action = action.copy()
-
-
 class SquareDemonstrator(ScriptedDemonstrator):
     """NutAssemblySquare (RoboMimic's Square): grasp the nut's handle, carry the nut over the square peg, let go.
 
@@ -338,9 +333,8 @@ class SquareDemonstrator(ScriptedDemonstrator):
 
     * **the latent**: the approach bends to the episode's side ``mem["side"]``, drawn once from its seed (the
       only memory besides the noise stream; ``non_markovian=False``: straight). Everything else is read from
-      the observation, so after an event it approaches the nut where it now is, and :meth:`plan` is exact (it
-      also restores robosuite's gripper command ramp and MuJoCo's warm start, which :class:`SimSnapshot`
-      leaves out, since the grasp and the release span gripper ramps).
+      the observation, so after an event it approaches the nut where it now is, and :meth:`plan` is exact
+      (:class:`SimSnapshot` restores the gripper's command ramp, which the grasp and the release span).
     * **the event** (:data:`DEMONSTRATORS`): the nut is moved 5-8 cm when the gripper is 2-3 cm above the
       handle, just before the fingers start closing. Reacting at once, the demonstrator re-approaches and
       succeeds; a plan made before the event closes the gripper where the handle was, and the fingers close
@@ -386,17 +380,6 @@ class SquareDemonstrator(ScriptedDemonstrator):
 
     def new_episode(self, rng):
         return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
-
-    def plan(self, horizon: int, prefix: torch.Tensor | None = None, *, noise: bool = True) -> torch.Tensor:
-        """:meth:`ScriptedDemonstrator.plan`, also restoring what :class:`SimSnapshot` leaves out (the gripper's
-        command ramp, MuJoCo's warm start): without it a plan across the close or the release changes the
-        gripper's next steps, and a stale plan differs from the demonstrator even when nothing happens."""
-        saved = [_ControllerState(sim) for sim in self.env.sims]
-        try:
-            return super().plan(horizon, prefix, noise=noise)
-        finally:
-            for state in saved:
-                state.restore()
 
     def act(self, o, mem):
         obj = o["object-state"]  # robosuite's order: nut-to-eef position and quaternion, nut position and quaternion

@@ -167,13 +167,19 @@ class DelayedRollout:
         return torch.stack([_flat(nxt.get(k), E).sum(-1) for k in self.return_keys]).sum(0)
 
 
-def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[[], torch.Tensor]
-              ) -> Callable[[TensorDictBase], TensorDictBase]:
+def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[[], torch.Tensor], *,
+              freeze: bool = False) -> Callable[[TensorDictBase], TensorDictBase]:
     """Wraps ``actor`` so that it runs on the rows ``live()`` marks (``[E]`` bool) only.
 
     The wrapped actor gives the other rows zeros in each of the actor's ``out_keys``
     (:data:`keys.ACTION_CHUNK` for an actor without ``out_keys``). While every row is
     live it calls ``actor`` unchanged.
+
+    ``freeze=True`` also writes the mask as TorchRL's partial-step entry ``"_step"``, so
+    the next ``env.step`` leaves the other rows alone: the
+    :class:`~rfd_torchrl.envs.delay.DelayTransform` executes no action there, and envs that
+    honour ``"_step"`` (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) do not simulate
+    them, which is where a simulator's time goes once most episodes of a batch have ended.
 
     Example:
         >>> from tensordict import TensorDict
@@ -189,6 +195,8 @@ def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[
         mask = live()
         if bool(mask.all()):
             return actor(tensordict)
+        if freeze:
+            tensordict.set("_step", mask.reshape(tensordict.shape).clone())
         index = mask.nonzero().squeeze(-1)
         if index.numel() == 0:
             out = actor(tensordict[:1].clone())
@@ -238,6 +246,9 @@ def evaluate(
             counted in ``unfinished`` and scored as they stand.
         progress: show a tqdm bar over finished episodes.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
+        skip_finished: once an env's first episode has ended, the actor skips its row
+            and the env does not step it (:func:`live_only` with ``freeze=True``); the
+            scored episodes are the same either way, only faster.
         batch_size: at most this many envs at once (simulators that hold a lot of memory
             each, e.g. robosuite's ~140 MB): the episodes run in consecutive waves of
             ``batch_size`` (the last one smaller), wave ``w`` built from ``env`` (a factory)
@@ -312,7 +323,7 @@ def _run_wave(env, actor, *, num_envs: int, delay, s: int, H: int, seed: int, ma
     E = num_envs
     finished = torch.zeros(E, dtype=torch.bool)
     if skip_finished:
-        actor = live_only(actor, lambda: ~finished)
+        actor = live_only(actor, lambda: ~finished, freeze=True)  # ended episodes: no more actions, no simulation
     spec_keys = set(rollout.env.full_observation_spec.keys(True, True))
     info_keys = [k for k in spec_keys if isinstance(k, tuple) and k[0] == "info" and k not in (SEAM, SEAM_VIOLATION)]
     # ("handoff", "window", name): the entry fired between o- and o+ (unforeseeable by a generator)
