@@ -33,11 +33,23 @@ from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.utils.io import atomic_write_text
 from rfd_torchrl.utils.versions import library_versions
 
-HORIZON = {"Lift": 150, "NutAssemblySquare": 400}
+#: The recipe's per-task env settings (max_steps, event_prob, miss_width): the defaults here, so that the
+#: table and the recipe describe the same env.
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "config" / "robomimic" / "rfd_pr_robomimic.yaml"
+
+
+def task_settings(task: str) -> dict:
+    """The recipe's ``robomimic.<task>`` settings (``max_steps``, ``event_prob``, ``miss_width``)."""
+    from omegaconf import OmegaConf
+
+    settings = OmegaConf.to_container(OmegaConf.load(RECIPE).robomimic)
+    if task not in settings:
+        raise ValueError(f"task {task!r} has no settings in {RECIPE} (known: {sorted(settings)})")
+    return {"max_steps": None, "event_prob": None, "miss_width": 0.01, **settings[task]}
 
 
 def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
-                  seed: int, event_prob: float | None = None, miss_width: float = 0.01) -> dict:
+                  seed: int, max_steps: int, event_prob: float | None = None, miss_width: float = 0.01) -> dict:
     torch.set_num_threads(1)
     from rfd_torchrl.envs.robosuite import RobosuiteEnv
     from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
@@ -49,11 +61,11 @@ def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, e
     t0 = time.perf_counter()
     for b, start in enumerate(range(0, episodes, batch)):
         n = min(batch, episodes - start)
-        env = RobosuiteEnv(task, n, seed=seed + b, horizon=HORIZON[task], miss_fails=True,
+        env = RobosuiteEnv(task, n, seed=seed + b, horizon=max_steps, miss_fails=True,
                            miss_width=miss_width, events=event if events else None)
         demo = demo_cls(env, non_markovian=not markovian, seed=seed)
         ok, failed = demonstrator_success(env, demo, d=d, s=s, horizon=s + (d or 0) if d is not None else s,
-                                          max_steps=HORIZON[task])
+                                          max_steps=max_steps)
         successes += ok.tolist()
         failures += failed.tolist()
         env.close()
@@ -70,17 +82,23 @@ def main(argv=None) -> dict:
     ap.add_argument("--s", type=int, default=10)
     ap.add_argument("--no-events", action="store_true")
     ap.add_argument("--markovian", action="store_true", help="control: no route latent")
-    ap.add_argument("--event-prob", type=float, default=None, help="the event's arming probability (default: the task's)")
-    ap.add_argument("--miss-width", type=float, default=0.01, help="finger opening (m) below which a grasp missed")
+    ap.add_argument("--event-prob", type=float, default=None, help="the event's arming probability (default: the recipe's)")
+    ap.add_argument("--miss-width", type=float, default=None,
+                    help="finger opening (m) below which a grasp missed (default: the recipe's)")
+    ap.add_argument("--max-steps", type=int, default=None, help="episode length (default: the recipe's)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     jobs = [(task, d) for task in args.tasks for d in [None, 0, *args.delays]]
+    env = {}
+    for task in args.tasks:  # the recipe's settings unless given here
+        given = {"max_steps": args.max_steps, "event_prob": args.event_prob, "miss_width": args.miss_width}
+        env[task] = {**task_settings(task), **{k: v for k, v in given.items() if v is not None}}
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         futures = [pool.submit(run_condition, task, d, args.episodes, args.batch, args.s, not args.no_events,
-                               args.markovian, args.seed, args.event_prob, args.miss_width) for task, d in jobs]
+                               args.markovian, args.seed, **env[task]) for task, d in jobs]
         rows = [f.result() for f in futures]
     for row in rows:
         ok = torch.tensor(row["success"], dtype=torch.float32)
@@ -88,8 +106,7 @@ def main(argv=None) -> dict:
         row["success_ci"] = list(wilson_interval(int(ok.sum()), len(ok)))
         row["missed_grasp_rate"] = float(torch.tensor(row["missed_grasp"], dtype=torch.float32).mean())
     result = {"episodes": args.episodes, "s": args.s, "events": not args.no_events, "markovian": args.markovian,
-              "seed": args.seed, "event_prob": args.event_prob, "miss_width": args.miss_width,
-              "horizon": {t: HORIZON[t] for t in args.tasks}, "rows": rows,
+              "seed": args.seed, "env": env, "rows": rows,
               "wall_seconds": time.perf_counter() - t0, "versions": library_versions()}
     print(f"{'task':<20}{'condition':<10}{'success':>9}   95% interval    missed grasp   seconds")
     for row in rows:

@@ -25,7 +25,7 @@ env:                                # the control switches (shared by the tasks)
   events: true
 
 robomimic:                          # per-task env settings (fixed from the demonstrator, see above)
-  Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03}
+  Lift: {max_steps: 200, event_prob: 1.0, miss_width: 0.03}
   NutAssemblySquare: {max_steps: 250, event_prob: 0.75}
 max_envs: 16                        # simulators built at once per stage (~140 MB each)
 
