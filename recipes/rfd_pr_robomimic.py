@@ -64,7 +64,8 @@ def main(cfg: DictConfig) -> dict:
         else:
             task = robosuite_task(name, plain["env"], plain["policy"], horizon=cfg.chunk.H,
                                   max_steps=settings["max_steps"], event_prob=settings.get("event_prob"),
-                                  miss_width=settings.get("miss_width", 0.01), max_envs=cfg.max_envs)
+                                  miss_width=settings.get("miss_width", 0.01), max_envs=cfg.max_envs,
+                                  features=settings.get("features", "raw"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
         jobs[name] = (task, submit_job(lanes, stores[name], task, plain, logger=_logger(root / name, name),
                                        prefix=f"{name}.", simulation_priority=float(i)))

@@ -114,6 +114,14 @@ def test_task_settings_are_checked_and_recorded():
         robosuite_task("Lift", {"event": True}, small, horizon=10, max_steps=20)
     with pytest.raises(ValueError, match="1.5"):
         robosuite_task("Lift", {}, small, horizon=10, max_steps=20, event_prob=1.5)
+    with pytest.raises(ValueError, match="'grasp'"):
+        robosuite_task("NutAssemblySquare", {}, small, horizon=10, max_steps=20, features="grasp")
+    with pytest.raises(ValueError, match="not 'Lift'"):
+        robosuite_task("Lift", {}, small, horizon=10, max_steps=20, features="square")
+    square = robosuite_task("NutAssemblySquare", {}, small, horizon=10, max_steps=20, features="square")
+    policy = square.make_policy()
+    assert type(policy.obs_features).__name__ == "SquareFeatures" and square.settings["features"] == "square"
+    assert policy.encode(torch.randn(3, 23))["embedding"].shape[0] == 3
     task = robosuite_task("Lift", {"events": True}, small, horizon=10, max_steps=20, event_prob=1.0, miss_width=0.03)
     env = task.make_env(2, 0)
     assert env.miss_fails and env.miss_width == 0.03 and env.horizon == 20

@@ -114,7 +114,7 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
 
 def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
                    max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
-                   noise_std: float = 0.05, max_envs: int | None = 16) -> Task:
+                   noise_std: float = 0.05, max_envs: int | None = 16, features: str = "raw") -> Task:
     """A RoboMimic task in robosuite (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) with its scripted demonstrator.
 
     ``name`` is a task of :data:`~rfd_torchrl.envs.robosuite_demos.DEMONSTRATORS` (Lift,
@@ -125,7 +125,9 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     low-dimensional observation, raw). Episodes end at success, at a missed grasp (the
     fingers closed below ``miss_width`` metres with nothing between them) or after
     ``max_steps`` control steps; at most ``max_envs`` simulators
-    (about 140 MB each) are built at once (``docs/robomimic.md``).
+    (about 140 MB each) are built at once (``docs/robomimic.md``). ``features`` names the
+    policy's observation feature map (:func:`~rfd_torchrl.envs.robosuite_features.make_features`:
+    ``"raw"``, or ``"square"`` for NutAssemblySquare).
 
     Example:
         >>> task = robosuite_task("Lift", {"events": False}, {"width": 16, "depth": 1, "patch": 5}, horizon=10,
@@ -138,6 +140,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
 
     from ..envs.robosuite import RobosuiteEnv
     from ..envs.robosuite_demos import DEMONSTRATORS
+    from ..envs.robosuite_features import make_features
 
     if name not in DEMONSTRATORS:
         raise ValueError(f"no scripted demonstrator for robosuite task {name!r}; expected one of {sorted(DEMONSTRATORS)}")
@@ -158,9 +161,11 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
         return demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
 
     obs_dim = _robosuite_obs_dim(name)
+    make_features(features, name)  # an unknown name, or another task's map: an error now
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon,
+                               obs_features=make_features(features, name), **dict(policy))
 
     return Task(
         name=name,
@@ -171,7 +176,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
         settings={"task": name, "env": {"non_markovian": non_markovian, "events": events},
                   "event": _plain(dataclasses.asdict(event)), "noise_std": noise_std, "max_steps": int(max_steps),
                   "miss_width": float(miss_width),
-                  "policy": dict(policy), "horizon": horizon},
+                  "policy": dict(policy), "horizon": horizon, **({"features": features} if features != "raw" else {})},
         event_key=("info", "event"),
         max_envs=max_envs,
     )
@@ -211,9 +216,11 @@ def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int
         raise RuntimeError(f"task {name!r} from {path} has recorded demonstrations, no demonstrator")
 
     obs_dim = _robosuite_obs_dim(name)
+    make_features(features, name)  # an unknown name, or another task's map: an error now
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon,
+                               obs_features=make_features(features, name), **dict(policy))
 
     return Task(name=name, make_env=make_env, make_demonstrator=make_demonstrator, make_policy=make_policy,
                 max_steps=int(max_steps),
