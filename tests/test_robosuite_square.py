@@ -122,3 +122,31 @@ def test_square_event_fails_a_stale_plan_and_the_reacting_demonstrator_recovers(
         missed |= td["info", "failure"].squeeze(-1)
     assert bool(fired.all())
     assert bool(missed.all()), "a stale plan closes the gripper on nothing (a missed grasp fails the episode)"
+
+
+def test_square_features_are_the_simulator_geometry():
+    """``SquareFeatures`` on real observations: the grasp point is the point ``grasp_offset`` along the nut's x axis
+    as MuJoCo places it (the body frame read from the simulator, not the quaternion in the observation), minus the
+    eef site; the nut's offset from the peg is the simulator's peg body; the opening is the finger joints'."""
+    from rfd_torchrl.envs.robosuite_features import SquareFeatures
+
+    env = RobosuiteEnv("NutAssemblySquare", 3, seed=1)
+    td = env.reset()
+    demo = SquareDemonstrator(env)
+    for _ in range(12):  # move a little so that the gripper is not at its initial pose
+        td = env.step(demo(td))["next"]
+    f = SquareFeatures()(td["observation"])
+    for i, sim in enumerate(env.sims):
+        data = sim.sim.data
+        body = sim.obj_body_id["SquareNut"]
+        x_axis = data.body_xmat[body].reshape(3, 3)[:, 0]
+        eef = data.site_xpos[sim.sim.model.site_name2id("gripper0_right_grip_site")]
+        grasp = data.body_xpos[body] + SquareDemonstrator.grasp_offset * x_axis - eef
+        np.testing.assert_allclose(f[i, 23:26].numpy(), grasp, atol=2e-4)
+        peg = data.body_xpos[sim.peg1_body_id][:2]
+        np.testing.assert_allclose(f[i, 30:32].numpy(), data.body_xpos[body][:2] - peg, atol=2e-4)
+        nut_yaw = np.arctan2(x_axis[1], x_axis[0])
+        np.testing.assert_allclose(f[i, 28:30].numpy(), [np.cos(nut_yaw), np.sin(nut_yaw)], atol=2e-4)
+        fingers = data.qpos[sim.robots[0]._ref_gripper_joint_pos_indexes["right"]]
+        assert abs(float(f[i, 32]) - abs(fingers[0] - fingers[1])) < 1e-5
+    env.close()

@@ -1,6 +1,6 @@
 # @package _global_
-# Sizes of the default run: Lift and Square within 60 minutes on this 2-core machine, where a
-# robosuite control step costs about 25 ms (docs/robomimic.md, "Sizes and time").
+# Sizes of the default run: Lift and Square in 54.8 min measured on this 2-core machine, where a
+# robosuite control step costs about 25 ms (docs/robomimic.md, "Results of the default run").
 demos: {episodes: 64, num_envs: 16}
 base: {steps: 3000, batch_size: 256, lr: 1.0e-3, warmup_steps: 200}
 students: {steps: 800, batch_size: 256, lr: 5.0e-4, warmup_steps: 100, fused: true}
