@@ -216,11 +216,9 @@ def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int
         raise RuntimeError(f"task {name!r} from {path} has recorded demonstrations, no demonstrator")
 
     obs_dim = _robosuite_obs_dim(name)
-    make_features(features, name)  # an unknown name, or another task's map: an error now
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon,
-                               obs_features=make_features(features, name), **dict(policy))
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
 
     return Task(name=name, make_env=make_env, make_demonstrator=make_demonstrator, make_policy=make_policy,
                 max_steps=int(max_steps),
