@@ -45,7 +45,8 @@ def task_settings(task: str) -> dict:
     settings = OmegaConf.to_container(OmegaConf.load(RECIPE).robomimic)
     if task not in settings:
         raise ValueError(f"task {task!r} has no settings in {RECIPE} (known: {sorted(settings)})")
-    return {"max_steps": None, "event_prob": None, "miss_width": 0.01, **settings[task]}
+    env = {"max_steps": None, "event_prob": None, "miss_width": 0.01, **settings[task]}
+    return {k: env[k] for k in ("max_steps", "event_prob", "miss_width")}  # not the policy's (e.g. features)
 
 
 def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
