@@ -13,6 +13,7 @@ from rfd_torchrl.data.robomimic import env_from_robomimic, load_robomimic, write
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv, make_robosuite
 from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LiftDemonstrator, SimSnapshot
+from rfd_torchrl.envs.testing import lateral_offset
 from rfd_torchrl.eval import evaluate
 
 
@@ -78,9 +79,7 @@ def test_lift_demonstrator_succeeds_and_its_latent_bends_the_route():
     # to the cube, over steps 8-14 (the first steps are the arm's settling transient)
     eef, cube = td["observation"][:, 8:15, 10:12], td["observation"][:, 0, 0:2]
     start = td["observation"][:, 4, 10:12]
-    along = cube - start
-    across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
-    lateral = ((eef - start[:, None]) * across[:, None]).sum(-1).mean(1)
+    lateral = lateral_offset(eef, start, cube)
     signed = lateral * torch.tensor(sides)
     assert bool((signed > 0).all()) and float(signed.mean()) > 0.01, (sides, lateral.tolist())
 

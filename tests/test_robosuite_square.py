@@ -7,6 +7,7 @@ import torch
 
 from rfd_torchrl.envs.robosuite import RobosuiteEnv
 from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS, DisplaceObject, SquareDemonstrator
+from rfd_torchrl.envs.testing import lateral_offset
 
 HANDLE = "SquareNut_handle_site"
 
@@ -50,9 +51,7 @@ def test_square_demonstrator_succeeds_and_its_latent_bends_the_route():
     # the handle, over steps 8-14 (the first steps are the arm's settling transient)
     eef = td["observation"][:, 8:15, 14:16]
     start = td["observation"][:, 4, 14:16]
-    along = torch.as_tensor(handles, dtype=torch.float32) - start
-    across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
-    lateral = ((eef - start[:, None]) * across[:, None]).sum(-1).mean(1)
+    lateral = lateral_offset(eef, start, torch.as_tensor(handles, dtype=torch.float32))
     signed = lateral * torch.tensor(sides)
     assert bool((signed > 0).all()) and float(signed.mean()) > 0.01, (sides, lateral.tolist())
 

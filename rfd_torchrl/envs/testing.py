@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded, Categorical
 from torchrl.envs import EnvBase
 
-__all__ = ["IntegratorEnv"]
+__all__ = ["IntegratorEnv", "lateral_offset"]
 
 
 class IntegratorEnv(EnvBase):
@@ -185,3 +185,19 @@ class IntegratorEnv(EnvBase):
             },
             batch_size=self.batch_size,
         )
+
+
+def lateral_offset(path: torch.Tensor, start: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean signed sideways offset ``[N]`` of planar paths ``[N, T, 2]`` from the lines ``start -> target`` ``[N, 2]``.
+
+    Positive to the left of the direction of travel; used to check that a demonstrator's
+    route latent bends its approach to the side it drew.
+
+    Example:
+        >>> path = torch.tensor([[[0.5, 0.1], [1.0, 0.1]]])
+        >>> lateral_offset(path, torch.zeros(1, 2), torch.tensor([[2.0, 0.0]])).tolist()
+        [0.10000000149011612]
+    """
+    along = target - start
+    across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
+    return ((path - start[:, None]) * across[:, None]).sum(-1).mean(1)
