@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from .robosuite import TASKS
+from .robosuite_demos import SquareDemonstrator
 
 __all__ = ["SquareFeatures", "FEATURES", "make_features"]
 
@@ -37,8 +38,10 @@ class SquareFeatures(nn.Module):
     offset from the peg (2) and the finger opening (1).
 
     Args:
-        grasp_offset: metres along the nut's x axis to the grasp point.
-        peg_xy: the square peg's position (fixed in robosuite's NutAssemblySquare).
+        grasp_offset: metres along the nut's x axis to the grasp point (default the
+            demonstrator's).
+        peg_xy: the square peg's position (fixed in robosuite's NutAssemblySquare; default the
+            demonstrator's).
 
     Example:
         >>> obs = torch.zeros(1, 23)
@@ -52,7 +55,8 @@ class SquareFeatures(nn.Module):
     obs_dim = 23
     out_dim = 33
 
-    def __init__(self, grasp_offset: float = 0.062, peg_xy: tuple[float, float] = (0.23, 0.10)):
+    def __init__(self, grasp_offset: float = SquareDemonstrator.grasp_offset,
+                 peg_xy: tuple[float, float] = tuple(SquareDemonstrator.peg)):
         super().__init__()
         self.grasp_offset = float(grasp_offset)
         self.register_buffer("peg_xy", torch.tensor(peg_xy, dtype=torch.float32), persistent=False)
