@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from ..models.interface import FlowPolicy
 from ..modules.sampler import sample_chunks
+from ..utils.distributed import barrier, world
 from ..utils.io import atomic_write_json
 
 __all__ = ["TeacherBank", "teacher_fingerprint"]
@@ -108,6 +109,12 @@ class TeacherBank:
             batch_size: observations per batch (one encode each, ``M`` samples sharing it).
             max_batches: stop after computing this many new batches (to bound a stage's
                 time; the rest is computed by a later call).
+
+        Data-parallel (several ``torch.distributed`` ranks, one node or a shared
+        filesystem with coherent memory maps): rank 0 creates the bank, rank ``r`` computes
+        the missing batches ``b = r (mod world_size)`` into the same memory-mapped files (batch
+        ``b``'s noise comes from its own seed, so the bank is the single-process one), and
+        all return once every batch is written.
         """
         if int(num_samples) != num_samples or num_samples < 1:
             raise ValueError(f"num_samples (M) must be a positive integer, got {num_samples!r}")
@@ -119,7 +126,8 @@ class TeacherBank:
         path = Path(root) / cls.folder_name(teacher, num_obs, num_samples, num_steps, seed)
         num_batches = -(-num_obs // batch_size)
         shape = [num_obs, int(num_samples), teacher.horizon, teacher.action_dim]
-        if not (path / "meta.json").exists():
+        where = world()
+        if where.main and not (path / "meta.json").exists():
             path.mkdir(parents=True, exist_ok=True)
             MemoryMappedTensor.empty(torch.Size(shape), dtype=torch.float32, filename=path / "chunks.memmap")
             done = MemoryMappedTensor.empty(torch.Size([num_batches]), dtype=torch.bool, filename=path / "done.memmap")
@@ -129,12 +137,14 @@ class TeacherBank:
                 seed=int(seed), batch_size=int(batch_size), num_batches=num_batches, shape=shape,
             )
             atomic_write_json(path / "meta.json", meta)  # written last: the bank exists from here on
+        barrier()  # data-parallel: rank 0 has created the files
         bank = cls(path)
         if bank.meta["batch_size"] != batch_size:
             raise ValueError(f"bank at {path} was built with batch_size={bank.meta['batch_size']}, got {batch_size}")
-        todo = [b for b in range(num_batches) if not bool(bank.done[b])]
+        # data-parallel: rank r owns the batches b = r (mod world size), whichever are already done
+        todo = [b for b in range(num_batches) if b % where.size == where.rank and not bool(bank.done[b])]
         if max_batches is not None:
-            todo = todo[: int(max_batches)]
+            todo = todo[: -(-int(max_batches) // where.size)]
         was_training = teacher.training
         teacher.eval()
         with torch.no_grad():
@@ -148,6 +158,7 @@ class TeacherBank:
                 bank.chunks[lo:hi] = chunk.cpu()
                 bank.done[b] = True  # after the data: a crash in between recomputes this batch
         teacher.train(was_training)
+        barrier()  # every rank's batches are in the shared memory-mapped files
         return bank
 
     def sample(self, index: Tensor, *, generator: torch.Generator | None = None, num_samples: int | None = None

@@ -22,6 +22,7 @@ from torch import Tensor
 from .. import keys
 from ..flow import TimeSampler, interpolate, make_time_sampler, velocity_target
 from ..models.interface import FlowPolicy
+from ..utils.distributed import mean_denominator
 from .common import KeyedLoss, find_handoff_entry, normalized_chunk
 
 __all__ = ["FlowMatchingLoss", "masked_mean", "draw_noise_and_time"]
@@ -52,7 +53,9 @@ def draw_noise_and_time(tensordict: TensorDictBase, like: Tensor, noise_key, tim
 def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
     """Mean of ``values`` ``[*B, H]`` over positions where ``valid`` is ``True``.
 
-    Without a mask it is the plain mean. Fully masked batches give 0 (no NaN).
+    Without a mask it is the plain mean. Fully masked batches give 0 (no NaN). In a
+    data-parallel trainer the valid count is the global batch's
+    (:func:`~rfd_torchrl.utils.distributed.global_masked_means`).
 
     Example:
         >>> masked_mean(torch.tensor([[1.0, 3.0]]), torch.tensor([[True, False]]))
@@ -61,7 +64,7 @@ def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
     if valid is None:
         return values.mean()
     valid = valid.to(values.dtype)
-    return (values * valid).sum() / valid.sum().clamp_min(1.0)
+    return (values * valid).sum() / mean_denominator(valid.sum()).clamp_min(1.0)
 
 
 class FlowMatchingLoss(KeyedLoss):

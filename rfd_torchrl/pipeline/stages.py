@@ -8,7 +8,10 @@ own folder and returns the :class:`Stage`; ``load_*`` functions read them back.
 
 The training stages (2, 4, 5) train with TorchRL's trainer and checkpoint into their
 folder's ``checkpoints/`` every ``checkpoint_every`` steps: a stage killed midway
-resumes from its last checkpoint to the weights of an uninterrupted run.
+resumes from its last checkpoint to the weights of an uninterrupted run. Under
+``torchrun`` they are data-parallel (every rank trains, rank 0 writes; see
+:mod:`rfd_torchrl.utils.distributed`) and the other stages run on rank 0 while the
+others wait (:meth:`StageStore.run`).
 
 A stage's outputs are a function of its settings and inputs only: the store runs each
 stage with the global torch generators seeded from the stage's own key
@@ -37,6 +40,7 @@ from ..eval.closed_loop import evaluate
 from ..eval.latency import measure_latency
 from ..models.interface import FlowPolicy
 from ..modules import Resolver
+from ..utils.distributed import is_main, world
 from ..utils.io import atomic_save
 from .methods import make_actor, make_proposer
 from .store import Stage, StageStore, derive_seed
@@ -54,6 +58,19 @@ __all__ = [
 
 #: The folder of a training stage's TorchRL checkpoints (removed once the stage's outputs are written).
 CHECKPOINTS = "checkpoints"
+
+
+def _save_trained(path: Path, file: str, state: dict) -> None:
+    """A training stage's result: written by rank 0 only (data-parallel ranks hold the same weights)."""
+    if is_main():
+        atomic_save(path / file, state)
+        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
+
+
+def _world_summary() -> dict:
+    """The ranks a training stage ran on (every rank draws the global batch from the stage's seed)."""
+    w = world()
+    return {"world_size": w.size} if w.distributed else {}
 
 
 def _settings(cfg: Mapping) -> TrainSettings:
@@ -127,11 +144,11 @@ def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping,
         policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), _settings(cfg), seed=seed,
                                           progress=progress, logger=logger, event_key=task.event_key,
                                           checkpoint_dir=path / CHECKPOINTS)
-        atomic_save(path / "policy.pt", policy.state_dict())
-        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
-        return {"final": history[-1], "seed": seed}
+        _save_trained(path, "policy.pt", policy.state_dict())
+        return {"final": history[-1], "seed": seed, **_world_summary()}
 
-    return store.run("base_policy", {"cfg": dict(cfg), "seed": seed, "task": task.settings}, run, deps=[demos])
+    return store.run("base_policy", {"cfg": dict(cfg), "seed": seed, "task": task.settings}, run, deps=[demos],
+                     collective=True)
 
 
 def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: Stage, banks: Stage | None, cfg: Mapping,
@@ -149,15 +166,14 @@ def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: S
                                        delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
                                        progress=progress, logger=logger, event_key=task.event_key,
                                        bank_samples=bank_samples, checkpoint_dir=path / CHECKPOINTS)
-        atomic_save(path / "policy.pt", student.state_dict())
-        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
-        return {"final": history[-1], "seed": seed}
+        _save_trained(path, "policy.pt", student.state_dict())
+        return {"final": history[-1], "seed": seed, **_world_summary()}
 
     deps = [demos, vla] + ([banks] if banks is not None and kind != "ttrtc" else [])
     config = {"cfg": dict(cfg), "d_max": d_max, "delay_law": delay_law, "seed": seed}
     if bank_samples is not None:
         config["bank_samples"] = bank_samples
-    return store.run(name or f"student_{kind}", config, run, deps=deps)
+    return store.run(name or f"student_{kind}", config, run, deps=deps, collective=True)
 
 
 # (3) ---------------------------------------------------------------------------------
@@ -174,7 +190,8 @@ def stage_banks(store: StageStore, task: Task, demos: Stage, vla: Stage, *, rfd_
         t1 = time.perf_counter()
         n = min(resolver_observations, len(observations))
         index = torch.randperm(len(observations), generator=torch.Generator().manual_seed(seed))[:n].sort().values
-        atomic_save(path / "resolver_index.pt", index)
+        if is_main():
+            atomic_save(path / "resolver_index.pt", index)
         res = TeacherBank.build(policy, observations[index], num_samples=resolver_samples, root=path / "resolver",
                                 num_steps=num_steps, batch_size=max(1, batch_size // 4), seed=seed + 1, progress=progress)
         return {"rfd_bank": str(rfd.path.relative_to(path)), "resolver_bank": str(res.path.relative_to(path)),
@@ -184,7 +201,8 @@ def stage_banks(store: StageStore, task: Task, demos: Stage, vla: Stage, *, rfd_
     # Banks resume on their own (per-batch completion flags), so an interrupted stage keeps its finished batches.
     return store.run("teacher_banks", {"rfd_samples": rfd_samples, "resolver_samples": resolver_samples,
                                        "resolver_observations": resolver_observations, "num_steps": num_steps,
-                                       "batch_size": batch_size, "seed": seed}, run, deps=[demos, vla])
+                                       "batch_size": batch_size, "seed": seed}, run, deps=[demos, vla],
+                     collective=True)  # data-parallel: the ranks share the batches of each bank
 
 
 def load_bank(stage: Stage, which: str) -> TeacherBank:
@@ -204,11 +222,11 @@ def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, bank
         resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), s=s,
                                       hidden=tuple(cfg.get("hidden", (754, 512, 256))), seed=seed, progress=progress,
                                       logger=logger, checkpoint_dir=path / CHECKPOINTS)
-        atomic_save(path / "resolver.pt", resolver.state_dict())
-        shutil.rmtree(path / CHECKPOINTS, ignore_errors=True)
-        return {"val_nll_per_coordinate": info["val_nll"], "best_step": info["best_step"], "seed": seed}
+        _save_trained(path, "resolver.pt", resolver.state_dict())
+        return {"val_nll_per_coordinate": info["val_nll"], "best_step": info["best_step"], "seed": seed,
+                **_world_summary()}
 
-    return store.run("resolver", {"cfg": dict(cfg), "s": s, "seed": seed}, run, deps=[vla, banks])
+    return store.run("resolver", {"cfg": dict(cfg), "s": s, "seed": seed}, run, deps=[vla, banks], collective=True)
 
 
 def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: Sequence[int]) -> Resolver:

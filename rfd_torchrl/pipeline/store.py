@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
+from ..utils.distributed import barrier, world
 from ..utils.io import atomic_write_json
 
 __all__ = ["Stage", "StageStore", "NotCached", "derive_seed", "seeded", "CACHE_VERSION"]
@@ -181,8 +182,15 @@ class StageStore:
         key = digest.hexdigest()[:12]
         return Stage(name=name, key=key, path=self.root / f"{name}-{key}", config=cfg, deps=dep_keys)
 
-    def run(self, name: str, config: Mapping, fn: Callable[[Path], dict], deps: Sequence[Stage] = ()) -> Stage:
+    def run(self, name: str, config: Mapping, fn: Callable[[Path], dict], deps: Sequence[Stage] = (), *,
+            collective: bool = False) -> Stage:
         """Runs ``fn(path) -> summary`` unless the stage is finished; returns the stage.
+
+        Several ranks (``torch.distributed``, e.g. under ``torchrun``): a ``collective`` stage
+        (data-parallel training) runs ``fn`` on every rank, which must write its outputs on
+        rank 0 only (:func:`~rfd_torchrl.utils.distributed.is_main`); any other stage runs on
+        rank 0 alone. Either way rank 0 alone writes ``stage.json`` and every rank returns
+        once it is written, so the stage is finished for all of them.
 
         ``fn`` runs inside :func:`seeded` with :attr:`Stage.seed`, so its results do not
         depend on the stages run before it in this process. A folder left by an
@@ -198,18 +206,27 @@ class StageStore:
             self.timings[name] = 0.0
             self.log(f"[{name}] reusing {stage.path.name} (ran in {stage.seconds:.1f} s)")
             return stage
-        stage.path.mkdir(parents=True, exist_ok=True)
+        where = world()
+        runs_here = where.main or collective
         start = time.perf_counter()
-        self.log(f"[{name}] running -> {stage.path.name}")
-        with seeded(stage.seed):
-            summary = fn(stage.path)
+        if runs_here:
+            stage.path.mkdir(parents=True, exist_ok=True)
+            if where.main:
+                self.log(f"[{name}] running -> {stage.path.name}")
+            with seeded(stage.seed):
+                summary = fn(stage.path)
         seconds = time.perf_counter() - start
-        atomic_write_json(stage.path / "stage.json", {
-            "name": name, "config": stage.config, "deps": stage.deps, "summary": _canonical(summary or {}),
-            "seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        })
+        if where.main:
+            atomic_write_json(stage.path / "stage.json", {
+                "name": name, "config": stage.config, "deps": stage.deps, "summary": _canonical(summary or {}),
+                "seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            })
+            self.log(f"[{name}] done in {seconds:.1f} s")
+        barrier()  # the other ranks return once rank 0 has written stage.json
+        if not stage.done:
+            raise RuntimeError(f"stage {name!r}: rank {where.rank} found no stage.json in {str(stage.path)!r} after "
+                               "rank 0 finished it (the ranks need one shared filesystem)")
         self.timings[name] = seconds
-        self.log(f"[{name}] done in {seconds:.1f} s")
         return stage
 
     def stage_seconds(self) -> dict[str, float]:

@@ -64,6 +64,7 @@ from tqdm.auto import tqdm
 
 from .checkpointing import CHECKPOINT_PREFIX, DurableCheckpoint, remove_stale_staging
 from .checks import check_int
+from .distributed import all_reduce_mean, global_masked_means, presample_flow_randomness, shard, wrap_ddp, world
 from .training import OptimConfig, make_optimizer
 
 __all__ = ["StepTrainer", "StepClock", "BatchSourceHook", "LossSumStepper", "make_trainer", "train_with_trainer"]
@@ -156,6 +157,7 @@ class BatchSourceHook(TrainerHookBase):
     ``BaseBatchSampler.handoffs.generator``; a replay buffer's own generator and its
     sampler's), and a replay buffer's sampler state. Buffer contents
     are not checkpointed (offline data: rebuilt identically by the restarted run).
+    ``transform`` maps each drawn batch (data-parallel training: this rank's shard).
 
     Example:
         >>> gen = torch.Generator().manual_seed(0)
@@ -165,8 +167,10 @@ class BatchSourceHook(TrainerHookBase):
         True
     """
 
-    def __init__(self, source, *, generators: Iterable[torch.Generator] = (), batch_size: int | None = None) -> None:
+    def __init__(self, source, *, generators: Iterable[torch.Generator] = (), batch_size: int | None = None,
+                 transform: Callable[[TensorDictBase], TensorDictBase] | None = None) -> None:
         self.source = source
+        self.transform = transform
         self._sampler_state = None
         found: list[torch.Generator] = []
         if isinstance(source, ReplayBuffer):
@@ -206,7 +210,7 @@ class BatchSourceHook(TrainerHookBase):
         batch = self.source(step) if self._draw is None else self._draw(None)
         if not isinstance(batch, TensorDictBase):
             raise TypeError(f"the batch source must return a TensorDict, got {type(batch).__name__} at step {step}")
-        return batch
+        return batch if self.transform is None else self.transform(batch)
 
     def __call__(self, tick: TensorDictBase) -> TensorDictBase:
         # ``Trainer.optim_steps`` counts the step before drawing its batch: step index = count - 1.
@@ -278,6 +282,7 @@ class _HistoryHook(TrainerHookBase):
 
     Row: ``{"step", "lr", <each scalar entry of the loss output>}``; the logger receives
     ``f"{desc}/{key}"`` for every key but ``step``, at ``step``. Checkpointed: the rows so far.
+    Data-parallel: the entries are the mean over the ranks' shards.
     """
 
     def __init__(self, scheduler, *, log_every: int, desc: str, logger=None, progress=None) -> None:
@@ -291,7 +296,10 @@ class _HistoryHook(TrainerHookBase):
         if losses is None or not (optim_steps % self.log_every == 0 or optim_steps == total):
             return None
         row = {"step": optim_steps, "lr": self.scheduler.get_last_lr()[0]}
-        row.update({k: float(v) for k, v in losses.items() if v.numel() == 1})
+        scalars = {k: v for k, v in losses.items() if v.numel() == 1}
+        if scalars and world().distributed:  # every rank logs at the same steps: the mean over the shards
+            scalars = dict(zip(scalars, all_reduce_mean(torch.stack([v.float().reshape(()) for v in scalars.values()]))))
+        row.update({k: float(v) for k, v in scalars.items()})
         self.rows.append(row)
         if self.progress is not None and self.progress.bar is not None:
             self.progress.bar.set_postfix({k: f"{v:.4f}" for k, v in row.items() if k.startswith("loss")})
@@ -398,10 +406,24 @@ class StepTrainer(Trainer):
         self.resume = resume
         self.stop_after = stop_after
         self.run_metadata = dict(run_metadata or {})
+        self.world = world()
         super().__init__(**kwargs)
+        #: Data-parallel: the DDP-wrapped loss module the updates go through (``None``: one process).
+        self.ddp = wrap_ddp(self.loss_module) if self.world.distributed else None
         self.collector.bind(self)
         if stop_after is not None:
             self.register_op("post_steps", self._maybe_stop)
+
+    def compute_loss(self, sub_batch: TensorDictBase, method: str | None = None):
+        """The loss module's output; data-parallel, through DDP (the gradients are averaged over the ranks)."""
+        if self.ddp is None or method is not None:
+            return super().compute_loss(sub_batch, method)
+        with global_masked_means():  # the global batch's valid counts: the single-process loss
+            return self.ddp(sub_batch)
+
+    def _save_trainer(self) -> None:
+        if self.world.main:  # one writer; every rank resumes from its checkpoints
+            super()._save_trainer()
 
     @property
     def step(self) -> int:
@@ -445,7 +467,7 @@ class StepTrainer(Trainer):
         """Resumes (if any checkpoint), runs TorchRL's training loop to ``total_frames`` steps, returns the history."""
         if self.resume:
             self.load_latest()
-        if self.checkpoint_dir is not None:
+        if self.checkpoint_dir is not None and self.world.main:
             remove_stale_staging(self.checkpoint_dir)
         self._stop_training, self._stop_reason = False, None  # a new call runs again (e.g. after a stop signal)
         self.loss_module.train()
@@ -493,6 +515,12 @@ def make_trainer(
     ``resume=False`` a directory holding checkpoints is refused. All randomness of a step
     must come from the global torch RNG or from those generators.
 
+    Data-parallel (a ``torch.distributed`` group of several ranks, e.g. under ``torchrun``
+    after :func:`~rfd_torchrl.utils.distributed.init_distributed`): every rank draws the
+    global batch and its flow noise, trains on its shard through DDP, logs the mean over
+    the ranks; rank 0 alone logs, shows progress and writes checkpoints, and every rank
+    resumes from them (:mod:`rfd_torchrl.utils.distributed`). Seed every rank alike.
+
     Example:
         >>> import tempfile
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -519,7 +547,12 @@ def make_trainer(
         stop_after = check_int("stop_after", stop_after, 1)
         if stop_after > steps:
             raise ValueError(f"stop_after must not exceed steps={steps}, got {stop_after!r}")
-    source = BatchSourceHook(batches, generators=generators, batch_size=batch_size)
+    where = world()
+    transform = None
+    if where.distributed:  # the global batch and its flow noise on every rank, then this rank's rows
+        transform = lambda batch: shard(presample_flow_randomness(loss_module, batch), where)  # noqa: E731
+        logger, progress = (logger, progress) if where.main else (None, False)
+    source = BatchSourceHook(batches, generators=generators, batch_size=batch_size, transform=transform)
 
     checkpoint = rotation = None
     if checkpoint_dir is not None:

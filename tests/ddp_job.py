@@ -1,0 +1,75 @@
+"""The data-parallel job of ``tests/test_distributed.py``: run it under ``torchrun`` (or alone, as the reference).
+
+    python -m torch.distributed.run --standalone --nproc_per_node 2 tests/ddp_job.py OUT [KILL_AT]
+
+On every rank: (1) the base policy trained directly with
+:func:`~rfd_torchrl.pipeline.training.fit_base_policy`, its weights saved per rank
+(``OUT/direct_rank{r}.pt``); (2) the cached stages of the main job that train or build
+banks (demonstrations, base policy, teacher banks, RFD student, resolver) in
+``OUT/stages``. With ``KILL_AT = k``, rank 0 kills itself (SIGKILL) after the base policy
+stage's ``k``-th update, once a checkpoint has been written; a second run resumes it.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+from pathlib import Path
+
+import torch
+
+from rfd_torchrl.pipeline.stages import (stage_banks, stage_base_policy, stage_demonstrations, stage_resolver,
+                                         stage_student, load_demonstrations)
+from rfd_torchrl.pipeline.store import StageStore
+from rfd_torchrl.pipeline.task import embedded_task
+from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
+from rfd_torchrl.utils import trainer as trainer_module
+from rfd_torchrl.utils.distributed import init_distributed, world
+from rfd_torchrl.utils.io import atomic_save
+
+TASK = embedded_task({"events": True}, {"width": 16, "depth": 1, "patch": 5}, horizon=10)
+BASE = {"steps": 12, "batch_size": 16, "lr": 1e-3, "warmup_steps": 2, "checkpoint_every": 5}
+STUDENT = {"steps": 6, "batch_size": 16, "lr": 5e-4, "warmup_steps": 1}
+RESOLVER = {"steps": 6, "batch_size": 16, "lr": 3e-4, "warmup_steps": 1, "hidden": [16]}
+
+
+def run(out: Path, kill_at: int | None = None) -> dict:
+    """The job's stages in ``out / "stages"`` (the single-process reference calls this directly)."""
+    torch.set_num_threads(1)
+    where = world()
+    store = StageStore(out / "stages", log=print if where.main else (lambda msg: None))
+    demos = stage_demonstrations(store, TASK, episodes=4, num_envs=4, seed=0, progress=False)
+    direct = out / f"direct_rank{where.rank}.pt"
+    if where.distributed and not direct.exists():
+        torch.manual_seed(0)
+        policy, _ = fit_base_policy(TASK.make_policy(), load_demonstrations(demos), TrainSettings(**BASE), seed=0,
+                                    progress=False, event_key=TASK.event_key)
+        atomic_save(direct, policy.state_dict())  # every rank its own file
+    if kill_at is not None and where.main:
+        _kill_after(kill_at)
+    vla = stage_base_policy(store, TASK, demos, BASE, seed=0, progress=False)
+    banks = stage_banks(store, TASK, demos, vla, rfd_samples=2, resolver_samples=4, resolver_observations=16,
+                        num_steps=2, batch_size=8, seed=0, progress=False)
+    rfd = stage_student(store, TASK, "rfd", demos, vla, banks, STUDENT, d_max=3, seed=0, progress=False)
+    resolver = stage_resolver(store, TASK, demos, vla, banks, RESOLVER, s=5, seed=0, progress=False)
+    return {"base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
+
+
+def _kill_after(updates: int) -> None:
+    """SIGKILL this process right after its ``updates``-th optimiser update (a crash, not a clean stop)."""
+    step = trainer_module.LossSumStepper.step
+    count = [0]
+
+    def killing_step(self, trainer, sub_batch):
+        out = step(self, trainer, sub_batch)
+        count[0] += 1
+        if count[0] == updates:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return out
+
+    trainer_module.LossSumStepper.step = killing_step
+
+
+if __name__ == "__main__":
+    init_distributed("gloo")
+    run(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else None)

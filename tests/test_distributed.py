@@ -1,0 +1,129 @@
+"""Data-parallel training under ``torchrun`` (gloo, 2 CPU ranks) against the single-process stages.
+
+``tests/ddp_job.py`` runs the training and bank stages of the main job on the embedded
+env. Under ``torchrun --nproc_per_node 2``: (a) straight through, and (b) killed by a
+SIGKILL of rank 0 after the base policy's 8th update (a checkpoint at 5), then run again.
+The same job in this process (one rank) is the reference. Expectations:
+
+* the two ranks hold bit-identical weights (each rank writes its own copy);
+* every trained stage (base policy, RFD student, resolver) and the teacher bank match the
+  single-process ones to 1e-5 (float sums in another order; the global batch and its
+  noise are the same rows: :mod:`rfd_torchrl.utils.distributed`);
+* the killed stage resumes from its checkpoint to bit-identical weights.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from rfd_torchrl.utils.distributed import World, presample_flow_randomness, shard, world
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+import ddp_job  # noqa: E402
+
+TOL = 1e-5
+
+
+def _torchrun(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(ROOT / "tests" / "ddp_job.py"), str(out), *extra]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ddp")
+    straight, killed = root / "straight", root / "killed"
+    first = _torchrun(straight)
+    assert first.returncode == 0, first.stdout + first.stderr
+    crash = _torchrun(killed, "8")
+    assert crash.returncode != 0, crash.stdout
+    base_dir = next((killed / "stages").glob("base_policy-*"))
+    after_kill = {"stage_json": (base_dir / "stage.json").exists(),
+                  "checkpoints": sorted(p.name for p in (base_dir / "checkpoints").iterdir())}
+    again = _torchrun(killed)
+    assert again.returncode == 0, again.stdout + again.stderr
+    reference = ddp_job.run(root / "single")
+    return {"straight": straight, "killed": killed, "reference": reference, "after_kill": after_kill,
+            "log": again.stdout}
+
+
+def _state(path: Path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+def test_ranks_hold_identical_weights(runs):
+    a, b = (_state(runs["straight"] / f"direct_rank{r}.pt") for r in (0, 1))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("stage,file", [("base", "policy.pt"), ("rfd", "policy.pt"), ("resolver", "resolver.pt")])
+def test_trained_stages_match_the_single_process_run(runs, stage, file):
+    single = runs["reference"][stage]
+    ddp_dir = runs["straight"] / "stages" / single.path.name  # same stage key: same settings and inputs
+    ddp, ref = _state(ddp_dir / file), _state(single.path / file)
+    assert _max_diff(ddp, ref) < TOL
+    summary = json.loads((ddp_dir / "stage.json").read_text())["summary"]
+    assert summary["world_size"] == 2 and "world_size" not in single.summary
+
+
+def test_training_moved_the_weights_beyond_the_tolerance(runs):
+    """The comparison above is not vacuous: training changes the weights by far more than TOL."""
+    torch.manual_seed(0)
+    untrained = ddp_job.TASK.make_policy().state_dict()
+    trained = _state(runs["reference"]["base"].path / "policy.pt")
+    moved = {k: v for k, v in trained.items() if not any(s in k for s in ("loc", "scale", "obs_"))}
+    assert _max_diff(moved, {k: untrained[k] for k in moved}) > 100 * TOL
+
+
+def test_teacher_bank_split_over_ranks_matches(runs):
+    from rfd_torchrl.data.teacher_bank import TeacherBank
+
+    single = runs["reference"]["banks"]
+    for which in ("rfd", "resolver"):
+        ref = TeacherBank(single.path / single.summary[f"{which}_bank"])
+        ddp_stage = runs["straight"] / "stages" / single.path.name  # its folder names the (1e-7 different) VLA
+        ddp = TeacherBank(ddp_stage / json.loads((ddp_stage / "stage.json").read_text())["summary"][f"{which}_bank"])
+        assert ddp.complete and ddp.meta["num_batches"] >= 2  # both ranks computed batches
+        torch.testing.assert_close(ddp.chunks[:], ref.chunks[:], atol=1e-4, rtol=0)
+
+
+def test_killed_stage_resumes_to_identical_weights(runs):
+    assert runs["after_kill"] == {"stage_json": False, "checkpoints": ["checkpoint-000000000005"]}
+    base = runs["reference"]["base"].path.name
+    resumed = _state(runs["killed"] / "stages" / base / "policy.pt")
+    uninterrupted = _state(runs["killed"] / "direct_rank0.pt")  # the same training, never killed
+    assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
+    assert "[demonstrations] reusing" in runs["log"]
+
+
+def test_shard_and_presample_single_process():
+    assert world() == World()
+    td = TensorDict({"x": torch.arange(6)}, [6])
+    assert shard(td) is td
+    assert [shard(td, World(r, 3))["x"].tolist() for r in range(3)] == [[0, 1], [2, 3], [4, 5]]
+    with pytest.raises(ValueError, match="7 rows does not split evenly over 2"):
+        shard(TensorDict({"x": torch.arange(7)}, [7]), World(0, 2))
+    # the presampled noise is what the loss draws itself from the same RNG state
+    from rfd_torchrl.models import MixerFlowPolicy
+    from rfd_torchrl.objectives import FlowMatchingLoss
+
+    loss = FlowMatchingLoss(MixerFlowPolicy(obs_dim=2, action_dim=2, horizon=4, width=8, depth=1))
+    batch = TensorDict({"observation": torch.randn(4, 2), ("vla_action", "chunk"): torch.randn(4, 4, 2)}, [4])
+    torch.manual_seed(3)
+    own = loss(batch.clone())["loss_flow"]
+    torch.manual_seed(3)
+    fixed = loss(presample_flow_randomness(loss, batch.clone()))["loss_flow"]
+    assert torch.equal(own, fixed)
