@@ -11,6 +11,7 @@ changing a stage's settings reruns it and what depends on it). The run ends by w
 """
 from __future__ import annotations
 
+import dataclasses
 import resource
 import time
 from pathlib import Path
@@ -25,6 +26,7 @@ from rfd_torchrl.pipeline.report import write_report
 from rfd_torchrl.pipeline.results import assemble_results, load_control_results, variant_name
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.pipeline.task import embedded_task
+from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.io import atomic_write_json
 
 
@@ -32,12 +34,16 @@ from rfd_torchrl.utils.io import atomic_write_json
 def main(cfg: DictConfig) -> dict:
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
+    # Under torchrun the training stages and teacher banks are data-parallel, the other stages
+    # run on rank 0, and rank 0 writes the report (docs/scale.md).
+    where = init_distributed()
     variant = variant_name(cfg.env)
     out_dir = Path(cfg.out_root) / variant
-    store = StageStore(out_dir / "stages")
-    logger = _logger(out_dir, variant)
+    store = StageStore(out_dir / "stages", log=print if where.main else _silent)
+    logger = _logger(out_dir, variant) if where.main else None
     task = embedded_task(OmegaConf.to_container(cfg.env), OmegaConf.to_container(cfg.policy), horizon=cfg.chunk.H,
                          recording=OmegaConf.to_container(cfg.recording))
+    task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
     plain = OmegaConf.to_container(cfg, resolve=True)
     # The paper's stages (rfd_torchrl/pipeline/job.py): demonstrations from the scripted
     # (non-Markovian, by default) demonstrator, the base policy ("VLA"), teacher banks, the
@@ -47,11 +53,13 @@ def main(cfg: DictConfig) -> dict:
     # processes; the other stages run here, where batched inference gains from a second
     # thread (docs/main_job.md). Each stage seeds its own randomness, so the results are the
     # sequential job's (workers=1).
-    lanes = StageLanes(cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
+    lanes = StageLanes(1 if where.distributed else cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     job = submit_job(lanes, store, task, plain, logger=logger,
                      here=("demonstrations", "base_policy", "teacher_banks", "evaluation", "latency"))
     out = job.results()
     lanes.wait()
+    if not where.main:
+        return {}
 
     # The report: paper-style tables, plots, and every claim marked reproduced or not.
     # Peak memory of the runs that computed the stages (this process only reloaded the cached ones).
@@ -66,6 +74,10 @@ def main(cfg: DictConfig) -> dict:
     report = write_report(results, arrays, out_dir, controls=load_control_results(Path(cfg.out_root), variant))
     print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {peak_mb:.0f} MiB)")
     return results.to_dict()
+
+
+def _silent(message: str) -> None:
+    """The stage log of ranks other than 0."""
 
 
 def _logger(out_dir: Path, variant: str):

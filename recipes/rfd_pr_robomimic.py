@@ -18,6 +18,7 @@ in ``out_root/<variant>/`` lists the tasks side by side.
 """
 from __future__ import annotations
 
+import dataclasses
 import resource
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from rfd_torchrl.data.robomimic import read_env_args
 from rfd_torchrl.envs.robosuite import TASKS
 from rfd_torchrl.pipeline.task import robomimic_dataset_task, robosuite_task
 from rfd_torchrl.pipeline.tasks_report import write_tasks_report
+from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.io import atomic_write_json
 from rfd_torchrl.utils.versions import library_versions
 
@@ -43,6 +45,7 @@ from rfd_torchrl.utils.versions import library_versions
 def main(cfg: DictConfig) -> dict:
     start = time.perf_counter()
     torch.set_num_threads(cfg.threads)
+    where = init_distributed()  # torchrun: data-parallel training stages, the rest on rank 0 (docs/scale.md)
     plain = OmegaConf.to_container(cfg, resolve=True)
     variant = variant_name(plain["env"])
     root = Path(cfg.out_root) / variant
@@ -53,8 +56,10 @@ def main(cfg: DictConfig) -> dict:
         plain["tasks"] = [read_env_args(plain["dataset"])["env_name"]]  # the file's task only
         plain["robomimic"].setdefault(plain["tasks"][0], {"max_steps": TASKS[plain["tasks"][0]].horizon})
         variant, root = "custom", Path(cfg.out_root) / "dataset"  # not a control variant of the scripted data
-    stores = {name: StageStore(root / name / "stages") for name in plain["tasks"]}
-    lanes = StageLanes(cfg.workers, store=list(stores.values()), log_dir=root / "logs" / "stages")
+    stores = {name: StageStore(root / name / "stages", log=print if where.main else (lambda message: None))
+              for name in plain["tasks"]}
+    lanes = StageLanes(1 if where.distributed else cfg.workers, store=list(stores.values()),
+                       log_dir=root / "logs" / "stages")
     jobs = {}
     for i, name in enumerate(plain["tasks"]):
         settings = plain["robomimic"][name]
@@ -67,8 +72,15 @@ def main(cfg: DictConfig) -> dict:
                                   miss_width=settings.get("miss_width", 0.01), max_envs=cfg.max_envs,
                                   features=settings.get("features", "raw"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
-        jobs[name] = (task, submit_job(lanes, stores[name], task, plain, logger=_logger(root / name, name),
+        task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
+        jobs[name] = (task, submit_job(lanes, stores[name], task, plain,
+                                       logger=_logger(root / name, name) if where.main else None,
                                        prefix=f"{name}.", simulation_priority=float(i)))
+    if not where.main:
+        lanes.wait()
+        for _, job in jobs.values():
+            job.results()
+        return {}
     versions = library_versions()
     results = {}
     for name, (task, job) in jobs.items():

@@ -64,3 +64,12 @@ def test_smolvla_example_runs(capsys):
     moved = {n for (n, p), q in zip(student.named_parameters(), vla.parameters()) if not torch.equal(p, q)}
     assert moved and all(".vlm_with_expert.vlm." not in n for n in moved)
     assert any(".lm_expert." in n for n in moved)
+
+
+def test_scale_example_runs(capsys):
+    blocks = _python_blocks(DOCS / "scale.md")
+    assert len(blocks) == 1
+    namespace: dict = {}
+    exec(compile(blocks[0], "docs/scale.md", "exec"), namespace)
+    assert "same outcomes: True" in capsys.readouterr().out
+    assert len(set(namespace["outcomes"][2]["length"].tolist())) > 1  # the episodes differ

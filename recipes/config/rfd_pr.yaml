@@ -12,6 +12,7 @@ out_root: outputs/rfd_pr          # stage cache and reports; one folder per vari
 progress: true
 threads: 2                        # torch threads of the main process
 workers: 2                        # processes for independent stages (1 thread each; 1 = sequential)
+eval_workers: 1                   # processes simulating each evaluation's envs (docs/scale.md; same episodes)
 
 env:                              # EmbeddedEnvConfig fields (the benchmark's parameters are fixed)
   non_markovian: true

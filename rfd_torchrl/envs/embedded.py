@@ -264,6 +264,9 @@ class EmbeddedEnv(EnvBase):
 
     Keyword Args:
         seed: seed of the per-episode draws (random when ``None``).
+        first_index: the global index of this batch's first env: a slice of a larger batch
+            run in another process (:func:`~rfd_torchrl.envs.parallel.sharded_env`) draws
+            the episodes of the same global envs.
         device: torch device.
 
     Example:
@@ -282,14 +285,17 @@ class EmbeddedEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, config: EmbeddedEnvConfig | None = None, num_envs: int = 1, *, seed: int | None = None,
-                 device=None):
+                 first_index: int = 0, device=None):
         config = EmbeddedEnvConfig() if config is None else config
         if not isinstance(config, EmbeddedEnvConfig):
             raise TypeError(f"config must be an EmbeddedEnvConfig, got {type(config).__name__}")
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(first_index, bool) or int(first_index) != first_index or first_index < 0:
+            raise ValueError(f"first_index must be an integer >= 0, got {first_index!r}")
         super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
         self.config = config
+        self.first_index = int(first_index)
         self.num_envs = n = int(num_envs)
         dev = self.device
         flag = lambda: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev)  # noqa: E731
@@ -316,7 +322,7 @@ class EmbeddedEnv(EnvBase):
         self._event_step = torch.zeros(n, e, dtype=torch.long, device=dev)
         self._event_ahead = torch.zeros(n, e, device=dev)
         self._event_lateral = torch.zeros(n, e, device=dev)
-        self._env_index = torch.arange(n, device=dev)
+        self._env_index = torch.arange(self.first_index, self.first_index + n, device=dev)
         self._set_seed(seed)
 
     # ----------------------------------------------------------------- seeding and state

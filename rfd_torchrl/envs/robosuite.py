@@ -3,10 +3,12 @@
 :class:`RobosuiteEnv` steps ``N`` robosuite environments of one task in one process
 (``batch_size [N]``, partial resets and the ``"_step"`` mask supported, like the embedded
 env), with RoboMimic's low-dimensional observations concatenated into ``"observation"``
-and, optionally, camera images. For multi-process evaluation, put ``RobosuiteEnv(task, 1)``
-workers in TorchRL's ``ParallelEnv``; every episode's initial state comes from its own
-seed (:meth:`RobosuiteEnv.episode_seeds`), so it does not depend on how episodes are
-spread over workers.
+and, optionally, camera images. Every episode's initial state and events come from its
+own seed, a function of the env seed, the env's global index and the episode's number
+(:meth:`RobosuiteEnv.episode_seed`), so they do not depend on how envs are spread over
+processes: for multi-process evaluation, :func:`~rfd_torchrl.envs.parallel.sharded_env`
+puts slices ``RobosuiteEnv(task, n, first_index=...)`` of one batch into TorchRL's
+``ParallelEnv`` workers.
 
 Per step it writes ``"observation"`` ``[N, D]``, ``"reward"`` (robosuite's sparse reward:
 1 on success), ``"success"`` (the task's ``_check_success``; terminates the episode when
@@ -138,7 +140,9 @@ class RobosuiteEnv(EnvBase):
             episode's seed.
         miss_fails: a grasp that closes the gripper on nothing (finger opening below
             ``miss_width`` metres) fails the episode (``("info", "failure")``, terminated).
-        seed: seeds the episode seeds (:meth:`episode_seeds`).
+        seed: seeds the episode seeds (:meth:`episode_seed`).
+        first_index: the global index of this batch's first env (a slice of a larger
+            batch in another process, :func:`~rfd_torchrl.envs.parallel.sharded_env`).
 
     Example:
         >>> env = RobosuiteEnv("Lift", 2, horizon=5, seed=0)
@@ -152,7 +156,7 @@ class RobosuiteEnv(EnvBase):
     def __init__(self, task: str, num_envs: int = 1, *, obs_keys: tuple[str, ...] | None = None,
                  cameras: tuple[str, ...] = (), image_size: int = 84, horizon: int | None = None,
                  terminate_on_success: bool = True, events=None, miss_fails: bool = False, miss_width: float = 0.01,
-                 control_freq: int = 20, seed: int = 0, device=None, **robosuite_kwargs):
+                 control_freq: int = 20, seed: int = 0, first_index: int = 0, device=None, **robosuite_kwargs):
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if task not in TASKS:
@@ -160,6 +164,9 @@ class RobosuiteEnv(EnvBase):
         super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
         self.task, self.spec = task, TASKS[task]
         self.num_envs = int(num_envs)
+        if isinstance(first_index, bool) or int(first_index) != first_index or first_index < 0:
+            raise ValueError(f"first_index must be an integer >= 0, got {first_index!r}")
+        self.first_index = int(first_index)
         self.horizon = int(horizon or self.spec.horizon)
         self.terminate_on_success = bool(terminate_on_success)
         self.cameras, self.image_size = tuple(cameras), int(image_size)
@@ -187,7 +194,7 @@ class RobosuiteEnv(EnvBase):
                                    torch.as_tensor(high, dtype=torch.float32).expand(n, -1), shape=(n, low.shape[0]))
         self.reward_spec = Unbounded((n, 1))
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(n,))
-        self._generator = torch.Generator()
+        self._episode_index = torch.zeros(n, dtype=torch.long)  # episodes started since seeding, per env
         self._set_seed(seed)
         self._obs = torch.zeros(n, dim)
         self._pixels = {c: torch.zeros(n, 3, self.image_size, self.image_size, dtype=torch.uint8) for c in self.cameras}
@@ -200,15 +207,29 @@ class RobosuiteEnv(EnvBase):
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(0 if seed is None else int(seed))
+        self._seed = 0 if seed is None else int(seed)
+        end = self.first_index + self.num_envs
+        first = torch.randint(0, 2**31 - 1, (end,), generator=torch.Generator().manual_seed(self._seed))
+        self._first_seeds = first[self.first_index:]  # a prefix of one stream: the same for any slicing
+        self._episode_index.zero_()
 
-    def episode_seeds(self, count: int) -> torch.Tensor:
-        """Draws the next ``count`` episode seeds from the env's generator (used at every reset).
+    def episode_seed(self, env: int, episode: int) -> int:
+        """The seed of episode ``episode`` (0 = the first since seeding) of this batch's env ``env``.
 
-        Each reset draws one seed per env of the batch (whatever the reset mask), so a fixed
-        env seed fixes every episode's initial state and event whatever the actor does.
+        A function of the env seed, the env's global index ``first_index + env`` and
+        ``episode`` only, whatever the actions, the reset order or the other envs: episode 0
+        is the global index's draw of one ``torch.randint`` stream of the env seed, later
+        episodes come from ``numpy.random.SeedSequence([seed, global index, episode])``.
+
+        Example:
+            >>> a, b = RobosuiteEnv("Lift", 3, seed=4), RobosuiteEnv("Lift", 1, seed=4, first_index=2)
+            >>> a.episode_seed(2, 0) == b.episode_seed(0, 0), a.episode_seed(2, 5) == b.episode_seed(0, 5)
+            (True, True)
         """
-        return torch.randint(0, 2**31 - 1, (count,), generator=self._generator)
+        if episode == 0:
+            return int(self._first_seeds[env])
+        state = np.random.SeedSequence([self._seed, self.first_index + int(env), int(episode)]).generate_state(1)
+        return int(state[0] & 0x7FFFFFFF)
 
     # ------------------------------------------------------------------ observations
     def flat_observation(self, raw: dict) -> np.ndarray:
@@ -233,10 +254,10 @@ class RobosuiteEnv(EnvBase):
         mask = torch.ones(n, dtype=torch.bool)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(n)
-        seeds = self.episode_seeds(n)
         with _quiet():
             for i in torch.nonzero(mask).flatten().tolist():
-                seed = int(seeds[i])
+                seed = self.episode_seed(i, int(self._episode_index[i]))
+                self._episode_index[i] += 1
                 reseed(self.sims[i], seed)
                 self._rngs[i] = np.random.default_rng([seed, 1])
                 self._read(i, self.sims[i].reset())

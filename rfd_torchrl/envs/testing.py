@@ -28,7 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded, Categorical
 from torchrl.envs import EnvBase
 
-__all__ = ["IntegratorEnv", "lateral_offset"]
+__all__ = ["IntegratorEnv", "lateral_offset", "lift_servo"]
 
 
 class IntegratorEnv(EnvBase):
@@ -201,3 +201,31 @@ def lateral_offset(path: torch.Tensor, start: torch.Tensor, target: torch.Tensor
     along = target - start
     across = torch.stack([-along[:, 1], along[:, 0]], -1) / along.norm(dim=-1, keepdim=True)
     return ((path - start[:, None]) * across[:, None]).sum(-1).mean(1)
+
+
+def lift_servo(td: TensorDictBase, horizon: int = 10) -> TensorDictBase:
+    """A fixed observation-feedback chunk policy for robosuite Lift (low-dim observation): to the cube, close, lift.
+
+    Writes :data:`~rfd_torchrl.keys.ACTION_CHUNK` ``[N, horizon, 7]``: the OSC delta
+    ``8 * (cube - eef)`` (clipped), the gripper open until the grip site is within
+    1.2 cm of the cube, then closed, and up once the fingers hold it (opening below
+    4.5 cm), repeated over the chunk. Some episodes succeed and some do not (events,
+    missed grasps): a cheap policy whose outcomes depend on each episode's initial state,
+    for evaluation tests and benchmarks.
+
+    Example:
+        >>> td = lift_servo(TensorDict({"observation": torch.zeros(2, 19)}, [2]), horizon=4)
+        >>> td["vla_action", "chunk"].shape
+        torch.Size([2, 4, 7])
+    """
+    from .. import keys
+
+    obs = td["observation"]
+    rel = obs[:, 7:10]  # object-state: cube position, quaternion, cube - eef
+    near = (rel[:, :2].norm(dim=-1) < 0.012) & (rel[:, 2].abs() < 0.012)
+    action = torch.zeros(obs.shape[0], 7)
+    action[:, :3] = (8 * rel).clamp(-1, 1)
+    action[:, 6] = torch.where(near, 1.0, -1.0)
+    action[near, :3] = 0.0
+    action[near & (obs[:, -2:].abs().sum(-1) < 0.045), 2] = 0.8
+    return td.set(keys.ACTION_CHUNK, action[:, None].expand(-1, horizon, -1).clone())

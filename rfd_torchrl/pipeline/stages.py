@@ -259,7 +259,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
             states = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon,
                                           num_states=num_states, seed=seed)
         else:
-            states = rollout_states(lambda n: task.make_env(n, seed), vla, delay=delay, s=s, horizon=horizon,
+            states = rollout_states(lambda n: task.eval_env(n, seed), vla, delay=delay, s=s, horizon=horizon,
                                     num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64))
         # One generator per method: a method's proposals do not depend on which others are listed.
         proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
@@ -299,7 +299,7 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
                            generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
-            result = evaluate(lambda n: task.make_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon,
+            result = evaluate(lambda n: task.eval_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon,
                               seed=seed, progress=progress, batch_size=task.max_envs)
         out = result.as_dict()
         out.pop("per_episode", None)

@@ -6,10 +6,12 @@ on simulators (robosuite, LIBERO) with any :class:`~rfd_torchrl.models.FlowPolic
 """
 from __future__ import annotations
 
+import dataclasses  # noqa: F401  (doctest namespace)
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Mapping
 
 import numpy as np  # noqa: F401  (doctest namespace)
+import torch  # noqa: F401  (doctest namespace)
 
 from torchrl.envs import EnvBase
 
@@ -25,7 +27,9 @@ class Task:
 
     Attributes:
         name: short name used in stage folders and the report.
-        make_env: ``(num_envs, seed) -> EnvBase`` with ``batch_size [num_envs]``.
+        make_env: ``(num_envs, seed, first_index=0) -> EnvBase`` with ``batch_size [num_envs]``,
+            its envs the ``first_index``-th onwards of a larger batch (their episodes are
+            drawn from the seed and their global indices).
         make_demonstrator: ``(env, seed) -> policy`` writing ``"action"`` (a scripted
             expert; for dataset-based tasks, the recorder is replaced by a loader).
         make_policy: ``() -> FlowPolicy`` (fresh, untrained).
@@ -41,6 +45,8 @@ class Task:
         load_demos: for a task whose demonstrations come from a file, ``(episodes) ->
             Demonstrations`` (the first ``episodes``); the demonstrations stage then loads
             instead of recording (``make_demonstrator`` is not called).
+        eval_workers: processes that simulate the closed-loop and rollout-state envs
+            (:meth:`eval_env`); the outcomes do not depend on it.
     """
 
     name: str
@@ -53,6 +59,29 @@ class Task:
     action_key: Any = "action"
     max_envs: int | None = None
     load_demos: Callable[[int], Any] | None = None
+    eval_workers: int = 1
+
+    def eval_env(self, num_envs: int, seed: int | None = None) -> EnvBase:
+        """The env of evaluation: ``make_env(num_envs, seed)``, simulated by up to :attr:`eval_workers` processes.
+
+        TorchRL's ``ParallelEnv`` over slices of the batch
+        (:func:`~rfd_torchrl.envs.parallel.sharded_env`); the policy stays batched in this
+        process, and every episode is the one ``make_env(num_envs, seed)`` would give.
+
+        Example:
+            >>> task = dataclasses.replace(embedded_task({}, {"width": 8, "depth": 1, "patch": 5}, horizon=10),
+            ...                            eval_workers=2)
+            >>> env = task.eval_env(4, 0)
+            >>> torch.equal(env.reset()["observation"], task.make_env(4, 0).reset()["observation"])
+            True
+            >>> env.close()
+        """
+        from ..envs.parallel import sharded_env
+
+        if self.eval_workers == 1:  # also for a make_env without first_index
+            return self.make_env(num_envs, seed)
+        return sharded_env(lambda n, first_index: self.make_env(n, seed, first_index=first_index), num_envs,
+                           workers=self.eval_workers)
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
@@ -84,8 +113,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
     if features not in ("raw", "relative"):
         raise ValueError(f"policy features must be 'raw' or 'relative', got {features!r}")
 
-    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
-        return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed)
+    def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+        return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed, first_index=first_index)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
         demo = ScriptedDemonstrator(env_, demo_config, seed=seed)
@@ -153,8 +182,9 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     demo_cls, event_factory = DEMONSTRATORS[name]
     event = event_factory() if event_prob is None else dataclasses.replace(event_factory(), prob=float(event_prob))
 
-    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
-        return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, horizon=max_steps, miss_fails=True,
+    def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+        return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, first_index=first_index,
+                            horizon=max_steps, miss_fails=True,
                             miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
@@ -209,8 +239,9 @@ def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int
     name = read_env_args(path).get("env_name")
     env_from_robomimic(path, 1, horizon=max_steps).close()  # the file's keys match its env, or a named error
 
-    def make_env(num_envs: int, seed: int | None = None) -> EnvBase:
-        return env_from_robomimic(path, num_envs, seed=0 if seed is None else seed, horizon=max_steps)
+    def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+        return env_from_robomimic(path, num_envs, seed=0 if seed is None else seed, first_index=first_index,
+                                  horizon=max_steps)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
         raise RuntimeError(f"task {name!r} from {path} has recorded demonstrations, no demonstrator")

@@ -16,6 +16,7 @@ out_root: outputs/rfd_pr_robomimic  # <out_root>/<variant>/<task>/ per task; sta
 progress: true
 threads: 1                          # torch threads of the main process (simulation is single-threaded)
 workers: 2                          # processes for independent stages (both tasks share them)
+eval_workers: 1                     # processes simulating each evaluation's envs (docs/scale.md; same episodes)
 
 tasks: [Lift, NutAssemblySquare]
 dataset: null                       # a RoboMimic HDF5 file: its task, demos and env instead of the scripted ones

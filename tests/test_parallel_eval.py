@@ -1,0 +1,76 @@
+"""Multi-process evaluation: a fixed policy's per-episode outcomes are the same with 1 and 2 env workers.
+
+The closed-loop path of the job (:meth:`Task.eval_env` inside :func:`evaluate`, through
+``DelayTransform`` from reset, partial resets and frozen finished rows) on the embedded
+env and on robosuite Lift. The reference is the one-process env; every per-episode
+tensor (success, return, length, handoffs, seam statistics) must be equal, which fails
+as soon as one episode starts elsewhere (e.g. with TorchRL's own per-worker seeds).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.envs.delay import DelayTransform
+from rfd_torchrl.envs.embedded import EmbeddedEnv
+from rfd_torchrl.envs.latency import RandomDelay
+from rfd_torchrl.envs.parallel import sharded_env, worker_count
+from rfd_torchrl.envs.testing import lift_servo
+from rfd_torchrl.eval.closed_loop import evaluate
+from rfd_torchrl.pipeline.methods import make_actor
+from rfd_torchrl.pipeline.task import embedded_task, robosuite_task
+
+
+def _outcomes(task, actor_factory, *, workers: int, **kwargs) -> dict[str, torch.Tensor]:
+    task = dataclasses.replace(task, eval_workers=workers)
+    with torch.no_grad():
+        result = evaluate(lambda n: task.eval_env(n, kwargs["seed"]), actor_factory(), progress=False, **kwargs)
+    return result.per_episode
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), (k, a[k], b[k])
+
+
+def test_embedded_outcomes_do_not_depend_on_the_workers():
+    task = embedded_task({"events": True}, {"width": 16, "depth": 1, "patch": 5}, horizon=10)
+    torch.manual_seed(0)
+    vla = task.make_policy().eval()  # a fixed (untrained) flow policy: varied lengths, some successes
+
+    def actor():
+        return make_actor("naive", {"vla": vla}, num_samples=1, s=5, resolver=None,
+                          generator=torch.Generator().manual_seed(1))
+
+    kw = dict(episodes=12, delay=RandomDelay(DelayDistribution.uniform(3)), s=5, H=10, seed=3, batch_size=8)
+    one, two = _outcomes(task, actor, workers=1, **kw), _outcomes(task, actor, workers=2, **kw)
+    _assert_same(one, two)
+    assert len(set(one["length"].tolist())) > 3  # the episodes differ from each other
+
+
+def test_robosuite_lift_outcomes_do_not_depend_on_the_workers():
+    task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10, max_steps=80,
+                          miss_width=0.03)
+    kw = dict(episodes=8, delay=2, s=5, H=10, seed=5)
+    one, two = _outcomes(task, lambda: lift_servo, workers=1, **kw), _outcomes(task, lambda: lift_servo, workers=2, **kw)
+    _assert_same(one, two)
+    assert 0 < int(one["success"].sum()) < 8 and len(set(one["length"].tolist())) > 1
+
+
+def test_sharded_env_specs_and_slices():
+    env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=4, first_index=first_index), 4, workers=2)
+    try:
+        check_env_specs(TransformedEnv(env, DelayTransform(2, s=3, H=6)))
+        env.set_seed(4)
+        torch.testing.assert_close(env.reset()["observation"], EmbeddedEnv(num_envs=4, seed=4).reset()["observation"])
+    finally:
+        env.close()
+    assert [worker_count(n, 4) for n in (8, 6, 7)] == [4, 3, 1]
+    with pytest.raises(ValueError, match="first_index must be an integer >= 0, got -1"):
+        EmbeddedEnv(num_envs=2, seed=0, first_index=-1)
