@@ -6,7 +6,8 @@ On every rank: (1) the base policy trained directly with
 :func:`~rfd_torchrl.pipeline.training.fit_base_policy`, its weights saved per rank
 (``OUT/direct_rank{r}.pt``); (2) the cached stages of the main job that train or build
 banks (demonstrations, base policy, teacher banks, RFD student, resolver) in
-``OUT/stages``. With ``KILL_AT = k``, rank 0 kills itself (SIGKILL) after the base policy
+``OUT/stages``; rank 1 starts 3 s late (it must still take part in every stage rank 0
+runs). With ``KILL_AT = k``, rank 0 kills itself (SIGKILL) after the base policy
 stage's ``k``-th update, once a checkpoint has been written; a second run resumes it.
 """
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -37,6 +39,8 @@ def run(out: Path, kill_at: int | None = None) -> dict:
     """The job's stages in ``out / "stages"`` (the single-process reference calls this directly)."""
     torch.set_num_threads(1)
     where = world()
+    if where.rank == 1:  # late: rank 0 finishes the demonstrations before rank 1 asks whether they are done
+        time.sleep(3)
     store = StageStore(out / "stages", log=print if where.main else (lambda msg: None))
     demos = stage_demonstrations(store, TASK, episodes=4, num_envs=4, seed=0, progress=False)
     direct = out / f"direct_rank{where.rank}.pt"

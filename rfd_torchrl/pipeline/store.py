@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
-from ..utils.distributed import barrier, world
+from ..utils.distributed import barrier, rank0_value, world
 from ..utils.io import atomic_write_json
 
 __all__ = ["Stage", "StageStore", "NotCached", "derive_seed", "seeded", "CACHE_VERSION"]
@@ -202,7 +202,7 @@ class StageStore:
         if self._cached_only and not stage.done:
             raise NotCached(name)
         self.stages[name] = stage
-        if stage.done:
+        if rank0_value(stage.done):  # several ranks: rank 0 decides for all
             self.timings[name] = 0.0
             self.log(f"[{name}] reusing {stage.path.name} (ran in {stage.seconds:.1f} s)")
             return stage

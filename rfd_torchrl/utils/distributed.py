@@ -43,7 +43,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 __all__ = ["World", "world", "is_main", "init_distributed", "barrier", "shard", "presample_flow_randomness",
-           "LossForwarder", "wrap_ddp", "all_reduce_mean", "global_masked_means", "mean_denominator"]
+           "LossForwarder", "wrap_ddp", "all_reduce_mean", "global_masked_means", "mean_denominator", "rank0_value"]
 
 #: Environment variables ``torchrun`` sets for every rank.
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
@@ -136,6 +136,23 @@ def barrier() -> None:
     """
     if world().distributed:
         dist.barrier()
+
+
+def rank0_value(value: Any) -> Any:
+    """Rank 0's ``value`` on every rank (``value`` itself outside a process group): one decision for all.
+
+    E.g. whether a stage is already finished: a rank that looks later could see the
+    ``stage.json`` rank 0 has just written and skip a stage the others run.
+
+    Example:
+        >>> rank0_value(3)
+        3
+    """
+    if not world().distributed:
+        return value
+    box = [value]
+    dist.broadcast_object_list(box, src=0)
+    return box[0]
 
 
 def shard(batch: TensorDictBase, where: World | None = None) -> TensorDictBase:
