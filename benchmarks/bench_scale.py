@@ -7,19 +7,19 @@
    interleaved; throughput in simulated control steps per second, and a check that both
    gave the same per-episode outcomes.
 2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
-   global batch 256, flow matching through the library's TorchRL trainer) for ``--steps``
-   updates in one process (one thread) and under ``torchrun --nproc_per_node 2`` (gloo,
-   one thread per rank, 128 rows each); throughput in updates per second.
+   flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
+   batches 256 (the recipes') and 1024, in one process (one thread) and under
+   ``torchrun --nproc_per_node 2`` (gloo, one thread per rank, half the rows each);
+   throughput in updates per second.
 
-    python benchmarks/bench_scale.py                 # about 4 minutes here
-    python benchmarks/bench_scale.py --episodes 32 --steps 300
+    python benchmarks/bench_scale.py                 # about 5 minutes here
+    python benchmarks/bench_scale.py --episodes 64 --steps 300
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import subprocess
@@ -40,13 +40,13 @@ from rfd_torchrl.objectives import FlowMatchingLoss
 from rfd_torchrl.utils.distributed import init_distributed, is_main
 from rfd_torchrl.utils.trainer import make_trainer
 init_distributed("gloo")
-steps = int(sys.argv[1])
+steps, B = int(sys.argv[1]), int(sys.argv[2])
 torch.manual_seed(0)
 obs, chunks = torch.randn(4096, 33), torch.randn(4096, 50, 7)
 gen = torch.Generator().manual_seed(0)
 def batch(step):
-    i = torch.randint(0, 4096, (256,), generator=gen)
-    return TensorDict({"observation": obs[i], ("vla_action", "chunk"): chunks[i]}, [256])
+    i = torch.randint(0, 4096, (B,), generator=gen)
+    return TensorDict({"observation": obs[i], ("vla_action", "chunk"): chunks[i]}, [B])
 loss = FlowMatchingLoss(MixerFlowPolicy(obs_dim=33, action_dim=7, horizon=50, width=64, depth=3, patch=5, time_dim=16))
 make_trainer(loss, batch, steps=10, progress=False, generators=[gen]).train()  # warm-up
 trainer = make_trainer(loss, batch, steps=steps, progress=False, generators=[gen])
@@ -56,76 +56,96 @@ if is_main():
 """
 
 
-def _train_seconds(steps: int, ranks: int) -> float:
+def _train_seconds(steps: int, ranks: int, batch: int) -> float:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-c", TRAIN, str(steps)]
+    cmd = [sys.executable, "-c", TRAIN, str(steps), str(batch)]
     if ranks > 1:
         script = ROOT / "outputs" / "_bench_scale_train.py"
         script.parent.mkdir(parents=True, exist_ok=True)
         script.write_text(TRAIN)
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(ranks),
-               str(script), str(steps)]
+               str(script), str(steps), str(batch)]
     out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, check=True).stdout
     return float(next(line for line in out.splitlines() if line.startswith("SECONDS")).split()[1])
 
 
-def _evaluate(task, workers: int, episodes: int) -> tuple[float, dict]:
-    from rfd_torchrl.envs.testing import lift_servo
-    from rfd_torchrl.eval.closed_loop import evaluate
+EVAL = r"""
+import dataclasses, sys, time, torch
+torch.set_num_threads(1)
+from rfd_torchrl.envs.testing import lift_servo
+from rfd_torchrl.eval.closed_loop import evaluate
+from rfd_torchrl.pipeline.task import robosuite_task
+workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
+                      max_steps=max_steps, miss_width=0.03, max_envs=16)
+task = dataclasses.replace(task, eval_workers=workers)
+t0 = time.perf_counter()
+result = evaluate(lambda n: task.eval_env(n, 0), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=0,
+                  progress=False, batch_size=task.max_envs)
+seconds = time.perf_counter() - t0
+torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
+"""
 
-    task = dataclasses.replace(task, eval_workers=workers)
-    t0 = time.perf_counter()
-    result = evaluate(lambda n: task.eval_env(n, 0), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=0,
-                      progress=False, batch_size=task.max_envs)
-    return time.perf_counter() - t0, result.per_episode
+
+def _evaluate(workers: int, episodes: int, max_steps: int) -> tuple[float, dict]:
+    """One evaluation in a fresh process (each robosuite simulator keeps ~1.4 GB of address space mapped)."""
+    out = ROOT / "outputs" / f"_bench_scale_eval_{workers}.pt"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, "-c", EVAL, str(workers), str(episodes), str(max_steps), str(out)], cwd=ROOT,
+                   capture_output=True, text=True, check=True)
+    got = torch.load(out, weights_only=True)
+    out.unlink()
+    return got["seconds"], got["per_episode"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--episodes", type=int, default=16)
+    parser.add_argument("--episodes", type=int, default=32)
     parser.add_argument("--rounds", type=int, default=2)
-    parser.add_argument("--max-steps", type=int, default=100)
-    parser.add_argument("--steps", type=int, default=150, help="training updates per measurement")
+    parser.add_argument("--max-steps", type=int, default=150)
+    parser.add_argument("--steps", type=int, default=100, help="training updates per measurement")
+    parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024], help="global batch sizes")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    from rfd_torchrl.pipeline.task import robosuite_task
     from rfd_torchrl.utils.io import atomic_write_json
     from rfd_torchrl.utils.versions import library_versions
 
-    task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
-                          max_steps=args.max_steps, miss_width=0.03, max_envs=16)
     eval_s: dict[int, list[float]] = {1: [], 2: []}
     outcomes = {}
     for _ in range(args.rounds):
         for w in (1, 2):
-            seconds, per_episode = _evaluate(task, w, args.episodes)
+            seconds, per_episode = _evaluate(w, args.episodes, args.max_steps)
             eval_s[w].append(seconds)
             outcomes[w] = per_episode
     same = all(torch.equal(outcomes[1][k], outcomes[2][k]) for k in outcomes[1])
     sim_steps = int(outcomes[1]["length"].sum())
-    train_s: dict[int, list[float]] = {1: [], 2: []}
+    train_s = {b: {1: [], 2: []} for b in args.batches}
     for _ in range(args.rounds):
-        for r in (1, 2):
-            train_s[r].append(_train_seconds(args.steps, r))
+        for b in args.batches:
+            for r in (1, 2):
+                train_s[b][r].append(_train_seconds(args.steps, r, b))
     best = {k: min(v) for k, v in eval_s.items()}
-    best_train = {k: min(v) for k, v in train_s.items()}
+    training = {b: {"seconds": t, "updates_per_second": {r: args.steps / min(v) for r, v in t.items()},
+                    "speedup_2_ranks": min(t[1]) / min(t[2])} for b, t in train_s.items()}
     result = {
         "evaluation": {"task": "Lift", "episodes": args.episodes, "max_steps": args.max_steps,
                        "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
                        "steps_per_second": {w: sim_steps / s for w, s in best.items()},
                        "speedup_2_workers": best[1] / best[2]},
-        "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "global_batch": 256,
-                     "updates": args.steps, "seconds": train_s,
-                     "updates_per_second": {r: args.steps / s for r, s in best_train.items()},
-                     "speedup_2_ranks": best_train[1] / best_train[2]},
+        "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
+                     "by_global_batch": training},
         "cpus": os.cpu_count(), "versions": library_versions(),
     }
     out = ROOT / "outputs" / "bench_scale.json"
     atomic_write_json(out, result)
-    print(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "seconds"} if isinstance(v, dict) else v
-                      for k, v in result.items() if k != "versions"}, indent=1))
-    print(f"evaluation: {result['evaluation']['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same}); "
-          f"training: {result['training']['speedup_2_ranks']:.2f}x with 2 ranks  -> {out}")
+    ev = result["evaluation"]
+    print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
+          f"{ev['steps_per_second'][1]:.1f} -> {ev['steps_per_second'][2]:.1f} steps/s, "
+          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same})")
+    for b, t in training.items():
+        ups = t["updates_per_second"]
+        print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

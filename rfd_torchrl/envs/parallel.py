@@ -66,6 +66,9 @@ class SameSeedParallelEnv(ParallelEnv):
         return super()._reset(tensordict, **kwargs)
 
     def _step(self, tensordict):
+        # only what the workers' envs read travels through the pipes (the transforms above keep the rest)
+        inputs = [*self.full_action_spec.keys(True, True), *self.full_state_spec.keys(True, True), "_step"]
+        tensordict = tensordict.select(*inputs, strict=False)
         if tensordict.batch_size != self.batch_size:
             tensordict = tensordict.reshape(self.batch_size)
         return super()._step(tensordict)
@@ -115,7 +118,7 @@ def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: i
     factories = [_Slice(make_slice, n, k * n) for k in range(w)]
     # one thread per worker; this process keeps its own thread count (ParallelEnv would set it to W + 1)
     workers_env = SameSeedParallelEnv(w, factories, mp_start_method=mp_start_method, num_sub_threads=1,
-                                      num_threads=torch.get_num_threads())
+                                      num_threads=torch.get_num_threads(), metadata_from_workers=True)
     return TransformedEnv(workers_env, FlattenWorkers(num_envs))
 
 
@@ -152,4 +155,9 @@ class _Slice:
         self.make_slice, self.n, self.first = make_slice, n, first
 
     def __call__(self) -> EnvBase:
+        from threadpoolctl import threadpool_limits
+
+        # one BLAS thread in the worker (robosuite's controllers call numpy's linear algebra):
+        # W workers with one multi-threaded OpenBLAS each oversubscribe the cores
+        threadpool_limits(1)
         return self.make_slice(self.n, first_index=self.first)

@@ -19,14 +19,14 @@ and ``"step_count"``.
 Why a direct :class:`~torchrl.envs.EnvBase` rather than TorchRL's ``GymWrapper`` around
 robosuite's gymnasium wrapper (both pass ``check_env_specs``): the direct env steps ``N``
 simulators without a vectorised-gym layer, reseeds robosuite's placement RNG per episode,
-reads success and applies events between steps; ``benchmarks/bench_robosuite.py``
-measures both.
+reads success and applies events between steps.
 
 Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``../shared/docs/stack.md``).
 """
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import logging
 from dataclasses import dataclass
@@ -318,4 +318,8 @@ class RobosuiteEnv(EnvBase):
         for sim in getattr(self, "sims", []):
             sim.close()
         self.sims = []
+        # robosuite's envs hold reference cycles (env <-> robots <-> controllers): collect them now, or
+        # each simulator's ~1.4 GB of address space stays mapped until a full collection, and a later
+        # fork (ParallelEnv workers, stage lanes) can fail with ENOMEM
+        gc.collect()
         return super().close(raise_if_closed=raise_if_closed)

@@ -246,7 +246,7 @@ def wrap_ddp(loss_module: nn.Module) -> nn.Module:
     device = next((p.device for p in loss_module.parameters()), torch.device("cpu"))
     if device.type == "cuda":
         kwargs.update(device_ids=[device.index], output_device=device.index)
-    return DistributedDataParallel(LossForwarder(loss_module), **kwargs)
+    return DistributedDataParallel(LossForwarder(loss_module), broadcast_buffers=False, gradient_as_bucket_view=True, **kwargs)
 
 
 def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
