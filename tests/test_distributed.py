@@ -127,3 +127,18 @@ def test_shard_and_presample_single_process():
     torch.manual_seed(3)
     fixed = loss(presample_flow_randomness(loss, batch.clone()))["loss_flow"]
     assert torch.equal(own, fixed)
+
+
+def test_main_job_recipe_under_torchrun(tmp_path):
+    """The recipe a user launches: training stages on 2 ranks, the rest on rank 0, one report."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(ROOT / "recipes" / "rfd_pr.py"), "size=smoke", f"out_root={tmp_path}", "progress=false", "threads=1"]
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    out = tmp_path / "default"
+    assert (out / "report.md").exists() and json.loads((out / "results.json").read_text())["closed_loop"]
+    summaries = {p.parent.name.split("-")[0]: json.loads(p.read_text())["summary"] for p in out.glob("stages/*/stage.json")}
+    trained = [k for k in summaries if k == "base_policy" or k.startswith("student_") or k == "resolver"]
+    assert len(trained) == 5 and all(summaries[k]["world_size"] == 2 for k in trained)
+    assert "world_size" not in summaries["demonstrations"]  # rank 0 alone
+    assert run.stdout.count("report: ") == 1  # one writer
