@@ -76,15 +76,12 @@ def main(cfg: DictConfig) -> dict:
         jobs[name] = (task, submit_job(lanes, stores[name], task, plain,
                                        logger=_logger(root / name, name) if where.main else None,
                                        prefix=f"{name}.", simulation_priority=float(i)))
-    if not where.main:
-        lanes.wait()
-        for _, job in jobs.values():
-            job.results()
-        return {}
     versions = library_versions()
     results = {}
     for name, (task, job) in jobs.items():
-        out = job.results()
+        out = job.results()  # every rank, in the same order (each cached stage is one collective decision)
+        if not where.main:
+            continue
         store = stores[name]
         peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                       lanes.peak_rss_mb)
@@ -97,6 +94,8 @@ def main(cfg: DictConfig) -> dict:
         print(f"{name}: {report}")
         results[name] = res
     lanes.wait()
+    if not where.main:
+        return {}
     index = write_tasks_report(results, root, wall_seconds=time.perf_counter() - start)
     print(f"report: {index}  ({time.perf_counter() - start:.0f} s, peak {lanes.peak_rss_mb:.0f} MiB)")
     return {name: res.to_dict() for name, res in results.items()}

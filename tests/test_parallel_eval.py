@@ -57,7 +57,7 @@ def test_embedded_outcomes_do_not_depend_on_the_workers():
 def test_robosuite_lift_outcomes_do_not_depend_on_the_workers():
     task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10, max_steps=80,
                           miss_width=0.03)
-    kw = dict(episodes=8, delay=2, s=5, H=10, seed=5)
+    kw = dict(episodes=8, delay=RandomDelay(DelayDistribution.uniform(3)), s=5, H=10, seed=5)
     one, two = _outcomes(task, lambda: lift_servo, workers=1, **kw), _outcomes(task, lambda: lift_servo, workers=2, **kw)
     _assert_same(one, two)
     assert 0 < int(one["success"].sum()) < 8 and len(set(one["length"].tolist())) > 1

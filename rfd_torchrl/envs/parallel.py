@@ -42,7 +42,7 @@ __all__ = ["SameSeedParallelEnv", "FlattenWorkers", "sharded_env", "worker_count
 class SameSeedParallelEnv(ParallelEnv):
     """TorchRL's :class:`~torchrl.envs.ParallelEnv` whose workers are slices of one batch.
 
-    Two differences, both because a worker is a slice, not an independent copy:
+    Three differences, all because a worker is a slice, not an independent copy:
 
     * ``set_seed(s)`` seeds every worker with ``s`` itself (``ParallelEnv`` gives worker
       ``w`` the ``w``-th successor of ``s``); the slices tell their envs apart by their

@@ -26,7 +26,6 @@ Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``../shared/docs/stack.md`
 from __future__ import annotations
 
 import contextlib
-import gc
 import io
 import logging
 from dataclasses import dataclass
@@ -318,8 +317,4 @@ class RobosuiteEnv(EnvBase):
         for sim in getattr(self, "sims", []):
             sim.close()
         self.sims = []
-        # robosuite's envs hold reference cycles (env <-> robots <-> controllers): collect them now, or
-        # each simulator's ~1.4 GB of address space stays mapped until a full collection, and a later
-        # fork (ParallelEnv workers, stage lanes) can fail with ENOMEM
-        gc.collect()
         return super().close(raise_if_closed=raise_if_closed)
