@@ -230,6 +230,7 @@ def evaluate(
     transform_kwargs: dict | None = None,
     skip_finished: bool = True,
     batch_size: int | None = None,
+    index_waves: bool = False,
 ) -> EvalResult:
     """Runs ``actor`` for ``episodes`` episodes at delay ``delay`` and summarises them.
 
@@ -255,6 +256,10 @@ def evaluate(
             and seeded with :func:`wave_seed` ``(seed, w)``. Waves depend only on
             ``episodes``, ``batch_size`` and ``seed``, so methods stay paired episode by
             episode. ``None`` (default): one wave of ``E`` envs seeded with ``seed``.
+        index_waves: wave ``w`` starting at episode ``i`` is built as ``env(n, first_index=i)``
+            (the factory takes ``first_index=``), so the waves together are the envs
+            ``0 .. E - 1`` of one batch: for envs whose episodes are a fixed list indexed
+            by the env (LIBERO's tasks x initial states). ``False``: ``env(n)``.
 
     The episodes are collected by :class:`DelayedRollout` (TorchRL's ``Collector``);
     the return is the env's own :class:`~torchrl.envs.transforms.RewardSum` at the
@@ -274,13 +279,15 @@ def evaluate(
     check_int("episodes", episodes)
     check_int("max_macro_steps", max_macro_steps)
     size = episodes if batch_size is None else check_int("batch_size", batch_size)
-    waves = [(w, min(size, episodes - start)) for w, start in enumerate(range(0, episodes, size))]
-    if len(waves) > 1 and isinstance(env, EnvBase):
-        raise ValueError(f"batch_size={batch_size} < episodes={episodes} needs an env factory, got an env instance")
+    waves = [(w, start, min(size, episodes - start)) for w, start in enumerate(range(0, episodes, size))]
+    if (len(waves) > 1 or index_waves) and isinstance(env, EnvBase):
+        raise ValueError(f"batch_size={batch_size} < episodes={episodes} (or index_waves) needs an env factory, "
+                         "got an env instance")
     runs = []
     with tqdm(total=episodes, disable=not progress, desc=f"eval d={delay}") as bar:
-        for w, n in waves:
-            runs.append(_run_wave(env, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
+        for w, start, n in waves:
+            make = (lambda n, start=start: env(n, first_index=start)) if index_waves else env
+            runs.append(_run_wave(make, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
                                   max_macro_steps=max_macro_steps, transform_kwargs=transform_kwargs,
                                   skip_finished=skip_finished, bar=bar))
     per_episode = {k: torch.cat([r[0][k] for r in runs]) for k in runs[0][0]}

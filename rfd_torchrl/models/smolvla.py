@@ -54,7 +54,7 @@ from torch.nn import functional as F
 
 from .interface import FlowPolicy
 
-__all__ = ["SmolVLAFlowPolicy", "TRAINABLE"]
+__all__ = ["SmolVLAFlowPolicy", "TRAINABLE", "load_tokenizer"]
 
 LANG_TOKENS = "observation.language.tokens"
 LANG_MASK = "observation.language.attention_mask"
@@ -105,6 +105,48 @@ def _task_list(value, n: int) -> list[str]:
     if len(flat) != n:
         raise ValueError(f"got {len(flat)} task strings for a batch of {n} observations")
     return flat
+
+
+def _tokenize(text_steps, task: str | Sequence[str]) -> tuple[Tensor, Tensor]:
+    """Tokens and mask of task strings through a SmolVLA pipeline's text steps (newline, tokenizer)."""
+    from lerobot.processor.converters import create_transition
+    from lerobot.processor.core import TransitionKey
+
+    tasks = [task] if isinstance(task, str) else list(task)
+    transition = create_transition(observation={}, complementary_data={"task": tasks})
+    for step in text_steps:
+        transition = step(transition)
+    obs = transition[TransitionKey.OBSERVATION]
+    return obs[LANG_TOKENS], obs[LANG_MASK].bool()
+
+
+def load_tokenizer(repo_or_dir: str):
+    """``SmolVLAFlowPolicy.from_pretrained(repo_or_dir).tokenize`` without loading the weights.
+
+    Reads only the saved pre-processor (``policy_preprocessor.json``): envs that emit the
+    tokenised instruction (LIBERO's) build their tokens with it in any process.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.models.smolvla_tiny import tiny_smolvla, save_smolvla
+        >>> d = tempfile.mkdtemp()
+        >>> path = str(save_smolvla(d + "/ckpt", *tiny_smolvla(d + "/vlm", action_dim=2)))
+        >>> tokens, _ = load_tokenizer(path)(["open the drawer"])
+        >>> torch.equal(tokens, SmolVLAFlowPolicy.from_pretrained(path).tokenize(["open the drawer"])[0])
+        True
+    """
+    from lerobot.processor import PolicyProcessorPipeline
+
+    lr = _lerobot()
+    try:
+        pre = PolicyProcessorPipeline.from_pretrained(repo_or_dir, config_filename="policy_preprocessor.json")
+    except (OSError, ValueError) as err:
+        raise OSError(f"could not load the SmolVLA pre-processor of {repo_or_dir!r} ({err}); without network "
+                      f"access download it first (`huggingface-cli download {repo_or_dir}`)") from err
+    steps = [s for s in pre.steps if isinstance(s, (lr["newline"], lr["tokenizer"]))]
+    if not any(isinstance(s, lr["tokenizer"]) for s in steps):
+        raise ValueError(f"{repo_or_dir!r} has no TokenizerProcessorStep; it is not a SmolVLA pipeline")
+    return lambda task: _tokenize(steps, task)
 
 
 def _rope_tables(positions: Tensor, head_dim: int, max_wavelength: float = 10_000.0) -> tuple[Tensor, Tensor]:
@@ -282,15 +324,7 @@ class SmolVLAFlowPolicy(FlowPolicy):
             >>> tokens.shape == mask.shape, mask.dtype
             (True, torch.bool)
         """
-        from lerobot.processor.converters import create_transition
-        from lerobot.processor.core import TransitionKey
-
-        tasks = [task] if isinstance(task, str) else list(task)
-        transition = create_transition(observation={}, complementary_data={"task": tasks})
-        for step in self._text_steps:
-            transition = step(transition)
-        obs = transition[TransitionKey.OBSERVATION]
-        return obs[LANG_TOKENS], obs[LANG_MASK].bool()
+        return _tokenize(self._text_steps, task)
 
     def lerobot_batch(self, observation) -> tuple[dict, torch.Size]:
         """The preprocessed LeRobot batch (flat ``[N]``) of an observation ``[*B]``, and ``B``.
@@ -319,7 +353,10 @@ class SmolVLAFlowPolicy(FlowPolicy):
             expected = tuple(self.config.input_features[k].shape)
             if tuple(value.shape[len(shape):]) != expected or value.shape[:len(shape)] != shape:
                 raise ValueError(f"observation {src!r} has shape {tuple(value.shape)}, expected {tuple(shape)} + {expected}")
-            batch[k] = value.reshape(n, *expected).to(torch.float32)
+            value = value.reshape(n, *expected)
+            if value.dtype == torch.uint8:  # camera frames as stored (0..255): the policy reads [0, 1]
+                value = value.to(torch.float32) / 255.0
+            batch[k] = value.to(torch.float32)
         keys_present = observation.keys()
         if LANG_TOKENS in keys_present:
             batch[LANG_TOKENS] = observation[LANG_TOKENS].reshape(n, -1)

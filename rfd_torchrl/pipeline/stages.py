@@ -128,16 +128,29 @@ def load_demonstrations(stage: Stage) -> Demonstrations:
 
 # (2), (4) ----------------------------------------------------------------------------------
 def load_policy(task: Task, stage: Stage) -> FlowPolicy:
-    """A policy of ``task`` with the weights saved by a training stage (eval mode, no gradients)."""
+    """A policy of ``task`` with the weights saved by a training stage (eval mode, no gradients).
+
+    The base-policy stage of a task with a released checkpoint (``task.pretrained``) saved
+    no weights: its policy is ``task.make_policy()`` itself.
+    """
     policy = task.make_policy()
-    policy.load_state_dict(torch.load(stage.path / "policy.pt", weights_only=True))
+    if not stage.summary.get("pretrained"):
+        policy.load_state_dict(torch.load(stage.path / "policy.pt", weights_only=True))
     policy.requires_grad_(False)
     return policy.eval()
 
 
 def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping, *, seed: int, progress: bool = True,
                       logger=None) -> Stage:
-    """Flow matching of the base policy (the "VLA") on the demonstrations."""
+    """Flow matching of the base policy (the "VLA") on the demonstrations.
+
+    For a task whose VLA is a released checkpoint (``task.pretrained``, e.g. SmolVLA's
+    LIBERO checkpoint) nothing is trained: the stage records the checkpoint's name, and
+    :func:`load_policy` returns ``task.make_policy()``.
+    """
+    if task.pretrained:
+        return store.run("base_policy", {"pretrained": task.pretrained, "task": task.settings},
+                         lambda path: {"pretrained": task.pretrained, "trained_steps": 0}, deps=[demos])
 
     def run(path: Path) -> dict:
         torch.manual_seed(seed)  # the initial weights too
@@ -299,8 +312,9 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
                            generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
-            result = evaluate(lambda n: task.eval_env(n, seed), actor, episodes=episodes, delay=delay, s=s, H=horizon,
-                              seed=seed, progress=progress, batch_size=task.max_envs)
+            result = evaluate(lambda n, first_index=0: task.eval_env(n, seed, first_index), actor, episodes=episodes,
+                              delay=delay, s=s, H=horizon, seed=seed, progress=progress, batch_size=task.max_envs,
+                              index_waves=task.index_waves)
         out = result.as_dict()
         out.pop("per_episode", None)
         out["handoffs"] = int(result.per_episode["handoffs"].sum())

@@ -47,6 +47,14 @@ class Task:
             instead of recording (``make_demonstrator`` is not called).
         eval_workers: processes that simulate the closed-loop and rollout-state envs
             (:meth:`eval_env`); the outcomes do not depend on it.
+        pretrained: for a task whose VLA is a released checkpoint, its name (hub id or
+            directory): ``make_policy()`` returns it trained, and the base-policy stage
+            records it instead of training (LIBERO's SmolVLA); ``None`` (default): the base
+            policy is trained on the demonstrations.
+        index_waves: evaluation waves continue the global env index (wave ``w`` builds its
+            envs with ``first_index = w * max_envs``), for envs whose episodes are a fixed
+            list (LIBERO's tasks x initial states); ``False`` (default): every wave is
+            indexed from 0 and differs by its seed only.
     """
 
     name: str
@@ -60,9 +68,11 @@ class Task:
     max_envs: int | None = None
     load_demos: Callable[[int], Any] | None = None
     eval_workers: int = 1
+    pretrained: str | None = None
+    index_waves: bool = False
 
-    def eval_env(self, num_envs: int, seed: int | None = None) -> EnvBase:
-        """The env of evaluation: ``make_env(num_envs, seed)``, simulated by up to :attr:`eval_workers` processes.
+    def eval_env(self, num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+        """The env of evaluation: ``make_env(num_envs, seed, first_index)``, simulated by up to :attr:`eval_workers` processes.
 
         TorchRL's ``ParallelEnv`` over slices of the batch
         (:func:`~rfd_torchrl.envs.parallel.sharded_env`); the policy stays batched in this
@@ -79,8 +89,9 @@ class Task:
         from ..envs.parallel import sharded_env
 
         if self.eval_workers == 1:  # also for a make_env without first_index
-            return self.make_env(num_envs, seed)
-        return sharded_env(lambda n, first_index: self.make_env(n, seed, first_index=first_index), num_envs,
+            return self.make_env(num_envs, seed) if first_index == 0 else self.make_env(num_envs, seed, first_index)
+        start = int(first_index)
+        return sharded_env(lambda n, first_index: self.make_env(n, seed, first_index=start + first_index), num_envs,
                            workers=self.eval_workers)
 
 

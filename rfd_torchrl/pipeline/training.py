@@ -198,6 +198,8 @@ def fit_student(
     torch.manual_seed(seed)
     student = copy.deepcopy(vla).train()
     student.requires_grad_(True)
+    if hasattr(student, "set_trainable"):  # a VLA (SmolVLA): its action expert fine-tunes, the VLM stays frozen
+        student.set_trainable("expert")
     buffer = make_training_buffer(demos, horizon=vla.horizon, batch_size=settings.batch_size, delays=delays,
                                   weights=sampling_weights(demos, settings, event_key), bank=bank,
                                   bank_samples=bank_samples, seed=seed)
