@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from .. import keys
-from .demos import Demonstrations
+from .demos import EPISODE, STEP, Demonstrations, _make_buffer
 
 __all__ = ["write_lerobot_dataset", "load_lerobot_demos", "open_lerobot_dataset", "check_features"]
 
@@ -163,33 +163,34 @@ def load_lerobot_demos(repo_id: str, *, root: str | os.PathLike | None = None, f
     ends = [int(x) for x in dataset.meta.episodes["dataset_to_index"]]
     count = len(starts) if max_episodes is None else min(int(max_episodes), len(starts))
     images = {name for name in features if dataset.meta.features[name]["dtype"] in ("image", "video")}
-    episodes, texts = [], []
+    by_index = {int(i): str(t) for t, i in zip(dataset.meta.tasks.index, dataset.meta.tasks["task_index"])}
+    texts = [by_index[i] for i in sorted(by_index)]  # the instructions, in task_index order
+    row = {i: r for r, i in enumerate(sorted(by_index))}
+    tokens = mask = None
+    if tokenize is not None:  # each instruction once
+        tokens, mask = tokenize(texts)
+    lengths = torch.tensor([ends[e] - starts[e] for e in range(count)])
+    # episode by episode into one buffer (memory-mapped with storage_dir): never the whole set in RAM twice
+    buffer = _make_buffer(int(lengths.sum()), storage_dir)
     from tqdm.auto import tqdm
 
     for e in tqdm(range(count), disable=not progress, desc=f"reading {repo_id}"):
         frames = [dataset[i] for i in range(starts[e], ends[e])]
+        n = len(frames)
         obs = {}
         for name, key in features.items():
             value = torch.stack([torch.as_tensor(f[name]) for f in frames])
             obs[key] = (value * 255).round().clamp(0, 255).to(torch.uint8) if name in images else value.float()
-        texts.append([str(f["task"]) for f in frames])
-        action = torch.stack([torch.as_tensor(f["action"]) for f in frames]).float().reshape(len(frames), -1)
-        episodes.append({"observation": obs, keys.ACTION: action})
-    if tokenize is not None:  # each distinct instruction once
-        unique = sorted({t for ts in texts for t in ts})
-        tokens, mask = tokenize(unique)
-        row = {t: i for i, t in enumerate(unique)}
-        for episode, ts in zip(episodes, texts):
-            index = torch.tensor([row[t] for t in ts])
-            episode["observation"][LANG_TOKENS] = tokens[index]
-            episode["observation"][LANG_MASK] = mask[index].bool()
-    tds = [TensorDict({"observation": TensorDict(ep["observation"], [len(ep[keys.ACTION])]),
-                       keys.ACTION: ep[keys.ACTION]}, [len(ep[keys.ACTION])]) for ep in episodes]
-    return Demonstrations.from_episodes(tds, storage_dir=storage_dir,
-                                        metadata={"source": "lerobot", "repo_id": repo_id,
-                                                  "root": None if root is None else str(root),
-                                                  "tasks": sorted({t for ts in texts for t in ts}),
-                                                  "fps": int(dataset.meta.fps)})
+        if tokens is not None:
+            index = torch.tensor([row[int(f["task_index"])] for f in frames])
+            obs[LANG_TOKENS], obs[LANG_MASK] = tokens[index], mask[index].bool()
+        action = torch.stack([torch.as_tensor(f["action"]) for f in frames]).float().reshape(n, -1)
+        buffer.extend(TensorDict({"observation": TensorDict(obs, [n]), keys.ACTION: action,
+                                  EPISODE: torch.full((n,), e, dtype=torch.long), STEP: torch.arange(n)}, [n]))
+    first = torch.cat([lengths.new_zeros(1), lengths.cumsum(0)[:-1]])
+    return Demonstrations(buffer, first, lengths,
+                          metadata={"source": "lerobot", "repo_id": repo_id, "root": None if root is None else str(root),
+                                    "tasks": texts, "fps": int(dataset.meta.fps)})
 
 
 def _quiet():

@@ -67,7 +67,8 @@ class JobFutures:
 
 def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
     """The ``(method, d, K)`` of the closed-loop table: sync at ``d = 0``; every method with ``K = 1`` at
-    every delay, and with ``K`` proposals + PR at the largest delay (the ablation) and, for
+    every delay, and with ``K`` proposals + PR at the ablation's delay (``closed_loop.ablation_delay``,
+    default the largest; the paper's LIBERO grid uses ``d = 10``) and, for
     ``closed_loop.pr_every_delay``, at every delay.
 
     Example:
@@ -76,11 +77,13 @@ def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
         [('sync', 0, 1), ('naive', 5, 1), ('rfd', 5, 1), ('rfd', 5, 32), ('naive', 10, 1), ('naive', 10, 32), ('rfd', 10, 1), ('rfd', 10, 32)]
     """
     loop = cfg["closed_loop"]
-    largest = max(loop["delays"])
+    ablation = loop.get("ablation_delay") or max(loop["delays"])
+    if ablation not in loop["delays"]:
+        raise ValueError(f"closed_loop.ablation_delay = {ablation} is not one of the delays {loop['delays']}")
     out = [("sync", 0, 1)]
     for d in loop["delays"]:
         for method in cfg["methods"]["closed_loop"]:
-            with_pr = d == largest or method in loop["pr_every_delay"]
+            with_pr = d == ablation or method in loop["pr_every_delay"]
             out += [(method, d, K) for K in ((1, loop["K"]) if with_pr else (1,))]
     return out
 

@@ -83,12 +83,13 @@ def _generator(policy: FlowPolicy, seed: int, *labels) -> torch.Generator:
 
 
 # (1) ---------------------------------------------------------------------------------
-def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_envs: int, seed: int,
+def stage_demonstrations(store: StageStore, task: Task, *, episodes: int | None, num_envs: int, seed: int,
                          successful_only: bool = True, progress: bool = True) -> Stage:
     """Records ``episodes`` scripted demonstrations (successful ones only, by default).
 
-    A task with recorded data (``task.load_demos``, e.g. a RoboMimic file) loads its first
-    ``episodes`` instead; their success rate is reported as 1 (the data is taken as given).
+    A task with recorded data (``task.load_demos``, e.g. a RoboMimic file or a LeRobot
+    dataset) loads its first ``episodes`` instead (``None``: all of them); their success
+    rate is reported as 1 (the data is taken as given).
     """
 
     extra = ["success"] + ([task.event_key] if task.event_key is not None else [])
@@ -96,7 +97,7 @@ def stage_demonstrations(store: StageStore, task: Task, *, episodes: int, num_en
     def run(path: Path) -> dict:
         if task.load_demos is not None:  # recorded data (e.g. a RoboMimic file): taken as it is
             loaded = task.load_demos(episodes)
-            if loaded.num_episodes < episodes:
+            if episodes is not None and loaded.num_episodes < episodes:
                 raise RuntimeError(f"the task's data has {loaded.num_episodes} episodes; {episodes} requested")
             loaded.save(path / "demos")
             return {"episodes": loaded.num_episodes, "steps": loaded.num_steps,
@@ -233,7 +234,8 @@ def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, bank
         index = torch.load(banks.path / "resolver_index.pt", weights_only=True)
         observations = load_demonstrations(demos).data[keys.OBSERVATION][:][index]
         resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), s=s,
-                                      hidden=tuple(cfg.get("hidden", (754, 512, 256))), seed=seed, progress=progress,
+                                      hidden=tuple(cfg.get("hidden", (754, 512, 256))),
+                                      validate_every=cfg.get("validate_every"), seed=seed, progress=progress,
                                       logger=logger, checkpoint_dir=path / CHECKPOINTS)
         _save_trained(path, "resolver.pt", resolver.state_dict())
         return {"val_nll_per_coordinate": info["val_nll"], "best_step": info["best_step"], "seed": seed,

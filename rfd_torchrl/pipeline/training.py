@@ -225,6 +225,7 @@ def fit_resolver(
     s: int,
     hidden=(754, 512, 256),
     validation_fraction: float = 0.1,
+    validate_every: int | None = None,
     seed: int = 0,
     progress: bool = True,
     logger=None,
@@ -234,8 +235,8 @@ def fit_resolver(
 
     The bank's chunks are normalised with the VLA's action statistics; a held-out
     fraction of observations gives the validation NLL per coordinate of their bank
-    segments, evaluated every ``steps // 5`` updates; the best checkpoint is kept (the
-    paper's selection rule). Features are the frozen VLA's (:class:`Resolver`).
+    segments, evaluated every ``validate_every`` updates (default ``steps // 5``; the paper:
+    500 on LIBERO); the best checkpoint is kept (the paper's selection rule). Features are the frozen VLA's (:class:`Resolver`).
 
     Returns ``(resolver, {"val_nll": best, "history": [...]})``.
     """
@@ -259,7 +260,7 @@ def fit_resolver(
     best = _BestHead(resolver, chunks[val][..., :s, :], resolver.features(observations[val]))
     history = _train(loss, batch, settings, desc="resolver", progress=progress, logger=logger,
                      checkpoint_dir=checkpoint_dir, generators=[gen], callback=best,
-                     callback_every=max(1, settings.steps // 5))
+                     callback_every=int(validate_every) if validate_every else max(1, settings.steps // 5))
     resolver.head.load_state_dict(best.state)
     resolver.eval()
     return resolver, {"val_nll": best.val_nll, "best_step": best.step, "history": history}

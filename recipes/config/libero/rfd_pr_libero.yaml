@@ -1,0 +1,61 @@
+# The paper's LIBERO experiment on SmolVLA (docs/libero.md).
+#   python recipes/rfd_pr_libero.py                  # full protocol: a GPU and the hub (or pre-downloaded ids)
+#   python recipes/rfd_pr_libero.py size=smoke       # offline, CPU, a few minutes: tiny random SmolVLA, recorded data
+#   python recipes/rfd_pr_libero.py vla.checkpoint=/path/to/smolvla_libero dataset.root=/path/to/libero
+# Protocol (paper, appendix): the released SmolVLA LIBERO checkpoint is the VLA (no base
+# training); RFD / TT-RTC (and TSS) fine-tune its action expert at lr 2.5e-5, batch 16, 25,000
+# updates, across d in 0..20; the resolver trains at lr 1e-4, batch 256, 10,000 updates; the
+# closed loop runs 40 tasks x 50 episodes from LIBERO's fixed initial states (the same for
+# every method and delay) with s = 25 executed actions per chunk at d in {5, 10, 15, 20}.
+defaults:
+  - _self_
+  - size: default
+
+seed: 0
+out_root: outputs/rfd_pr_libero     # <out_root>/<variant>/: stage cache, results.json, report.md
+progress: true
+threads: 2                          # torch threads of the main process
+workers: 1                          # processes for independent stages
+eval_workers: 1                     # processes simulating each evaluation's envs (docs/scale.md; same episodes)
+
+vla:
+  checkpoint: HuggingFaceVLA/smolvla_libero   # hub id or local directory (LeRobot's save_pretrained layout)
+  tiny: null                        # smoke: {image_size, ...}: a random-weight tiny SmolVLA written locally instead
+dataset:
+  repo_id: HuggingFaceVLA/libero    # the LeRobotDataset the checkpoint was trained on
+  root: null                        # a local copy (null: the hub, or its cache)
+  record: null                      # smoke: {episodes, max_steps}: record it from the simulator instead
+
+libero:
+  suites: [libero_spatial, libero_object, libero_goal, libero_10]
+  task_ids: null                    # {suite: [ids]}; null or a missing suite: every task (10 per suite)
+  episodes_per_task: 50             # LIBERO's 50 fixed initial states per task
+  image_size: 256                   # the checkpoint's camera resolution (checked against it)
+  wrist: true                       # the second camera (observation.images.image2)
+  settle_steps: 10                  # no-op steps after setting an initial state (objects settle)
+  max_steps: {libero_spatial: 220, libero_object: 280, libero_goal: 300, libero_10: 520, libero_90: 400}
+max_envs: 50                        # simulators built at once per evaluation wave
+
+env: {non_markovian: true, events: false}   # human demonstrations; LIBERO has no scripted events
+
+chunk:
+  H: 50                             # SmolVLA's chunk
+  s: 25                             # executed actions per chunk: ours, never the checkpoint's n_action_steps
+  N: 10                             # Euler steps
+
+demos: {episodes: null, num_envs: 1}    # every episode of the dataset
+base: {}                            # nothing: the VLA is the released checkpoint
+sampling: {}
+banks: {rfd_samples: 8, resolver_samples: 32, resolver_observations: 16384, batch_size: 64}
+students: {steps: 25000, batch_size: 16, lr: 2.5e-5, warmup_steps: 1000, weight_decay: 1.0e-10, grad_clip: 10.0,
+           final_lr_fraction: 0.1, checkpoint_every: 1000}
+delays: {train_max: 20, law: uniform}
+resolver: {steps: 10000, batch_size: 256, lr: 1.0e-4, warmup_steps: 500, weight_decay: 1.0e-4, grad_clip: 5.0,
+           final_lr_fraction: 0.05, checkpoint_every: 500, validate_every: 500, hidden: [754, 512, 256]}
+alignment: {delays: [5, 10, 15, 20], states: 64, rollout_states: 64, samples: 128, k: 5}
+closed_loop: {delays: [5, 10, 15, 20], episodes: 2000, K: 32, pr_every_delay: [rfd], ablation_delay: 10}
+latency: {ks: [1, 8, 16, 32], repeats: 30, warmup: 3}
+methods:
+  alignment: [rtc, ttrtc, paint, tss, rfd]
+  closed_loop: [naive, rtc, ttrtc, paint, rfd]
+  latency: rfd

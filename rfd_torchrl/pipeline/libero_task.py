@@ -1,0 +1,180 @@
+"""LIBERO with SmolVLA as a :class:`~.task.Task`: the paper's LIBERO experiment on the shared stages.
+
+The VLA is a released SmolVLA checkpoint (``task.pretrained``: no base training); the
+demonstrations are the ``LeRobotDataset`` it was trained on (images included,
+memory-mapped); the env is TorchRL's ``LiberoEnv`` through
+:func:`~rfd_torchrl.envs.libero.libero_env`, whose episode ``g`` of a batch is task
+``g // episodes_per_task`` from initial state ``g % episodes_per_task``, so every method
+and delay sees the same tasks and initial states (the paper: 40 tasks x 50 episodes).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from torchrl.envs import EnvBase
+
+from ..models.interface import FlowPolicy
+from .task import Task
+
+__all__ = ["LIBERO_FEATURES", "libero_task", "policy_inputs", "check_chunking"]
+
+#: LeRobot's LIBERO feature names (the dataset's and the checkpoint's) -> the env's observation keys.
+LIBERO_FEATURES = {"observation.images.image": "image", "observation.images.image2": "wrist_image",
+                   "observation.state": "state"}
+
+
+def policy_inputs(checkpoint: str) -> tuple[dict[str, tuple[int, ...]], int]:
+    """The checkpoint's image and state inputs ``{LeRobot name: shape}`` and its ``chunk_size`` (reads ``config.json``).
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.models.smolvla_tiny import tiny_smolvla, save_smolvla
+        >>> d = tempfile.mkdtemp()
+        >>> path = save_smolvla(d + "/ckpt", *tiny_smolvla(d + "/vlm", state_dim=8, action_dim=7))
+        >>> policy_inputs(str(path))
+        ({'observation.state': (8,), 'observation.images.image': (3, 64, 64)}, 16)
+    """
+    config = _read_config(checkpoint)
+    inputs = {name: tuple(int(x) for x in f["shape"]) for name, f in config["input_features"].items()
+              if f["type"] in ("STATE", "VISUAL")}
+    return inputs, int(config["chunk_size"])
+
+
+def _read_config(checkpoint: str) -> dict:
+    path = Path(checkpoint)
+    if path.is_dir():
+        file = path / "config.json"
+    else:  # a hub id: the real download path (or the local cache with HF_HUB_OFFLINE=1)
+        try:
+            from huggingface_hub import hf_hub_download
+
+            file = Path(hf_hub_download(checkpoint, "config.json"))
+        except Exception as err:  # unreachable hub, unknown id
+            raise OSError(f"could not load the SmolVLA checkpoint {checkpoint!r} ({type(err).__name__}: {err}). "
+                          f"Without network access, download it first (`huggingface-cli download {checkpoint} "
+                          "--local-dir <dir>`) and set vla.checkpoint=<dir>") from err
+    if not file.is_file():
+        raise OSError(f"{checkpoint!r} is not a SmolVLA checkpoint: it has no config.json")
+    return json.loads(file.read_text())
+
+
+def check_chunking(H: int, s: int, delays: Sequence[int], chunk_size: int | None = None) -> None:
+    """Checks ``s + d <= H`` for every delay and ``H <= chunk_size``, naming the offending values.
+
+    Example:
+        >>> check_chunking(50, 25, [5, 10, 15, 20], 50)
+        >>> check_chunking(50, 25, [30], 50)
+        Traceback (most recent call last):
+        ...
+        ValueError: s + d = 25 + 30 = 55 exceeds the chunk length H = 50: a handoff needs d committed and s executed actions of one chunk
+    """
+    if chunk_size is not None and H > chunk_size:
+        raise ValueError(f"chunk length H = {H} exceeds the checkpoint's chunk_size = {chunk_size}")
+    for d in delays:
+        if s + d > H:
+            raise ValueError(f"s + d = {s} + {d} = {s + d} exceeds the chunk length H = {H}: a handoff needs d "
+                             "committed and s executed actions of one chunk")
+
+
+def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | None] | None = None, *, checkpoint: str,
+                dataset: Mapping[str, str | None], horizon: int, max_steps: Mapping[str, int],
+                episodes_per_task: int = 50, image_size: int = 256, wrist: bool = True, settle_steps: int = 10,
+                max_envs: int | None = 16) -> Task:
+    """The LIBERO suites ``suites`` (their ``task_ids``, default all) with the SmolVLA ``checkpoint`` as the VLA.
+
+    ``dataset`` holds ``repo_id`` and ``root`` (``None``: the hub) of the ``LeRobotDataset``
+    whose episodes are the demonstrations; its features must be the checkpoint's inputs
+    (a missing or mis-shaped one is named). ``max_steps[suite]`` caps the episodes of each
+    suite; ``image_size`` must be the checkpoint's image size and ``wrist`` is needed
+    when the checkpoint reads a second camera. Evaluation episodes form one list over
+    ``(suite, task, initial state)`` (``index_waves``), ``episodes_per_task`` per task.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.models.smolvla_tiny import tiny_smolvla, save_smolvla
+        >>> d = tempfile.mkdtemp()
+        >>> path = str(save_smolvla(d + "/ckpt", *tiny_smolvla(d + "/vlm", state_dim=8, action_dim=7)))
+        >>> task = libero_task(["libero_goal"], {"libero_goal": [0, 3]}, checkpoint=path,
+        ...                    dataset={"repo_id": "local/none", "root": d + "/ds"}, horizon=16,
+        ...                    max_steps={"libero_goal": 30}, episodes_per_task=2, image_size=64, wrist=False)
+        >>> task.pretrained == path, task.settings["tasks"], task.index_waves
+        (True, [['libero_goal', 0], ['libero_goal', 3]], True)
+    """
+    from ..envs.libero import LIBERO_SUITES, check_libero_tasks
+
+    suites = list(suites)
+    unknown = [s for s in suites if s not in LIBERO_SUITES]
+    if unknown:
+        raise ValueError(f"unknown LIBERO suite {unknown[0]!r}; expected some of {sorted(LIBERO_SUITES)}")
+    task_ids = dict(task_ids or {})
+    extra = sorted(set(task_ids) - set(suites))
+    if extra:
+        raise ValueError(f"task_ids names suites {extra} that are not in suites={suites}")
+    pairs = [(s, t) for s in suites
+             for t in check_libero_tasks(s, range(LIBERO_SUITES[s]) if task_ids.get(s) is None else task_ids[s])]
+    missing = [s for s in suites if s not in max_steps]
+    if missing:
+        raise ValueError(f"max_steps has no entry for suite {missing[0]!r}; it has {sorted(max_steps)}")
+    inputs, chunk_size = policy_inputs(checkpoint)
+    check_chunking(horizon, 0, (), chunk_size)
+    unread = sorted(set(inputs) - set(LIBERO_FEATURES))
+    if unread:
+        raise ValueError(f"the checkpoint reads {unread}, which the LIBERO env does not provide "
+                         f"(it provides {sorted(LIBERO_FEATURES)})")
+    if "observation.images.image2" in inputs and not wrist:
+        raise ValueError("the checkpoint reads the wrist camera (observation.images.image2): set wrist=true")
+    for name, shape in inputs.items():
+        if name.startswith("observation.images.") and tuple(shape) != (3, image_size, image_size):
+            raise ValueError(f"image_size = {image_size}, but the checkpoint reads {name} of shape {shape}")
+    features = {name: LIBERO_FEATURES[name] for name in inputs}
+    key_map = {name: key for name, key in features.items()}
+    tokenizers: dict = {}
+
+    def tokenize(texts):
+        if "fn" not in tokenizers:  # loaded once per process, without the weights
+            from ..models.smolvla import load_tokenizer
+
+            tokenizers["fn"] = load_tokenizer(checkpoint)
+        return tokenizers["fn"](texts)
+
+    def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+        from ..envs.libero import libero_env
+
+        return libero_env([s for s, _ in pairs], [t for _, t in pairs], num_envs, seed=0 if seed is None else seed,
+                          first_index=first_index, episodes_per_task=episodes_per_task, image_size=image_size,
+                          wrist=wrist, max_steps=[int(max_steps[s]) for s, _ in pairs], settle_steps=settle_steps,
+                          tokenize=tokenize)
+
+    def make_demonstrator(env_: EnvBase, seed: int = 0):
+        raise RuntimeError(f"LIBERO's demonstrations are the LeRobot dataset {dataset['repo_id']!r}, not a demonstrator")
+
+    def make_policy() -> FlowPolicy:
+        from ..models.smolvla import SmolVLAFlowPolicy
+
+        return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=key_map, horizon=horizon, trainable="none")
+
+    def load_demos(episodes: int | None):
+        from ..data.lerobot import load_lerobot_demos
+
+        return load_lerobot_demos(dataset["repo_id"], root=dataset.get("root"), features=features, expected=inputs,
+                                  tokenize=tokenize, max_episodes=episodes)
+
+    return Task(
+        name="libero",
+        make_env=make_env,
+        make_demonstrator=make_demonstrator,
+        make_policy=make_policy,
+        max_steps=max(int(max_steps[s]) for s in suites),
+        settings={"suites": suites, "tasks": [[s, t] for s, t in pairs], "checkpoint": checkpoint,
+                  "dataset": {"repo_id": dataset["repo_id"], "root": dataset.get("root")},
+                  "episodes_per_task": int(episodes_per_task), "image_size": int(image_size), "wrist": bool(wrist),
+                  "settle_steps": int(settle_steps), "max_steps": {s: int(max_steps[s]) for s in suites},
+                  "horizon": int(horizon)},
+        event_key=None,
+        max_envs=max_envs,
+        load_demos=load_demos,
+        pretrained=checkpoint,
+        index_waves=True,
+    )
