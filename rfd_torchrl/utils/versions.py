@@ -14,7 +14,7 @@ __all__ = ["library_versions", "PACKAGES"]
 
 #: Distributions whose versions are recorded (``None`` when not installed).
 PACKAGES = ("torch", "torchrl", "tensordict", "numpy", "lerobot", "transformers", "mujoco", "robosuite",
-            "rpent-libero", "rfd_torchrl")
+            "rpent-libero", "bddl", "rfd_torchrl")
 
 
 def library_versions(device: str | torch.device | None = None) -> dict[str, str | None]:
