@@ -5,7 +5,9 @@
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
    ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`), rounds
    interleaved; throughput in simulated control steps per second, and a check that both
-   gave the same per-episode outcomes.
+   gave the same per-episode outcomes. Beside them, the machine's ceiling: two independent
+   one-process evaluations of half the episodes each, run at the same time (no pipes, no
+   waiting for the slower slice); its ratio bounds what any 2-process evaluation can reach.
 2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
    flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
    batches 256 (the recipes') and 1024, in one process (one thread) and under
@@ -98,6 +100,23 @@ def _evaluate(workers: int, episodes: int, max_steps: int) -> tuple[float, dict]
     return got["seconds"], got["per_episode"]
 
 
+def _evaluate_side_by_side(episodes: int, max_steps: int) -> float:
+    """The machine's ceiling: two independent one-process evaluations of ``episodes`` each, at the same time.
+
+    Returns the slower one's seconds: what two processes that never wait for each other
+    need for the work a 2-worker evaluation of ``2 * episodes`` shares out.
+    """
+    outs = [ROOT / "outputs" / f"_bench_scale_side_{i}.pt" for i in range(2)]
+    procs = [subprocess.Popen([sys.executable, "-c", EVAL, "1", str(episodes), str(max_steps), str(out)], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for out in outs]
+    if any(p.wait() != 0 for p in procs):
+        raise RuntimeError("a side-by-side evaluation failed")
+    seconds = max(torch.load(out, weights_only=True)["seconds"] for out in outs)
+    for out in outs:
+        out.unlink()
+    return seconds
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=32)
@@ -111,12 +130,14 @@ def main() -> None:
     from rfd_torchrl.utils.versions import library_versions
 
     eval_s: dict[int, list[float]] = {1: [], 2: []}
+    side_s: list[float] = []
     outcomes = {}
     for _ in range(args.rounds):
         for w in (1, 2):
             seconds, per_episode = _evaluate(w, args.episodes, args.max_steps)
             eval_s[w].append(seconds)
             outcomes[w] = per_episode
+        side_s.append(_evaluate_side_by_side(args.episodes // 2, args.max_steps))
     same = all(torch.equal(outcomes[1][k], outcomes[2][k]) for k in outcomes[1])
     sim_steps = int(outcomes[1]["length"].sum())
     train_s = {b: {1: [], 2: []} for b in args.batches}
@@ -131,7 +152,8 @@ def main() -> None:
         "evaluation": {"task": "Lift", "episodes": args.episodes, "max_steps": args.max_steps,
                        "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
                        "steps_per_second": {w: sim_steps / s for w, s in best.items()},
-                       "speedup_2_workers": best[1] / best[2]},
+                       "speedup_2_workers": best[1] / best[2],
+                       "side_by_side_seconds": side_s, "ceiling_2_processes": best[1] / min(side_s)},
         "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
                      "by_global_batch": training},
         "cpus": os.cpu_count(), "versions": library_versions(),
@@ -141,7 +163,8 @@ def main() -> None:
     ev = result["evaluation"]
     print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
           f"{ev['steps_per_second'][1]:.1f} -> {ev['steps_per_second'][2]:.1f} steps/s, "
-          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same})")
+          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same}); two independent processes "
+          f"with half the episodes each: {ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
     for b, t in training.items():
         ups = t["updates_per_second"]
         print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
