@@ -2,11 +2,14 @@
 DelayTransform, d = 0 against plain chunked execution, and the pitfalls: image orientation, the state's
 axis-angle, init states that advance and follow the schedule, the reset order, slicing, bad input.
 
-Two env objects (three simulators, 32 px) serve the whole file; every test reseeds what it uses."""
+One env of two simulators (32 px) serves the whole file (every test reseeds it), and the multi-process test
+spawns two workers of one simulator each."""
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import math
+import multiprocessing
 import os
 
 import numpy as np
@@ -18,6 +21,7 @@ from torchrl.envs.utils import check_env_specs
 
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import DelayTransform
+from rfd_torchrl.envs.parallel import sharded_env
 from rfd_torchrl.envs.libero import (LIBERO_AGGREGATION, LIBERO_SUITES, MASK_KEY, TOKENS_KEY, check_libero_tasks,
                                      libero_env, libero_instruction, libero_schedule, libero_still_action)
 from rfd_torchrl.utils.versions import library_versions
@@ -25,7 +29,7 @@ from rfd_torchrl.utils.versions import library_versions
 SUITE, SIZE, SEED = "libero_spatial", 32, 5
 # env g = first_index + i; episodes_per_task=2 and first_index=1: env 0 (g=1) plays task 0 from init state 1 + e,
 # env 1 (g=2) task 1 from init state 0 + e
-SETTINGS = dict(seed=SEED, episodes_per_task=2, image_size=SIZE, max_steps=12, settle_steps=2)
+SETTINGS = dict(seed=SEED, episodes_per_task=2, image_size=SIZE, max_steps=8, settle_steps=2)
 
 
 def _tokenize(texts):
@@ -40,14 +44,6 @@ def _tokenize(texts):
 @pytest.fixture(scope="module")
 def env():
     env = libero_env(SUITE, [0, 1], 2, first_index=1, tokenize=_tokenize, **SETTINGS)
-    yield env
-    env.close()
-
-
-@pytest.fixture(scope="module")
-def env_slice():
-    """The batch's env 1 (global index 2) alone: a slice as sharded_env builds it."""
-    env = libero_env(SUITE, [0, 1], 1, first_index=2, tokenize=_tokenize, **SETTINGS)
     yield env
     env.close()
 
@@ -105,7 +101,7 @@ def test_check_env_specs_alone_and_under_delay(env):
     check_env_specs(env, seed=0)
     delayed = TransformedEnv(env, DelayTransform(1, s=2, H=4, aggregation=LIBERO_AGGREGATION))
     check_env_specs(delayed, seed=0)
-    td = env.reset()
+    td = delayed.reset()  # the base env's entries stay at the root
     assert td["observation", "image"].dtype == torch.uint8 and td["observation", "image"].shape == (2, 3, SIZE, SIZE)
     assert td["observation", "wrist_image"].shape == (2, 3, SIZE, SIZE)
     assert td["observation", "state"].dtype == torch.float32 and td["observation", "state"].shape == (2, 8)
@@ -114,7 +110,7 @@ def test_check_env_specs_alone_and_under_delay(env):
     tokens, mask = _tokenize([libero_instruction(SUITE, 0), libero_instruction(SUITE, 1)])
     assert torch.equal(td[TOKENS_KEY], tokens) and torch.equal(td[MASK_KEY], mask)
     # under the transform the labels stay labels (LIBERO_AGGREGATION), the tokens travel in o- / o+
-    out = delayed.step(delayed.reset().set(keys.ACTION_CHUNK, libero_still_action(2)[:, None].expand(2, 4, 7)))["next"]
+    out = delayed.step(td.set(keys.ACTION_CHUNK, libero_still_action(2)[:, None].expand(2, 4, 7)))["next"]
     assert out["info", "task_id"].tolist() == [[0], [1]]
     assert torch.equal(out[(*keys.OBS_PLUS, *TOKENS_KEY)], tokens)
 
@@ -133,7 +129,7 @@ def _chunk_policy(state: torch.Tensor, H: int) -> torch.Tensor:
 
 def test_delay_transform_at_d0_is_plain_chunked_execution(env):
     """Same seed, same policy: DelayTransform(0) executes exactly the s-step chunked loop."""
-    s, H, steps = 4, 8, SETTINGS["max_steps"]
+    s, H, steps = 2, 5, SETTINGS["max_steps"]
     env.set_seed(3)
     td = env.reset()
     ref_actions, ref_states, ref_images, ref_success = [], [], [], torch.zeros(2, dtype=torch.bool)
@@ -243,17 +239,50 @@ def test_partial_step_leaves_other_envs_alone(env):
     assert nxt["reward"].tolist() == [[0.0], [0.0]]
 
 
-def test_slice_plays_the_batch_episodes(env, env_slice):
-    """``libero_env(..., 1, first_index=2)`` is env 1 of ``libero_env(..., 2, first_index=1)``, episode by episode."""
-    env.set_seed(SEED)
-    env_slice.set_seed(SEED)
-    for episode in range(2):
-        whole, part = env.reset(), env_slice.reset()
-        for k in ("observation", "info"):
-            assert (whole[1][k] == part[0][k]).all(), (episode, k)
-        action = libero_still_action(2)
-        action[:, 0] = 0.5
-        whole = env.step(whole.set("action", action))["next"]
-        part = env_slice.step(part.set("action", action[1:]))["next"]
-        assert (whole[1]["observation"] == part[0]["observation"]).all()
-    assert part["info", "init_state"].tolist() == [[1]] and part["info", "task_id"].tolist() == [[1]]
+def _build_in_child(conn):
+    try:
+        libero_env(SUITE, [0], 1, image_size=SIZE)
+        conn.send("built")
+    except RuntimeError as exc:
+        conn.send(str(exc))
+
+
+def test_fork_after_rendering_is_refused_not_hung(env):
+    """EGL does not survive fork: a forked child of this (rendering) process must not try to build."""
+    parent, child = multiprocessing.get_context("fork").Pipe()
+    proc = multiprocessing.get_context("fork").Process(target=_build_in_child, args=(child,))
+    proc.start()
+    assert parent.poll(60), "the forked child neither built nor refused"
+    message = parent.recv()
+    proc.join(10)
+    assert "spawn" in message and str(os.getpid()) in message
+
+
+def test_two_spawned_workers_play_the_same_episodes(env):
+    """sharded_env: the batch as two slices ``libero_env(..., 1, first_index=g)`` in worker processes plays the
+    same episodes, observation by observation, as the batch in this process (spawned: this process renders)."""
+    make = functools.partial(libero_env, SUITE, [0, 1], tokenize=_tokenize, **SETTINGS)
+    workers = sharded_env(functools.partial(_shifted, make), 2, workers=2, mp_start_method="spawn")
+    try:
+        runs = []
+        for batch in (env, workers):
+            batch.set_seed(SEED)
+            out = []
+            for steps in (2, 1):  # two episodes: the second starts from the next init state of each env
+                td = batch.reset()
+                out.append(td.select("observation", "info").clone())
+                for _ in range(steps):
+                    action = libero_still_action(2)
+                    action[:, 1] = 0.5
+                    td = batch.step(td.set("action", action))["next"]
+                    out.append(td.select("observation", "info", "reward", "done").clone())
+            runs.append(out)
+        for a, b in zip(*runs):
+            assert (a == b).all()
+        assert runs[1][-1]["info", "init_state"].flatten().tolist() == [2, 1]  # episode 1 of g = 1, 2
+    finally:
+        workers.close()
+
+
+def _shifted(make, n, first_index=0):
+    return make(n, first_index=first_index + 1)

@@ -9,7 +9,10 @@ len(task_ids)]`` and its episode ``e`` (0 = the first since seeding) starts from
 state ``(g % episodes_per_task + e) % 50``. It depends on the global index only, so the
 slices ``libero_env(..., n, first_index=k * n)`` that
 :func:`~rfd_torchrl.envs.parallel.sharded_env` runs in worker processes play exactly the
-episodes of the whole batch.
+episodes of the whole batch: ``sharded_env(functools.partial(libero_env, suite, task_ids,
+**settings), N, workers=W)``, forking while this process has built no LIBERO simulator yet,
+with ``mp_start_method="spawn"`` after that (EGL does not survive fork; refused with a
+clear error rather than a hang).
 
 Outputs (root, batch ``[N]``): ``("observation", "image")`` and ``("observation",
 "wrist_image")`` uint8 ``[N, 3, S, S]`` in the orientation of LeRobot's LIBERO data (the
@@ -65,6 +68,7 @@ TOKENS_KEY = ("observation", "observation.language.tokens")
 MASK_KEY = ("observation", "observation.language.attention_mask")
 
 _prepared = False
+_rendering_pid: int | None = None  # the process whose EGL contexts this module created
 
 
 @contextlib.contextmanager
@@ -241,7 +245,7 @@ def quat2axisangle(quat: torch.Tensor) -> torch.Tensor:
     rotation vector would flip.
 
     Example:
-        >>> quat2axisangle(torch.tensor([[0.0, 0.0, math.sin(0.5), math.cos(0.5)]])).tolist()
+        >>> quat2axisangle(torch.tensor([[0.0, 0.0, math.sin(0.5), math.cos(0.5)]], dtype=torch.float64)).tolist()
         [[0.0, 0.0, 1.0]]
     """
     quat = torch.as_tensor(quat, dtype=torch.float64)
@@ -280,6 +284,23 @@ def libero_still_action(num_envs: int) -> torch.Tensor:
     action = torch.zeros(check_int("num_envs", num_envs), 7)
     action[:, -1] = -1.0
     return action
+
+
+def _check_not_forked_renderer() -> None:
+    """Refuses to build a simulator in a process forked from one that already rendered.
+
+    EGL (Mesa) is not fork-safe: in such a child, robosuite's ``mjr_makeContext`` hangs for
+    good (seen here with TorchRL's ``ParallelEnv`` workers). A parent that has not rendered yet
+    may fork; otherwise start the workers with ``spawn``.
+    """
+    global _rendering_pid
+    if _rendering_pid is not None and _rendering_pid != os.getpid():
+        raise RuntimeError(
+            f"LIBERO simulators were built in process {_rendering_pid} before it forked this one "
+            f"({os.getpid()}); EGL contexts do not survive fork (the build would hang). Start the workers with "
+            "spawn: sharded_env(functools.partial(libero_env, suite, task_ids, ...), n, workers=w, "
+            "mp_start_method='spawn')")
+    _rendering_pid = os.getpid()
 
 
 def _episode_seed(seed: int, index: int, episode: int) -> int:
@@ -333,6 +354,7 @@ class LiberoTaskEnv(LiberoEnv):
         settle_steps = check_int("settle_steps", settle_steps, 0)
         max_steps = check_int("max_steps", max_steps)
         prepare_libero()
+        _check_not_forked_renderer()
         with _quiet():
             super().__init__(suite, task_id, camera_height=check_int("image_size", image_size),
                              camera_width=image_size, wrist_camera=WRIST_CAMERA if wrist else None,
@@ -416,10 +438,10 @@ class LiberoBatchEnv(EnvBase):
     not reproduce.
 
     Example:
-        >>> env = libero_env("libero_spatial", [0], 2, image_size=32, settle_steps=0, max_steps=2)
-        >>> td = env.rollout(2, lambda td: td.set("action", libero_still_action(2)))
-        >>> td["next", "truncated"][:, -1].flatten().tolist(), td["info", "init_state"][:, 0].flatten().tolist()
-        ([True, True], [0, 1])
+        >>> env = LiberoBatchEnv([LiberoTaskEnv("libero_spatial", 0, image_size=32, settle_steps=0, max_steps=2)])
+        >>> td = env.rollout(3, lambda td: td.set("action", libero_still_action(1)), break_when_any_done=False)
+        >>> td["next", "truncated"].flatten().tolist(), td["info", "init_state"].flatten().tolist()
+        ([False, True, False], [0, 0, 1])
         >>> env.close()
     """
 
@@ -500,9 +522,10 @@ def libero_env(suite: str, task_ids: Sequence[int], num_envs: int, *, seed: int 
     start a few cm up and fall).
 
     Example:
-        >>> env = libero_env("libero_object", [1, 2], 2, episodes_per_task=1, image_size=32, settle_steps=0)
+        >>> env = libero_env("libero_object", [1, 2], 1, first_index=1, episodes_per_task=1, image_size=32,
+        ...                  settle_steps=0)
         >>> env.task_ids, tuple(env.reset()["observation", "image"].shape)
-        ([1, 2], (2, 3, 32, 32))
+        ([2], (1, 3, 32, 32))
         >>> env.close()
     """
     task_ids = check_libero_tasks(suite, task_ids)
