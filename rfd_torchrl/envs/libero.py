@@ -1,4 +1,7 @@
-"""LIBERO task suites as one batched TorchRL env, built from TorchRL's own ``LiberoEnv`` (paper Sec. 5, LIBERO).
+"""LIBERO task suites as one batched TorchRL env, built from TorchRL's own ``LiberoEnv``.
+
+The closed-loop protocol of method.md ("Metrics"): initial states shared across methods,
+delays and the synchronous reference.
 
 :func:`libero_env` returns an env of ``batch_size [N]`` whose env ``i`` (global index
 ``g = first_index + i``) is one :class:`LiberoTaskEnv`, a thin subclass of
@@ -37,6 +40,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when MuJoCo's GL backend loads
 
 import contextlib
+import functools
 import hashlib
 import importlib.util
 import io
@@ -198,11 +202,16 @@ def check_libero_tasks(suite: str, task_ids) -> list[int]:
 
 def _task(suite: str, task_id: int):
     check_libero_tasks(suite, [task_id])
+    return _benchmark(suite).get_task(task_id)
+
+
+@functools.lru_cache(maxsize=None)
+def _benchmark(suite: str):
     prepare_libero()
     with _quiet():
         from libero.libero import benchmark
 
-        return benchmark.get_benchmark_dict()[suite]().get_task(task_id)
+        return benchmark.get_benchmark_dict()[suite]()
 
 
 def libero_instruction(suite: str, task_id: int) -> str:
@@ -400,7 +409,7 @@ class LiberoTaskEnv(LiberoEnv):
         return self.init_states[index]
 
     def _set_seed(self, seed: int | None) -> None:
-        self._libero_seed = 0 if seed is None else int(seed)
+        self._libero_seed = 0 if seed is None else check_int("seed", seed, 0)
         self._episode_count = 0
 
     def episode_seed(self, episode: int) -> int:
@@ -466,6 +475,11 @@ class LiberoBatchEnv(EnvBase):
     def task_ids(self) -> list[int]:
         """The task of each env."""
         return [e.task_id for e in self.envs]
+
+    @property
+    def instructions(self) -> list[str]:
+        """The language instruction of each env's task."""
+        return [e.instruction for e in self.envs]
 
     def _set_seed(self, seed: int | None) -> None:
         for env in self.envs:
