@@ -31,7 +31,7 @@ from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task
 from rfd_torchrl.pipeline.report import write_report
-from rfd_torchrl.pipeline.results import assemble_results, variant_name
+from rfd_torchrl.pipeline.results import assemble_results
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.io import atomic_write_json
@@ -47,13 +47,17 @@ def main(cfg: DictConfig) -> dict:
     chunk = plain["chunk"]
     check_chunking(chunk["H"], chunk["s"], [*plain["closed_loop"]["delays"], *plain["alignment"]["delays"],
                                             plain["delays"]["train_max"]])
-    variant = variant_name(plain["env"])
+    variant = "default"  # LIBERO has no control variants: its demonstrations are the dataset's
     out_dir = Path(cfg.out_root) / variant
     store = StageStore(out_dir / "stages", log=print if where.main else (lambda message: None))
     lib = plain["libero"]
+    # With workers the simulating stages run in forked processes; this one never builds a LIBERO
+    # simulator (its EGL context would not survive the fork).
+    lanes = StageLanes(1 if where.distributed else cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     dataset = dict(plain["dataset"])
     if dataset.get("record"):  # offline: a LeRobotDataset recorded from the simulator stands in for the hub's
-        dataset["root"] = str(_recorded_dataset(store, plain).path / "dataset")
+        recorded = lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, plain)).result()
+        dataset["root"] = str(recorded.path / "dataset")
     checkpoint = plain["vla"]["checkpoint"]
     if plain["vla"].get("tiny"):  # offline: a tiny random-weight SmolVLA stands in for the released checkpoint
         checkpoint = str(_tiny_checkpoint(store, plain, dataset).path / "checkpoint")
@@ -66,7 +70,6 @@ def main(cfg: DictConfig) -> dict:
     if plain["closed_loop"]["episodes"] > episodes:
         raise ValueError(f"closed_loop.episodes = {plain['closed_loop']['episodes']} exceeds the {episodes} "
                          f"(task, initial state) pairs of the suites (episodes_per_task = {lib['episodes_per_task']})")
-    lanes = StageLanes(1 if where.distributed else cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
     job = submit_job(lanes, store, task, plain, logger=_logger(out_dir) if where.main else None)
     out = job.results()
     lanes.wait()

@@ -92,8 +92,7 @@ def test_report_numbers_are_the_stage_outputs(smoke_run):
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
     assert results["demonstrations"]["episodes"] == 4
-    expected = {("sync", "0", "K1"), ("naive", "3", "K1"), ("naive", "3", "K4"), ("rfd", "3", "K1"),
-                ("rfd", "3", "K4")}
+    expected = {("sync", "0", "K1"), ("rfd", "3", "K1"), ("rfd", "3", "K4")}
     got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
     assert got == expected
     s = 4

@@ -108,7 +108,9 @@ class DelayTransform(Transform):
         chunk_key: where the actor writes ``B~`` (default :data:`keys.ACTION_CHUNK`).
         action_key: the base env's one-step action key (default: its only action key).
         obs_keys: base observation keys copied to ``o-``/``o+`` (default
-            ``"observation"`` when present, otherwise every ``"last"``-aggregated entry).
+            ``"observation"`` when present; when ``"observation"`` is a composite (cameras,
+            state, tokens: LIBERO), its entries, under their names inside it; otherwise
+            every ``"last"``-aggregated entry).
         aggregation: ``{key: mode}`` overriding :func:`default_aggregation` for
             observation, reward or done entries; modes in :data:`AGGREGATIONS`.
         neutral_action: ``[A]`` action used for ``PREFIX``/``PREV_CHUNK`` at reset
@@ -273,9 +275,15 @@ class DelayTransform(Transform):
             if k not in modes:
                 raise KeyError(f"aggregation key {k!r} is not an entry of the base env; known: {sorted(map(str, modes))}")
             modes[k] = mode
-        obs_keys = self._obs_keys
+        obs_keys, prefix = self._obs_keys, 0
         if obs_keys is None:
-            obs_keys = [keys.OBSERVATION] if keys.OBSERVATION in leaves else [k for k in leaves if modes[k] == "last"]
+            nested = [k for k in leaves if isinstance(k, tuple) and k[0] == keys.OBSERVATION]
+            if keys.OBSERVATION in leaves:
+                obs_keys = [keys.OBSERVATION]
+            elif nested:  # a composite "observation" (cameras, state, tokens): o-/o+ hold its entries
+                obs_keys, prefix = nested, 1
+            else:
+                obs_keys = [k for k in leaves if modes[k] == "last"]
         for k in obs_keys:
             if k not in leaves:
                 raise KeyError(f"obs key {k!r} is not an observation of the base env ({sorted(map(str, leaves))})")
@@ -286,6 +294,7 @@ class DelayTransform(Transform):
             action_dim=parent.full_action_spec[action_key].shape[-1],
             modes=modes,
             obs_keys=list(obs_keys),
+            obs_prefix=prefix,
             done_keys=list(parent.done_keys),
             specs={**leaves, **{k: parent.full_reward_spec[k] for k in parent.reward_keys},
                    **{k: parent.full_done_spec[k] for k in parent.done_keys}},
@@ -293,12 +302,13 @@ class DelayTransform(Transform):
         return self._plan_cache
 
     def _pack_obs(self, values: Mapping[NestedKey, torch.Tensor], batch_size):
-        obs_keys = self._plan()["obs_keys"]
-        if len(obs_keys) == 1:
+        plan = self._plan()
+        obs_keys, prefix = plan["obs_keys"], plan["obs_prefix"]
+        if len(obs_keys) == 1 and not prefix:
             return values[obs_keys[0]].clone()
         out = TensorDict({}, batch_size=batch_size)
         for k in obs_keys:
-            out.set(k, values[k].clone())
+            out.set(_strip(k, prefix), values[k].clone())
         return out
 
     # ------------------------------------------------------------------ specs
@@ -330,15 +340,15 @@ class DelayTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         plan = self._plan()
         batch = observation_spec.shape
-        obs_keys = plan["obs_keys"]
+        obs_keys, prefix = plan["obs_keys"], plan["obs_prefix"]
         leaf = self._action_leaf_spec()
-        if len(obs_keys) == 1:
+        if len(obs_keys) == 1 and not prefix:
             obs = observation_spec[obs_keys[0]].clone()
             obs_plus = obs.clone()
         else:
             obs = Composite(shape=batch)
             for k in obs_keys:
-                obs[k] = observation_spec[k].clone()
+                obs[_strip(k, prefix)] = observation_spec[k].clone()
             obs_plus = obs.clone()
         window = Composite(shape=batch)
         for k in plan["window_keys"]:
@@ -544,3 +554,11 @@ class DelayTransform(Transform):
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(strategy={self.strategy!r}, s={self.s}, H={self.H})"
+
+
+def _strip(key: NestedKey, prefix: int) -> NestedKey:
+    """``key`` without its first ``prefix`` parts (a composite observation's entries keep their inner names)."""
+    if not prefix:
+        return key
+    rest = key[prefix:]
+    return rest[0] if len(rest) == 1 else rest

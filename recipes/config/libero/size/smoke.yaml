@@ -4,14 +4,15 @@
 # LeRobotDataset recorded from scripted rollouts, two libero_goal tasks, 64-pixel cameras,
 # short episodes. The numbers mean nothing at this size.
 vla: {tiny: {image_size: 64}}       # its n_action_steps is its whole chunk (as LIBERO's checkpoint: 50 of 50): ignored
-dataset: {repo_id: local/libero_smoke, record: {episodes: 4, max_steps: 20, num_envs: 2}}
+dataset: {repo_id: local/libero_smoke, record: {episodes: 4, max_steps: 16, num_envs: 2}}
 libero:
   suites: [libero_goal]
   task_ids: {libero_goal: [0, 1]}
   episodes_per_task: 1
   image_size: 64
-  max_steps: {libero_goal: 24}
+  max_steps: {libero_goal: 16}
 max_envs: 2
+workers: 2                          # two stages at a time: both cores simulate
 chunk: {H: 10, s: 4, N: 2}
 banks: {rfd_samples: 2, resolver_samples: 4, resolver_observations: 16, batch_size: 16}
 students: {steps: 4, batch_size: 4, lr: 1.0e-4, warmup_steps: 1, checkpoint_every: 500}
@@ -22,5 +23,5 @@ closed_loop: {delays: [3], episodes: 2, K: 4, pr_every_delay: [rfd], ablation_de
 latency: {ks: [1, 4], repeats: 2, warmup: 1}
 methods:
   alignment: [ttrtc, rfd]
-  closed_loop: [naive, rfd]
+  closed_loop: [rfd]                # sync, RFD and RFD + PR: every kind of closed-loop stage
   latency: rfd
