@@ -104,7 +104,8 @@ def test_schedule_does_not_depend_on_slicing():
     for ept in (1, 3, 50):
         for e in (0, 1, 49):
             whole = [libero_schedule([4, 2, 9], g, e, episodes_per_task=ept) for g in range(4)]
-            sliced = [libero_schedule([4, 2, 9], k * 2 + i, e, episodes_per_task=ept) for k in range(2) for i in range(2)]
+            sliced = [libero_schedule([4, 2, 9], k * 2 + i, e, episodes_per_task=ept)
+                      for k in range(2) for i in range(2)]
             assert whole == sliced
     # tasks x episodes: 50 envs of one task cover its 50 init states; the next 50 play the next task
     plan = [libero_schedule([3, 7], g, episodes_per_task=50) for g in range(100)]
@@ -190,9 +191,9 @@ def test_image_orientation_and_state_axis_angle(env):
             assert torch.equal(td["observation", name][i], expected), name
         state = td["observation", "state"][i].double()
         quat = raw["robot0_eef_quat"]
-        assert torch.equal(td["observation", "state"][i, :3], torch.as_tensor(raw["robot0_eef_pos"], dtype=torch.float32))
-        assert torch.equal(td["observation", "state"][i, 6:], torch.as_tensor(raw["robot0_gripper_qpos"],
-                                                                               dtype=torch.float32))
+        f32 = functools.partial(torch.as_tensor, dtype=torch.float32)
+        assert torch.equal(td["observation", "state"][i, :3], f32(raw["robot0_eef_pos"]))
+        assert torch.equal(td["observation", "state"][i, 6:], f32(raw["robot0_gripper_qpos"]))
         # the same rotation as the quaternion (scipy), and the axis scaled by 2 atan2(|v|, w) (no sign flip)
         matrix = Rotation.from_rotvec(state[3:6].numpy()).as_matrix()
         np.testing.assert_allclose(matrix, Rotation.from_quat(quat).as_matrix(), atol=1e-5)

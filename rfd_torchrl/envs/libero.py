@@ -395,8 +395,8 @@ class LiberoTaskEnv(LiberoEnv):
         super()._make_specs(env)
         spec = self.observation_spec.clone()
         del spec["language_instruction"]
-        spec["info"] = Composite(task_id=Unbounded((1,), dtype=torch.long), init_state=Unbounded((1,), dtype=torch.long),
-                                 shape=())
+        label = Unbounded((1,), dtype=torch.long)
+        spec["info"] = Composite(task_id=label, init_state=label.clone(), shape=())
         if self._tokens is not None:
             spec[TOKENS_KEY] = Unbounded(self._tokens.shape, dtype=torch.long)
             spec[MASK_KEY] = Categorical(2, self._mask.shape, dtype=torch.bool)
