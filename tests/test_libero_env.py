@@ -22,7 +22,7 @@ from torchrl.envs.utils import check_env_specs
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.envs.parallel import sharded_env
-from rfd_torchrl.envs.libero import (LIBERO_AGGREGATION, LIBERO_SUITES, MASK_KEY, TOKENS_KEY, check_libero_tasks,
+from rfd_torchrl.envs.libero import (LIBERO_SUITES, MASK_KEY, TOKENS_KEY, check_libero_tasks,
                                      libero_env, libero_instruction, libero_schedule, libero_still_action)
 from rfd_torchrl.utils.versions import library_versions
 
@@ -114,19 +114,19 @@ def test_schedule_does_not_depend_on_slicing():
 
 def test_check_env_specs_alone_and_under_delay(env):
     check_env_specs(env, seed=0)
-    delayed = TransformedEnv(env, DelayTransform(1, s=2, H=4, aggregation=LIBERO_AGGREGATION))
+    delayed = TransformedEnv(env, DelayTransform(1, s=2, H=4))
     check_env_specs(delayed, seed=0)
     td = delayed.reset()  # the base env's entries stay at the root
     assert td["observation", "image"].dtype == torch.uint8 and td["observation", "image"].shape == (2, 3, SIZE, SIZE)
     assert td["observation", "wrist_image"].shape == (2, 3, SIZE, SIZE)
     assert td["observation", "state"].dtype == torch.float32 and td["observation", "state"].shape == (2, 8)
-    assert td["info", "task_id"].tolist() == [[0], [1]]
+    assert td["libero", "task_id"].tolist() == [[0], [1]]
     assert "language_instruction" not in td.keys()
     tokens, mask = _tokenize([libero_instruction(SUITE, 0), libero_instruction(SUITE, 1)])
     assert torch.equal(td[TOKENS_KEY], tokens) and torch.equal(td[MASK_KEY], mask)
-    # under the transform the labels stay labels (LIBERO_AGGREGATION), the tokens travel in o- / o+
+    # under the transform (its defaults, as the stages use it) the labels stay labels, the tokens travel in o- / o+
     out = delayed.step(td.set(keys.ACTION_CHUNK, libero_still_action(2)[:, None].expand(2, 4, 7)))["next"]
-    assert out["info", "task_id"].tolist() == [[0], [1]]
+    assert out["libero", "task_id"].tolist() == [[0], [1]]
     assert any(torch.equal(v, tokens) for v in out[keys.OBS_PLUS].values(True, True) if v.dtype == torch.long)
 
 
@@ -162,7 +162,7 @@ def test_delay_transform_at_d0_is_plain_chunked_execution(env):
     assert bool(nxt["truncated"].all())
 
     env.set_seed(3)
-    delayed = TransformedEnv(env, DelayTransform(0, s=s, H=H, aggregation=LIBERO_AGGREGATION))
+    delayed = TransformedEnv(env, DelayTransform(0, s=s, H=H))
     executed = []
 
     def actor(td):
@@ -215,11 +215,11 @@ def test_init_states_advance_and_follow_the_schedule(env):
             td = env.reset() if episode < 2 else env.reset(td.set("_reset", torch.tensor([[True], [False]])))
             expected = [libero_schedule([0, 1], 1, episode, episodes_per_task=2),
                         libero_schedule([0, 1], 2, min(episode, 1), episodes_per_task=2)]
-            assert td["info", "init_state"].flatten().tolist() == [e[1] for e in expected]
+            assert td["libero", "init_state"].flatten().tolist() == [e[1] for e in expected]
             assert [e[0] for e in expected] == [0, 1]
             for i, sub in enumerate(env.envs):
                 np.testing.assert_array_equal(sub._env.get_sim_state(), files[i][expected[i][1]])
-            seen.append(td["info", "init_state"].flatten().tolist())
+            seen.append(td["libero", "init_state"].flatten().tolist())
         assert seen == [[1, 0], [2, 1], [3, 1]]  # env 1 was not reset the third time
     finally:
         for sub in env.envs:
@@ -235,7 +235,7 @@ def test_reset_returns_the_settled_observation(env):
         assert torch.equal(td["observation", "state"][i], sub._read_state(raw))
         # the init state itself looks different: the objects start a few cm up and fall while settling
         settled = sub._env.get_sim_state()
-        at_init = sub._env.set_init_state(sub.init_states[int(td["info", "init_state"][i])])
+        at_init = sub._env.set_init_state(sub.init_states[int(td["libero", "init_state"][i])])
         assert not torch.equal(td["observation", "image"][i], sub._read_image(at_init["agentview_image"]))
         assert not np.allclose(settled, sub._env.get_sim_state())
 
@@ -281,13 +281,13 @@ def test_two_workers_play_the_same_episodes(env, workers):
         out = []
         for steps in (2, 1):  # two episodes: the second starts from the next init state of each env
             td = batch.reset()
-            out.append(td.select("observation", "info").clone())
+            out.append(td.select("observation", "libero").clone())
             for _ in range(steps):
                 action = libero_still_action(2)
                 action[:, 1] = 0.5
                 td = batch.step(td.set("action", action))["next"]
-                out.append(td.select("observation", "info", "reward", "done").clone())
+                out.append(td.select("observation", "libero", "reward", "done").clone())
         runs.append(out)
     for a, b in zip(*runs):
         assert (a == b).all()
-    assert runs[1][-1]["info", "init_state"].flatten().tolist() == [2, 1]  # episode 1 of g = 1, 2
+    assert runs[1][-1]["libero", "init_state"].flatten().tolist() == [2, 1]  # episode 1 of g = 1, 2

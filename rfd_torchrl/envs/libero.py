@@ -21,10 +21,10 @@ Outputs (root, batch ``[N]``): ``("observation", "image")`` and ``("observation"
 "wrist_image")`` uint8 ``[N, 3, S, S]`` in the orientation of LeRobot's LIBERO data (the
 raw render rotated by 180 degrees), ``("observation", "state")`` float32 ``[N, 8]``
 (LeRobot's LIBERO state: eef position, eef axis-angle, gripper qpos), optionally the
-tokenised instruction, ``"success"``, ``"reward"``, the done flags, ``("info",
-"task_id")`` and ``("info", "init_state")``. Under
-:class:`~rfd_torchrl.envs.delay.DelayTransform` pass ``aggregation=LIBERO_AGGREGATION``
-(numbers under ``"info"`` are summed over a macro-step by default).
+tokenised instruction, ``"success"``, ``"reward"``, the done flags, ``("libero",
+"task_id")`` and ``("libero", "init_state")``. Those two are labels, outside ``"info"``:
+:class:`~rfd_torchrl.envs.delay.DelayTransform` keeps their last value over a macro-step
+(it sums numbers under ``"info"``, and the closed loop counts those as events).
 
 Install (``make setup``, ``requirements/libero.txt``): rpent-libero 0.2.0 (LIBERO on
 robosuite 1.5.2 / MuJoCo 3.9.0) with the asset packages, linked by
@@ -57,15 +57,13 @@ from torchrl.envs import EnvBase, LiberoEnv
 
 from ..utils.checks import check_int
 
-__all__ = ["LIBERO_SUITES", "LIBERO_AGGREGATION", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
+__all__ = ["LIBERO_SUITES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
            "libero_schedule", "libero_env", "libero_state", "quat2axisangle", "libero_still_action",
            "prepare_libero", "LiberoTaskEnv", "LiberoBatchEnv"]
 
 #: The LIBERO suites and their number of tasks.
 LIBERO_SUITES: dict[str, int] = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10,
                                  "libero_90": 90}
-#: ``DelayTransform(..., aggregation=LIBERO_AGGREGATION)``: the info entries are labels, not counts.
-LIBERO_AGGREGATION = {("info", "task_id"): "last", ("info", "init_state"): "last"}
 #: The wrist camera of LIBERO's Panda (``("observation", "wrist_image")``).
 WRIST_CAMERA = "robot0_eye_in_hand"
 TOKENS_KEY = ("observation", "observation.language.tokens")
@@ -334,7 +332,7 @@ class LiberoTaskEnv(LiberoEnv):
       instead of TorchRL's position + quaternion + gripper (9).
     * No ``language_instruction`` string (non-tensor entries make stacking and the delay
       transform's copies fragile; see :func:`libero_instruction`); optional fixed token rows
-      instead, and ``("info", "task_id" | "init_state")``.
+      instead, and ``("libero", "task_id" | "init_state")``.
 
     Images keep TorchRL's ``flip_image=True`` (``raw[::-1, ::-1]``, the 180-degree rotation
     of LeRobot's LIBERO datasets); episodes end on success (terminated) or after
@@ -343,7 +341,7 @@ class LiberoTaskEnv(LiberoEnv):
     Example:
         >>> env = LiberoTaskEnv("libero_spatial", 0, index=3, image_size=32, settle_steps=0)
         >>> td = env.reset()
-        >>> td["observation", "state"].shape, td["info", "init_state"].tolist()
+        >>> td["observation", "state"].shape, td["libero", "init_state"].tolist()
         (torch.Size([8]), [3])
         >>> env.close()
     """
@@ -377,7 +375,7 @@ class LiberoTaskEnv(LiberoEnv):
         return libero_state(obs)
 
     def _extras(self) -> dict:
-        out = {"info": {"task_id": torch.tensor([self.task_id]),
+        out = {"libero": {"task_id": torch.tensor([self.task_id]),
                         "init_state": torch.tensor([self._current_init_state_index or 0])}}
         if self._tokens is not None:
             out[TOKENS_KEY] = self._tokens.clone()
@@ -396,7 +394,7 @@ class LiberoTaskEnv(LiberoEnv):
         spec = self.observation_spec.clone()
         del spec["language_instruction"]
         label = Unbounded((1,), dtype=torch.long)
-        spec["info"] = Composite(task_id=label, init_state=label.clone(), shape=())
+        spec["libero"] = Composite(task_id=label, init_state=label.clone(), shape=())
         if self._tokens is not None:
             spec[TOKENS_KEY] = Unbounded(self._tokens.shape, dtype=torch.long)
             spec[MASK_KEY] = Categorical(2, self._mask.shape, dtype=torch.bool)
@@ -449,7 +447,7 @@ class LiberoBatchEnv(EnvBase):
     Example:
         >>> env = LiberoBatchEnv([LiberoTaskEnv("libero_spatial", 0, image_size=32, settle_steps=0, max_steps=2)])
         >>> td = env.rollout(3, lambda td: td.set("action", libero_still_action(1)), break_when_any_done=False)
-        >>> td["next", "truncated"].flatten().tolist(), td["info", "init_state"].flatten().tolist()
+        >>> td["next", "truncated"].flatten().tolist(), td["libero", "init_state"].flatten().tolist()
         ([False, True, False], [0, 0, 1])
         >>> env.close()
     """

@@ -69,7 +69,7 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
                      wrist=wrist, max_steps=max_steps)
     try:
         demos = record_demonstrations(env, WigglePolicy(num_envs, seed=seed), episodes, max_steps=max_steps,
-                                      extra_keys=[("info", "task_id")], seed=seed, progress=progress)
+                                      extra_keys=[("libero", "task_id")], seed=seed, progress=progress)
     finally:
         env.close()
     names = {"image": "observation.images.image", "wrist_image": "observation.images.image2",
@@ -79,5 +79,5 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
         ep = demos.episode(e)
         obs = ep["observation"]
         out.append({**{names[k]: obs[k] for k in names if k in obs.keys()}, "action": ep[keys.ACTION]})
-        tasks.append(libero_instruction(suite, int(ep["info", "task_id"][0])))
+        tasks.append(libero_instruction(suite, int(ep["libero", "task_id"][0])))
     return write_lerobot_dataset(root, repo_id, out, tasks, fps=fps)

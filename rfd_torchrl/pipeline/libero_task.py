@@ -74,7 +74,7 @@ def suites_env(pairs: Sequence[tuple[str, int]], num_envs: int, *, seed: int = 0
         >>> env = suites_env([("libero_goal", 0), ("libero_spatial", 2)], 2, first_index=1, episodes_per_task=1,
         ...                  image_size=32, wrist=False, max_steps={"libero_goal": 5, "libero_spatial": 5},
         ...                  settle_steps=0)
-        >>> [(e.suite, e.task_id) for e in env.envs], env.reset()["info", "init_state"].flatten().tolist()
+        >>> [(e.suite, e.task_id) for e in env.envs], env.reset()["libero", "init_state"].flatten().tolist()
         ([('libero_spatial', 2), ('libero_goal', 0)], [0, 0])
         >>> env.close()
     """
