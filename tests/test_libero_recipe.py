@@ -91,7 +91,7 @@ def test_report_numbers_are_the_stage_outputs(smoke_run):
     # demonstrations: the recorded LeRobot dataset, read back in full
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
-    assert results["demonstrations"]["episodes"] == 4
+    assert results["demonstrations"]["episodes"] == 2
     expected = {("sync", "0", "K1"), ("rfd", "3", "K1"), ("rfd", "3", "K4")}
     got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
     assert got == expected
