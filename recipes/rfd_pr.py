@@ -12,7 +12,6 @@ changing a stage's settings reruns it and what depends on it). The run ends by w
 from __future__ import annotations
 
 import dataclasses
-import resource
 import time
 from pathlib import Path
 
@@ -22,12 +21,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
-from rfd_torchrl.pipeline.report import write_report
-from rfd_torchrl.pipeline.results import assemble_results, load_control_results, variant_name
+from rfd_torchrl.pipeline.report import finish_job
+from rfd_torchrl.pipeline.results import load_control_results, variant_name
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.pipeline.task import embedded_task
 from rfd_torchrl.utils.distributed import init_distributed
-from rfd_torchrl.utils.io import atomic_write_json
 
 
 @hydra.main(version_base=None, config_path="config", config_name="rfd_pr")
@@ -64,15 +62,9 @@ def main(cfg: DictConfig) -> dict:
     # The report: paper-style tables, plots, and every claim marked reproduced or not.
     # Peak memory of the runs that computed the stages (this process only reloaded the cached ones).
     # With workers, the sum of the live processes' resident sets, sampled while they ran.
-    peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  lanes.peak_rss_mb)
-    results, arrays = assemble_results(cfg=plain, variant=variant, store=store, demos=out["demos"],
-                                       alignment=out["alignment"], closed_loop=out["closed_loop"],
-                                       latency=out["latency"], wall_seconds=time.perf_counter() - start,
-                                       peak_memory_mb=peak_mb)
-    atomic_write_json(out_dir / "results.json", results.to_dict())
-    report = write_report(results, arrays, out_dir, controls=load_control_results(Path(cfg.out_root), variant))
-    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {peak_mb:.0f} MiB)")
+    results, report = finish_job(out_dir, out, cfg=plain, variant=variant, store=store, lanes=lanes, start=start,
+                                 controls=load_control_results(Path(cfg.out_root), variant))
+    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {results.peak_memory_mb:.0f} MiB)")
     return results.to_dict()
 
 

@@ -19,7 +19,6 @@ torch, MuJoCo, robosuite, LIBERO and LeRobot in both).
 from __future__ import annotations
 
 import dataclasses
-import resource
 import time
 from pathlib import Path
 
@@ -30,11 +29,9 @@ from omegaconf import DictConfig, OmegaConf
 from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task
-from rfd_torchrl.pipeline.report import write_report
-from rfd_torchrl.pipeline.results import assemble_results
+from rfd_torchrl.pipeline.report import finish_job
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.utils.distributed import init_distributed
-from rfd_torchrl.utils.io import atomic_write_json
 from rfd_torchrl.utils.versions import library_versions
 
 
@@ -75,15 +72,9 @@ def main(cfg: DictConfig) -> dict:
     lanes.wait()
     if not where.main:
         return {}
-    peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                  lanes.peak_rss_mb)
-    results, arrays = assemble_results(cfg=plain, variant=variant, store=store, demos=out["demos"],
-                                       alignment=out["alignment"], closed_loop=out["closed_loop"],
-                                       latency=out["latency"], wall_seconds=time.perf_counter() - start,
-                                       peak_memory_mb=peak_mb, task="libero", versions=library_versions())
-    atomic_write_json(out_dir / "results.json", results.to_dict())
-    report = write_report(results, arrays, out_dir)
-    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {peak_mb:.0f} MiB)")
+    results, report = finish_job(out_dir, out, cfg=plain, variant=variant, store=store, lanes=lanes, start=start,
+                                 task="libero", versions=library_versions())
+    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {results.peak_memory_mb:.0f} MiB)")
     return results.to_dict()
 
 

@@ -19,7 +19,6 @@ in ``out_root/<variant>/`` lists the tasks side by side.
 from __future__ import annotations
 
 import dataclasses
-import resource
 import time
 from pathlib import Path
 
@@ -29,15 +28,14 @@ from omegaconf import DictConfig, OmegaConf
 
 from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
-from rfd_torchrl.pipeline.report import write_report
-from rfd_torchrl.pipeline.results import assemble_results, variant_name
+from rfd_torchrl.pipeline.report import finish_job
+from rfd_torchrl.pipeline.results import variant_name
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.data.robomimic import read_env_args
 from rfd_torchrl.envs.robosuite import TASKS
 from rfd_torchrl.pipeline.task import robomimic_dataset_task, robosuite_task
 from rfd_torchrl.pipeline.tasks_report import write_tasks_report
 from rfd_torchrl.utils.distributed import init_distributed
-from rfd_torchrl.utils.io import atomic_write_json
 from rfd_torchrl.utils.versions import library_versions
 
 
@@ -82,15 +80,8 @@ def main(cfg: DictConfig) -> dict:
         out = job.results()  # every rank, in the same order (each cached stage is one collective decision)
         if not where.main:
             continue
-        store = stores[name]
-        peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                      lanes.peak_rss_mb)
-        res, arrays = assemble_results(cfg=plain, variant=variant, store=store, demos=out["demos"],
-                                       alignment=out["alignment"], closed_loop=out["closed_loop"],
-                                       latency=out["latency"], wall_seconds=time.perf_counter() - start,
-                                       peak_memory_mb=peak_mb, task=name, versions=versions)
-        atomic_write_json(root / name / "results.json", res.to_dict())
-        report = write_report(res, arrays, root / name)
+        res, report = finish_job(root / name, out, cfg=plain, variant=variant, store=stores[name], lanes=lanes,
+                                 start=start, task=name, versions=versions)
         print(f"{name}: {report}")
         results[name] = res
     lanes.wait()

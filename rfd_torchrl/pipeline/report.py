@@ -8,17 +8,19 @@ computes nothing itself.
 from __future__ import annotations
 
 import os
+import resource
+import time
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
-from rfd_torchrl.utils.io import atomic_write_text
+from rfd_torchrl.utils.io import atomic_write_json, atomic_write_text
 
 from .claims import evaluate_claims
 from .figures import FIGURES
 from .markdown import render_markdown
 from .schema import ReportArrays, Results
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "finish_job"]
 
 
 def write_report(results: Results, arrays: ReportArrays | None, out_dir: str | os.PathLike, *,
@@ -58,3 +60,27 @@ def write_report(results: Results, arrays: ReportArrays | None, out_dir: str | o
         drawn[spec.filename] = (title, path)
     text = render_markdown(results, evaluate_claims(results, controls), controls=controls, figures=drawn)
     return atomic_write_text(out / "report.md", text)
+
+
+def finish_job(out_dir: str | os.PathLike, outputs: Mapping[str, Any], *, cfg: dict, variant: str, store, lanes,
+               start: float, task: str = "embedded", versions: Mapping[str, str | None] | None = None,
+               controls: Mapping[str, Results] | None = None) -> tuple[Results, Path]:
+    """A recipe's last step: ``out_dir/results.json`` and ``out_dir/report.md`` from one job's finished stages.
+
+    ``outputs`` is :meth:`~.job.JobFutures.results`; ``start`` the recipe's
+    ``time.perf_counter()`` at launch. The peak memory is the largest of the stages' own
+    records, this process's and the lanes' sampled sum
+    (:func:`~.results.assemble_results` builds the typed results). Returns the results and
+    the report's path.
+    """
+    from .results import assemble_results
+
+    peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                  lanes.peak_rss_mb)
+    results, arrays = assemble_results(cfg=cfg, variant=variant, store=store, demos=outputs["demos"],
+                                       alignment=outputs["alignment"], closed_loop=outputs["closed_loop"],
+                                       latency=outputs["latency"], wall_seconds=time.perf_counter() - start,
+                                       peak_memory_mb=peak_mb, task=task, versions=versions)
+    out_dir = Path(out_dir)
+    atomic_write_json(out_dir / "results.json", results.to_dict())
+    return results, write_report(results, arrays, out_dir, controls=controls)
