@@ -37,6 +37,7 @@ __all__ = [
     "RESOLVER_INDEX",
     "RESOLVER_TARGET_LOC",
     "RESOLVER_TARGET_SCALE",
+    "RESOLVER_FEATURES",
 ]
 
 #: Control-rate observation (a tensor for low-dimensional envs, a sub-tensordict otherwise).
@@ -94,3 +95,6 @@ RESOLVER_INDEX = ("resolver", "index")
 #: Resolver targets: empirical mean / std of ``M`` VLA segments at ``o+`` ``[*B, s, A]``.
 RESOLVER_TARGET_LOC = ("resolver_target", "loc")
 RESOLVER_TARGET_SCALE = ("resolver_target", "scale")
+#: Resolver training input: the frozen VLA's features of ``o+`` ``[*B, F]``, computed once per
+#: observation (instead of one VLA encoder pass per draw of the observation).
+RESOLVER_FEATURES = ("resolver_target", "features")

@@ -57,8 +57,10 @@ class ResolverLoss(KeyedLoss):
     """Smooth-L1 regression of the resolver's ``(mu, log sigma)`` onto empirical VLA moments.
 
     ``loss_loc = SmoothL1(mu, mu_hat)``, ``loss_log_scale = SmoothL1(log sigma, log sigma_hat)``.
-    Reads ``obs_plus`` and the targets ``("resolver_target", "loc"/"scale")`` (its
-    ``in_keys``; renamable with :meth:`set_keys`) and returns ``out_keys``.
+    Reads ``obs_plus`` (or, when the batch holds them, the precomputed frozen-VLA features
+    ``features``, :data:`~rfd_torchrl.keys.RESOLVER_FEATURES`) and the targets
+    ``("resolver_target", "loc"/"scale")`` (its ``in_keys``; renamable with
+    :meth:`set_keys`) and returns ``out_keys``.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -78,11 +80,14 @@ class ResolverLoss(KeyedLoss):
             obs_plus: handoff observation.
             target_loc: empirical mean ``[*B, s, A]``.
             target_scale: empirical std ``[*B, s, A]``.
+            features: precomputed features of ``o+`` ``[*B, F]`` (read instead of ``obs_plus``
+                when present).
         """
 
         obs_plus: NestedKey = keys.OBS_PLUS
         target_loc: NestedKey = keys.RESOLVER_TARGET_LOC
         target_scale: NestedKey = keys.RESOLVER_TARGET_SCALE
+        features: NestedKey = keys.RESOLVER_FEATURES
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -99,7 +104,10 @@ class ResolverLoss(KeyedLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
-        loc, log_scale = self.resolver.head(self.resolver.features(tensordict.get(k.obs_plus)))
+        features = tensordict.get(k.features, None)
+        if features is None:
+            features = self.resolver.features(tensordict.get(k.obs_plus))
+        loc, log_scale = self.resolver.head(features)
         target_loc = tensordict.get(k.target_loc)
         target_log_scale = tensordict.get(k.target_scale).clamp_min(1e-6).log()
         smooth = torch.nn.functional.smooth_l1_loss

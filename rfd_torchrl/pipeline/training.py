@@ -226,6 +226,7 @@ def fit_resolver(
     hidden=(754, 512, 256),
     validation_fraction: float = 0.1,
     validate_every: int | None = None,
+    feature_batch: int = 256,
     seed: int = 0,
     progress: bool = True,
     logger=None,
@@ -236,7 +237,9 @@ def fit_resolver(
     The bank's chunks are normalised with the VLA's action statistics; a held-out
     fraction of observations gives the validation NLL per coordinate of their bank
     segments, evaluated every ``validate_every`` updates (default ``steps // 5``; the paper:
-    500 on LIBERO); the best checkpoint is kept (the paper's selection rule). Features are the frozen VLA's (:class:`Resolver`).
+    500 on LIBERO); the best checkpoint is kept (the paper's selection rule). Features are
+    the frozen VLA's (:class:`Resolver`), computed once per observation in batches of
+    ``feature_batch``.
 
     Returns ``(resolver, {"val_nll": best, "history": [...]})``.
     """
@@ -252,12 +255,17 @@ def fit_resolver(
     resolver = Resolver(vla, s=s, hidden=hidden)
     loss = ResolverLoss(resolver)
     gen = torch.Generator().manual_seed(seed + 1)
-    data = TensorDict({keys.OBS_PLUS: observations, keys.RESOLVER_TARGET_LOC: loc, keys.RESOLVER_TARGET_SCALE: scale}, [n])
+    # The VLA is frozen: its features of each observation are computed once here, not once per draw
+    # (for SmolVLA a VLM prefix pass each; the head is all that trains).
+    features = torch.cat([resolver.features(observations[i:i + feature_batch])
+                          for i in range(0, n, feature_batch)])
+    data = TensorDict({keys.RESOLVER_FEATURES: features, keys.RESOLVER_TARGET_LOC: loc,
+                       keys.RESOLVER_TARGET_SCALE: scale}, [n])
 
     def batch(step: int) -> TensorDict:
         return data[tr[torch.randint(0, len(tr), (settings.batch_size,), generator=gen)]]
 
-    best = _BestHead(resolver, chunks[val][..., :s, :], resolver.features(observations[val]))
+    best = _BestHead(resolver, chunks[val][..., :s, :], features[val])
     history = _train(loss, batch, settings, desc="resolver", progress=progress, logger=logger,
                      checkpoint_dir=checkpoint_dir, generators=[gen], callback=best,
                      callback_every=int(validate_every) if validate_every else max(1, settings.steps // 5))
