@@ -197,3 +197,23 @@ def test_waves_are_the_runs_of_their_seeds_concatenated(delay):
                                        progress=False).as_dict()
     with pytest.raises(ValueError, match="batch_size=5 < episodes=12"):
         evaluate(factory(E), Gain(1.0), episodes=E, delay=delay, s=S, H=H, batch_size=5)
+
+
+def test_index_waves_continue_the_global_env_index():
+    """index_waves: wave w is built with first_index = its first episode (LIBERO's tasks x initial states)."""
+    calls = []
+
+    def make(n, first_index=0):
+        calls.append((n, first_index))
+        return IntegratorEnv(n, 1, max_steps=3, success_tol=0.0)
+
+    def still(td):
+        return td.set(keys.ACTION_CHUNK, torch.zeros(*td.batch_size, 4, 1))
+
+    evaluate(make, still, episodes=5, delay=1, s=2, H=4, progress=False, batch_size=2, index_waves=True)
+    assert calls == [(2, 0), (2, 2), (1, 4)]
+    calls.clear()
+    evaluate(make, still, episodes=5, delay=1, s=2, H=4, progress=False, batch_size=2)
+    assert calls == [(2, 0), (2, 0), (1, 0)]
+    with pytest.raises(ValueError, match="index_waves"):
+        evaluate(IntegratorEnv(2, 1), still, episodes=2, delay=1, s=2, H=4, progress=False, index_waves=True)

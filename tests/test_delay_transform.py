@@ -348,3 +348,43 @@ def test_delay_and_prefix_specs_are_bounded_like_the_actions():
     check_env_specs(env)
     sync = TransformedEnv(IntegratorEnv(N, A, max_steps=5), DelayTransform(0, s=3, H=6))
     assert sync.reset()[keys.PREFIX].shape == (N, 0, A)  # d_max = 0: an empty prefix, never padding
+
+
+class _CompositeIntegrator(IntegratorEnv):
+    """The integrator with a composite observation: ``("observation", "pos" | "twice")`` (LIBERO's layout)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        from torchrl.data import Composite
+
+        leaf = self.observation_spec["observation"].clone()
+        self.observation_spec["observation"] = Composite(pos=leaf, twice=leaf.clone(), shape=self.batch_size)
+
+    def _wrap(self, td):
+        pos = td["observation"]
+        td["observation"] = TensorDict({"pos": pos, "twice": 2 * pos}, td.batch_size)
+        return td
+
+    def _reset(self, td):
+        return self._wrap(super()._reset(td))
+
+    def _step(self, td):
+        return self._wrap(super()._step(td))
+
+
+def test_composite_observation_packs_its_entries_like_the_plain_observation():
+    """o- / o+ of a composite "observation" hold its entries, equal to the plain env's o- / o+ entry by entry."""
+    s, H, d = 3, 6, 2
+    plain = TransformedEnv(IntegratorEnv(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H, seed=1))
+    comp = TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H, seed=1))
+    check_env_specs(TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H)))
+    a, b = plain.reset(), comp.reset()
+    for _ in range(3):
+        chunk = torch.randn(2, H, 1)
+        a = plain.step(a.set(keys.ACTION_CHUNK, chunk))["next"]
+        b = comp.step(b.set(keys.ACTION_CHUNK, chunk))["next"]
+        for key in (keys.OBS_MINUS, keys.OBS_PLUS):
+            assert sorted(b[key].keys()) == ["pos", "twice"]
+            torch.testing.assert_close(b[key]["pos"], a[key])
+            torch.testing.assert_close(b[key]["twice"], 2 * a[key])
+        assert not torch.equal(a[keys.OBS_MINUS], a[keys.OBS_PLUS])  # d > 0: the two differ

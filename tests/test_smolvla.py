@@ -357,3 +357,31 @@ def test_closed_loop_on_smolvla_under_delay_transform(parts, method, num_samples
         result = evaluate(make_env, actor, episodes=2, delay=2, s=4, H=H, seed=0, progress=False,
                           transform_kwargs={"obs_keys": ["obs6", "image"]})
     assert result.episodes == 2 and result.mean_length == 12.0
+
+
+def test_students_fine_tune_the_expert_only_and_read_uint8_frames(parts):
+    """fit_student on a frozen SmolVLA: the action expert and projections move, the VLM does not (paper App. D).
+
+    The demonstrations store camera frames as uint8, as LIBERO's do; the adapter reads them
+    as the same frames in [0, 1].
+    """
+    from rfd_torchrl.data import Demonstrations
+    from rfd_torchrl.delays import DelayDistribution
+    from rfd_torchrl.pipeline.training import TrainSettings, fit_student
+
+    vla = SmolVLAFlowPolicy(*parts, horizon=H, trainable="none", task="open the drawer")
+    obs = tiny_observation(vla, 12, seed=3)
+    frames = (obs["observation.images.image"] * 255).round().to(torch.uint8)
+    as_float = TensorDict({"observation.state": obs["observation.state"],
+                           "observation.images.image": frames.float() / 255}, [12])
+    as_uint8 = TensorDict({"observation.state": obs["observation.state"], "observation.images.image": frames}, [12])
+    with torch.no_grad():
+        torch.testing.assert_close(vla.features(vla.encode(as_uint8)), vla.features(vla.encode(as_float)))
+    demos = Demonstrations.from_episodes([TensorDict({"observation": as_uint8, "action": torch.randn(12, A)}, [12])])
+    student, _ = fit_student("ttrtc", vla, demos, TrainSettings(steps=3, batch_size=4, lr=1e-2, warmup_steps=1),
+                             delays=DelayDistribution.uniform(2), progress=False)
+    before, after = dict(vla.named_parameters()), dict(student.named_parameters())
+    moved = {name for name in before if not torch.equal(before[name], after[name])}
+    assert moved and all("lm_expert" in name or any(p in name for p in ("state_proj", "action_in_proj",
+                         "action_out_proj", "action_time_mlp")) for name in moved), sorted(moved)[:5]
+    assert any("lm_expert" in name for name in moved)
