@@ -5,9 +5,10 @@
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
    ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`), rounds
    interleaved; throughput in simulated control steps per second, and a check that both
-   gave the same per-episode outcomes. Beside them, the machine's ceiling: two independent
-   one-process evaluations of half the episodes each, run at the same time (no pipes, no
-   waiting for the slower slice); its ratio bounds what any 2-process evaluation can reach.
+   gave the same per-episode outcomes. Beside them, the machine's ceiling: the evaluation's
+   two waves of 16 as two independent one-process evaluations run at the same time (the
+   same episodes, no pipes, no waiting for the slower slice); its ratio bounds what a
+   2-process evaluation can reach here.
 2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
    flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
    batches 256 (the recipes') and 1024, in one process (one thread) and under
@@ -15,7 +16,7 @@
    throughput in updates per second.
 
     python benchmarks/bench_scale.py                 # about 5 minutes here
-    python benchmarks/bench_scale.py --episodes 64 --steps 300
+    python benchmarks/bench_scale.py --rounds 3 --steps 300   # episodes: two waves of 16 (the ceiling splits them)
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
 """
@@ -78,11 +79,12 @@ from rfd_torchrl.envs.testing import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.task import robosuite_task
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+seed = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
                       max_steps=max_steps, miss_width=0.03, max_envs=16)
 task = dataclasses.replace(task, eval_workers=workers)
 t0 = time.perf_counter()
-result = evaluate(lambda n: task.eval_env(n, 0), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=0,
+result = evaluate(lambda n: task.eval_env(n, seed), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=seed,
                   progress=False, batch_size=task.max_envs)
 seconds = time.perf_counter() - t0
 torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
@@ -100,21 +102,29 @@ def _evaluate(workers: int, episodes: int, max_steps: int) -> tuple[float, dict]
     return got["seconds"], got["per_episode"]
 
 
-def _evaluate_side_by_side(episodes: int, max_steps: int) -> float:
-    """The machine's ceiling: two independent one-process evaluations of ``episodes`` each, at the same time.
+def _evaluate_side_by_side(episodes: int, max_steps: int, wave: int) -> tuple[float, dict]:
+    """The machine's ceiling: the evaluation's two waves as two independent one-process evaluations, at once.
 
-    Returns the slower one's seconds: what two processes that never wait for each other
-    need for the work a 2-worker evaluation of ``2 * episodes`` shares out.
+    Process ``i`` evaluates wave ``i`` alone (``wave`` episodes seeded with
+    :func:`~rfd_torchrl.eval.closed_loop.wave_seed`), so together they do exactly the
+    work of the evaluation of ``episodes`` (returned per episode, for the check), with no
+    pipes and no waiting for the slower slice. Returns the slower one's seconds.
     """
+    from rfd_torchrl.eval.closed_loop import wave_seed
+
+    if episodes != 2 * wave:
+        raise ValueError(f"the side-by-side ceiling splits the episodes into two waves: {episodes} != 2 x {wave}")
     outs = [ROOT / "outputs" / f"_bench_scale_side_{i}.pt" for i in range(2)]
-    procs = [subprocess.Popen([sys.executable, "-c", EVAL, "1", str(episodes), str(max_steps), str(out)], cwd=ROOT,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for out in outs]
+    procs = [subprocess.Popen([sys.executable, "-c", EVAL, "1", str(wave), str(max_steps), str(out),
+                               str(wave_seed(0, i))], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+             for i, out in enumerate(outs)]
     if any(p.wait() != 0 for p in procs):
         raise RuntimeError("a side-by-side evaluation failed")
-    seconds = max(torch.load(out, weights_only=True)["seconds"] for out in outs)
+    got = [torch.load(out, weights_only=True) for out in outs]
     for out in outs:
         out.unlink()
-    return seconds
+    per_episode = {k: torch.cat([g["per_episode"][k] for g in got]) for k in got[0]["per_episode"]}
+    return max(g["seconds"] for g in got), per_episode
 
 
 def main() -> None:
@@ -137,8 +147,10 @@ def main() -> None:
             seconds, per_episode = _evaluate(w, args.episodes, args.max_steps)
             eval_s[w].append(seconds)
             outcomes[w] = per_episode
-        side_s.append(_evaluate_side_by_side(args.episodes // 2, args.max_steps))
-    same = all(torch.equal(outcomes[1][k], outcomes[2][k]) for k in outcomes[1])
+        seconds, side_outcomes = _evaluate_side_by_side(args.episodes, args.max_steps, wave=16)
+        side_s.append(seconds)
+    same = all(torch.equal(outcomes[1][k], outcomes[2][k]) and torch.equal(outcomes[1][k], side_outcomes[k])
+               for k in outcomes[1])
     sim_steps = int(outcomes[1]["length"].sum())
     train_s = {b: {1: [], 2: []} for b in args.batches}
     for _ in range(args.rounds):
@@ -163,8 +175,8 @@ def main() -> None:
     ev = result["evaluation"]
     print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
           f"{ev['steps_per_second'][1]:.1f} -> {ev['steps_per_second'][2]:.1f} steps/s, "
-          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same}); two independent processes "
-          f"with half the episodes each: {ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
+          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same}); its two waves as two "
+          f"independent processes: {ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
     for b, t in training.items():
         ups = t["updates_per_second"]
         print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
