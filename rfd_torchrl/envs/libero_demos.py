@@ -60,6 +60,15 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
     initial states 0, 1, ... in turn (:func:`~rfd_torchrl.envs.libero.libero_env` with
     ``episodes_per_task = 1``); an episode lasts ``max_steps`` control steps unless it
     succeeds first, and its instruction is its task's. Returns ``root``.
+
+    Example:
+        >>> import tempfile
+        >>> from rfd_torchrl.data.lerobot import open_lerobot_dataset
+        >>> root = record_libero_dataset(tempfile.mkdtemp() + "/ds", "local/wiggle", "libero_goal", [0], 1,
+        ...                              max_steps=3, image_size=32, wrist=False, num_envs=1)
+        >>> ds = open_lerobot_dataset("local/wiggle", root)
+        >>> ds.num_episodes, ds.num_frames, ds.meta.features["observation.state"]["shape"]
+        (1, 3, (8,))
     """
     from ..data.demos import record_demonstrations
     from ..data.lerobot import write_lerobot_dataset

@@ -72,6 +72,12 @@ def finish_job(out_dir: str | os.PathLike, outputs: Mapping[str, Any], *, cfg: d
     records, this process's and the lanes' sampled sum
     (:func:`~.results.assemble_results` builds the typed results). Returns the results and
     the report's path.
+
+    Example (the end of ``recipes/rfd_pr.py``)::
+
+        job = submit_job(lanes, store, task, cfg)
+        results, report = finish_job(out_dir, job.results(), cfg=cfg, variant="default", store=store,
+                                     lanes=lanes, start=start)
     """
     from .results import assemble_results
 
