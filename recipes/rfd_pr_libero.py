@@ -61,7 +61,7 @@ def main(cfg: DictConfig) -> dict:
     task = libero_task(lib["suites"], lib.get("task_ids"), checkpoint=checkpoint, dataset=dataset, horizon=chunk["H"],
                        max_steps=lib["max_steps"], episodes_per_task=lib["episodes_per_task"],
                        image_size=lib["image_size"], wrist=lib["wrist"], settle_steps=lib["settle_steps"],
-                       max_envs=cfg.max_envs)
+                       max_envs=cfg.max_envs, progress=cfg.progress)
     task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
     episodes = len(task.settings["tasks"]) * lib["episodes_per_task"]
     if plain["closed_loop"]["episodes"] > episodes:

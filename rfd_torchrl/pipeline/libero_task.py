@@ -113,7 +113,7 @@ def check_chunking(H: int, s: int, delays: Sequence[int], chunk_size: int | None
 def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | None] | None = None, *, checkpoint: str,
                 dataset: Mapping[str, str | None], horizon: int, max_steps: Mapping[str, int],
                 episodes_per_task: int = 50, image_size: int = 256, wrist: bool = True, settle_steps: int = 10,
-                max_envs: int | None = 16) -> Task:
+                max_envs: int | None = 16, progress: bool = False) -> Task:
     """The LIBERO suites ``suites`` (their ``task_ids``, default all) with the SmolVLA ``checkpoint`` as the VLA.
 
     ``dataset`` holds ``repo_id`` and ``root`` (``None``: the hub) of the ``LeRobotDataset``
@@ -122,6 +122,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
     suite; ``image_size`` must be the checkpoint's image size and ``wrist`` is needed
     when the checkpoint reads a second camera. Evaluation episodes form one list over
     ``(suite, task, initial state)`` (``index_waves``), ``episodes_per_task`` per task.
+    ``progress`` shows a bar while the dataset is read (the full one is large).
 
     Example:
         >>> import tempfile
@@ -188,7 +189,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         from ..data.lerobot import load_lerobot_demos
 
         return load_lerobot_demos(dataset["repo_id"], root=dataset.get("root"), features=features, expected=inputs,
-                                  tokenize=tokenize, max_episodes=episodes)
+                                  tokenize=tokenize, max_episodes=episodes, progress=progress)
 
     return Task(
         name="libero",
