@@ -28,10 +28,11 @@ from omegaconf import DictConfig, OmegaConf
 
 from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
-from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task
+from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task, suite_table
 from rfd_torchrl.pipeline.report import finish_job
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.utils.distributed import init_distributed
+from rfd_torchrl.utils.io import atomic_write_text
 from rfd_torchrl.utils.versions import library_versions
 
 
@@ -74,6 +75,9 @@ def main(cfg: DictConfig) -> dict:
         return {}
     results, report = finish_job(out_dir, out, cfg=plain, variant=variant, store=store, lanes=lanes, start=start,
                                  task="libero", versions=library_versions())
+    # LIBERO papers report success per suite: the same episodes, grouped by the suite they played.
+    table = suite_table(results.to_dict()["closed_loop"], task.settings["tasks"], lib["episodes_per_task"])
+    atomic_write_text(report, report.read_text() + "\n## Closed-loop success per LIBERO suite\n\n" + table + "\n")
     print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {results.peak_memory_mb:.0f} MiB)")
     return results.to_dict()
 

@@ -112,6 +112,11 @@ def test_report_numbers_are_the_stage_outputs(smoke_run):
         for method, metrics in results["alignment"][split]["3"].items():
             assert metrics["recall"]["mean"] == pytest.approx(float(saved[method]["recall"].mean()), abs=1e-6)
     assert set(results["latency"]["propose"]) == {"1", "4"}
+    # the per-suite table: one suite here, so each row's suite rate is the condition's rate
+    section = report.split("## Closed-loop success per LIBERO suite")[1]
+    for method, d, k in expected:
+        rate = 100 * results["closed_loop"][method][d][k]["success_rate"]
+        assert f"| {method} | {d} | {k[1:]} | {rate:.1f}% | {rate:.1f}% |" in section
     assert seconds < 300, f"the smoke run took {seconds:.0f} s; its budget is 5 minutes"
 
 

@@ -18,7 +18,8 @@ from torchrl.envs import EnvBase
 from ..models.interface import FlowPolicy
 from .task import Task
 
-__all__ = ["LIBERO_FEATURES", "libero_task", "suites_env", "policy_inputs", "check_chunking"]
+__all__ = ["LIBERO_FEATURES", "libero_task", "suites_env", "policy_inputs", "check_chunking", "suite_success",
+           "suite_table"]
 
 #: LeRobot's LIBERO feature names (the dataset's and the checkpoint's) -> the env's observation keys.
 LIBERO_FEATURES = {"observation.images.image": "image", "observation.images.image2": "wrist_image",
@@ -208,3 +209,41 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         pretrained=checkpoint,
         index_waves=True,
     )
+
+
+def suite_success(episode_success: Sequence[bool], pairs: Sequence[Sequence], episodes_per_task: int) -> dict:
+    """Success rate per suite of one closed-loop condition: episode ``g`` played ``pairs[g // episodes_per_task]``.
+
+    Example:
+        >>> pairs = [("libero_goal", 0), ("libero_goal", 1), ("libero_10", 4)]
+        >>> suite_success([True, False, True, True, False, False], pairs, 2)
+        {'libero_goal': 0.75, 'libero_10': 0.0}
+    """
+    hits: dict[str, list[bool]] = {}
+    for g, ok in enumerate(episode_success):
+        suite = pairs[(g // episodes_per_task) % len(pairs)][0]
+        hits.setdefault(suite, []).append(bool(ok))
+    return {suite: sum(v) / len(v) for suite, v in hits.items()}
+
+
+def suite_table(closed_loop: Mapping, pairs: Sequence[Sequence], episodes_per_task: int) -> str:
+    """A markdown table of closed-loop success per suite, one row per ``(method, d, K)`` (``results.json`` layout).
+
+    Example:
+        >>> loop = {"sync": {"0": {"K1": {"episode_success": [True, False]}}}}
+        >>> print(suite_table(loop, [("libero_goal", 0)], 2))
+        | method | d | K | libero_goal | all |
+        |---|---|---|---|---|
+        | sync | 0 | 1 | 50.0% | 50.0% |
+    """
+    suites = list(dict.fromkeys(p[0] for p in pairs))
+    lines = ["| method | d | K | " + " | ".join(suites) + " | all |", "|---" * (len(suites) + 4) + "|"]
+    for method, per_d in closed_loop.items():
+        for d, per_k in sorted(per_d.items(), key=lambda kv: int(kv[0])):
+            for k, record in per_k.items():
+                episodes = record["episode_success"]
+                rates = suite_success(episodes, pairs, episodes_per_task)
+                cells = [f"{100 * rates[s]:.1f}%" if s in rates else "-" for s in suites]
+                overall = 100 * sum(map(bool, episodes)) / max(1, len(episodes))
+                lines.append(f"| {method} | {d} | {str(k).lstrip('K')} | " + " | ".join(cells) + f" | {overall:.1f}% |")
+    return "\n".join(lines)
