@@ -52,13 +52,13 @@ def main(cfg: DictConfig) -> dict:
     # With workers the simulating stages run in forked processes; this one never builds a LIBERO
     # simulator (its EGL context would not survive the fork).
     lanes = StageLanes(1 if where.distributed else cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
-    dataset = dict(plain["dataset"])
+    dataset, recorded = dict(plain["dataset"]), []
     if dataset.get("record"):  # offline: a LeRobotDataset recorded from the simulator stands in for the hub's
-        recorded = lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, plain)).result()
-        dataset["root"] = str(recorded.path / "dataset")
+        recorded = [lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, plain)).result()]
+        dataset["root"] = str(recorded[0].path / "dataset")
     checkpoint = plain["vla"]["checkpoint"]
     if plain["vla"].get("tiny"):  # offline: a tiny random-weight SmolVLA stands in for the released checkpoint
-        checkpoint = str(_tiny_checkpoint(store, plain, dataset).path / "checkpoint")
+        checkpoint = str(_tiny_checkpoint(store, plain, dataset, deps=recorded).path / "checkpoint")
     task = libero_task(lib["suites"], lib.get("task_ids"), checkpoint=checkpoint, dataset=dataset, horizon=chunk["H"],
                        max_steps=lib["max_steps"], episodes_per_task=lib["episodes_per_task"],
                        image_size=lib["image_size"], wrist=lib["wrist"], settle_steps=lib["settle_steps"],
@@ -103,7 +103,7 @@ def _recorded_dataset(store: StageStore, cfg: dict):
     return store.run("recorded_dataset", settings, run)
 
 
-def _tiny_checkpoint(store: StageStore, cfg: dict, dataset: dict):
+def _tiny_checkpoint(store: StageStore, cfg: dict, dataset: dict, deps=()):
     """Stage: a random-weight tiny SmolVLA saved as LeRobot saves a checkpoint, with the dataset's statistics."""
     from rfd_torchrl.data.lerobot import load_lerobot_demos
     from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_smolvla
@@ -123,7 +123,7 @@ def _tiny_checkpoint(store: StageStore, cfg: dict, dataset: dict):
         return {"chunk_size": H, "n_action_steps": parts[0].config.n_action_steps, "seed": cfg["seed"]}
 
     return store.run("tiny_checkpoint", {"tiny": tiny, "H": H, "cameras": list(cameras), "seed": cfg["seed"]}, run,
-                     deps=[store.stages["recorded_dataset"]] if "recorded_dataset" in store.stages else [])
+                     deps=list(deps))
 
 
 def _logger(out_dir: Path):

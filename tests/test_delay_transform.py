@@ -372,19 +372,37 @@ class _CompositeIntegrator(IntegratorEnv):
         return self._wrap(super()._step(td))
 
 
-def test_composite_observation_packs_its_entries_like_the_plain_observation():
-    """o- / o+ of a composite "observation" hold its entries, equal to the plain env's o- / o+ entry by entry."""
-    s, H, d = 3, 6, 2
-    plain = TransformedEnv(IntegratorEnv(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H, seed=1))
-    comp = TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H, seed=1))
-    check_env_specs(TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(d, s=s, H=H)))
+@pytest.mark.parametrize("delay", [2, RandomDelay(DelayDistribution.uniform(2))], ids=["fixed", "random"])
+def test_composite_observation_packs_its_entries_like_the_plain_observation(delay):
+    """o- / o+ of a composite "observation" hold its entries, equal to the plain env's o- / o+ entry by entry.
+
+    From reset (the first handoff), over varying delays and through a partial reset of one env.
+    """
+    s, H = 3, 6
+    plain = TransformedEnv(IntegratorEnv(2, 1, max_steps=20, seed=3), DelayTransform(delay, s=s, H=H, seed=1))
+    comp = TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(delay, s=s, H=H, seed=1))
+    check_env_specs(TransformedEnv(_CompositeIntegrator(2, 1, max_steps=20, seed=3), DelayTransform(delay, s=s, H=H)))
     a, b = plain.reset(), comp.reset()
-    for _ in range(3):
-        chunk = torch.randn(2, H, 1)
-        a = plain.step(a.set(keys.ACTION_CHUNK, chunk))["next"]
-        b = comp.step(b.set(keys.ACTION_CHUNK, chunk))["next"]
+
+    def same(a, b):
         for key in (keys.OBS_MINUS, keys.OBS_PLUS):
             assert sorted(b[key].keys()) == ["pos", "twice"]
             torch.testing.assert_close(b[key]["pos"], a[key])
             torch.testing.assert_close(b[key]["twice"], 2 * a[key])
-        assert not torch.equal(a[keys.OBS_MINUS], a[keys.OBS_PLUS])  # d > 0: the two differ
+        assert torch.equal(a[keys.DELAY], b[keys.DELAY])
+
+    same(a, b)
+    delays = set()
+    for step in range(6):
+        if step == 3:  # a partial reset of env 0 only
+            mask = torch.tensor([[True], [False]])
+            a, b = plain.reset(a.set("_reset", mask)), comp.reset(b.set("_reset", mask))
+            same(a, b)
+        chunk = torch.randn(2, H, 1)
+        a = plain.step(a.set(keys.ACTION_CHUNK, chunk))["next"]
+        b = comp.step(b.set(keys.ACTION_CHUNK, chunk))["next"]
+        same(a, b)
+        delays |= set(a[keys.DELAY].tolist())
+    assert not torch.equal(a[keys.OBS_MINUS], a[keys.OBS_PLUS])  # d > 0: the two differ
+    if not isinstance(delay, int):
+        assert len(delays) > 1  # the delay did vary

@@ -47,7 +47,7 @@ import io
 import logging
 import math
 import tempfile
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -57,8 +57,8 @@ from torchrl.envs import EnvBase, LiberoEnv
 
 from ..utils.checks import check_int
 
-__all__ = ["LIBERO_SUITES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
-           "libero_schedule", "libero_env", "libero_state", "quat2axisangle", "libero_still_action",
+__all__ = ["LIBERO_SUITES", "LIBERO_FEATURES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
+           "libero_schedule", "libero_env", "suites_env", "libero_state", "quat2axisangle", "libero_still_action",
            "prepare_libero", "LiberoTaskEnv", "LiberoBatchEnv"]
 
 #: The LIBERO suites and their number of tasks.
@@ -66,6 +66,9 @@ LIBERO_SUITES: dict[str, int] = {"libero_spatial": 10, "libero_object": 10, "lib
                                  "libero_90": 90}
 #: The wrist camera of LIBERO's Panda (``("observation", "wrist_image")``).
 WRIST_CAMERA = "robot0_eye_in_hand"
+#: LeRobot's LIBERO feature names (its datasets' and SmolVLA LIBERO checkpoints') -> this env's observation keys.
+LIBERO_FEATURES = {"observation.images.image": "image", "observation.images.image2": "wrist_image",
+                   "observation.state": "state"}
 TOKENS_KEY = ("observation", "observation.language.tokens")
 MASK_KEY = ("observation", "observation.language.attention_mask")
 
@@ -531,7 +534,7 @@ def libero_env(suite: str, task_ids: Sequence[int], num_envs: int, *, seed: int 
     ``("observation", "observation.language.tokens")`` (long) and ``("observation",
     "observation.language.attention_mask")`` (bool). ``max_steps``: control steps before
     truncation; ``settle_steps``: still steps after setting the init state (LIBERO's objects
-    start a few cm up and fall).
+    start a few cm up and fall). One suite of :func:`suites_env`.
 
     Example:
         >>> env = libero_env("libero_object", [1, 2], 1, first_index=1, episodes_per_task=1, image_size=32,
@@ -540,22 +543,50 @@ def libero_env(suite: str, task_ids: Sequence[int], num_envs: int, *, seed: int 
         ([2], (1, 3, 32, 32))
         >>> env.close()
     """
-    task_ids = check_libero_tasks(suite, task_ids)
+    return suites_env([(suite, t) for t in check_libero_tasks(suite, task_ids)], num_envs, seed=seed,
+                      first_index=first_index, episodes_per_task=episodes_per_task, image_size=image_size,
+                      wrist=wrist, max_steps=max_steps, settle_steps=settle_steps, tokenize=tokenize)
+
+
+def suites_env(pairs: Sequence[tuple[str, int]], num_envs: int, *, seed: int = 0, first_index: int = 0,
+               episodes_per_task: int = 50, image_size: int = 256, wrist: bool = True,
+               max_steps: int | Mapping[str, int] = 520, settle_steps: int = 10,
+               tokenize: Callable[[list[str]], tuple[torch.Tensor, torch.Tensor]] | None = None) -> LiberoBatchEnv:
+    """:func:`libero_env` over several suites: one schedule over a list of ``(suite, task id)`` pairs.
+
+    Env ``g`` (global index ``first_index + i``) plays ``pairs[(g // episodes_per_task) %
+    len(pairs)]`` from init state ``g % episodes_per_task`` (its later episodes move on,
+    :func:`libero_schedule`); ``max_steps`` is one cap or one per suite.
+
+    Example:
+        >>> env = suites_env([("libero_goal", 0), ("libero_spatial", 2)], 2, first_index=1, episodes_per_task=1,
+        ...                  image_size=32, wrist=False, max_steps={"libero_goal": 5, "libero_spatial": 5},
+        ...                  settle_steps=0)
+        >>> [(e.suite, e.task_id) for e in env.envs], env.reset()["libero", "init_state"].flatten().tolist()
+        ([('libero_spatial', 2), ('libero_goal', 0)], [0, 0])
+        >>> env.close()
+    """
+    pairs = [(suite, check_libero_tasks(suite, [t])[0]) for suite, t in pairs]
+    if not pairs:
+        raise ValueError("suites_env needs at least one (suite, task id) pair")
     num_envs = check_int("num_envs", num_envs)
     first_index = check_int("first_index", first_index, 0)
     episodes_per_task = check_int("episodes_per_task", episodes_per_task)
-    tasks = [libero_schedule(task_ids, first_index + i, episodes_per_task=episodes_per_task)[0]
-             for i in range(num_envs)]
+    chosen = [pairs[((first_index + i) // episodes_per_task) % len(pairs)] for i in range(num_envs)]
+    caps = max_steps if isinstance(max_steps, Mapping) else {suite: max_steps for suite, _ in pairs}
+    missing = sorted({suite for suite, _ in pairs} - set(caps))
+    if missing:
+        raise ValueError(f"max_steps has no entry for suite {missing[0]!r}; it has {sorted(caps)}")
     tokens = mask = None
     if tokenize is not None:
-        tokens, mask = tokenize([libero_instruction(suite, t) for t in tasks])
+        tokens, mask = tokenize([libero_instruction(suite, t) for suite, t in chosen])
         tokens, mask = torch.as_tensor(tokens), torch.as_tensor(mask)
         if tokens.ndim != 2 or tokens.shape[0] != num_envs or mask.shape != tokens.shape:
             raise ValueError(f"tokenize must return tokens and a mask of shape [{num_envs}, L], got "
                              f"{tuple(tokens.shape)} and {tuple(mask.shape)}")
     envs = [LiberoTaskEnv(suite, t, index=first_index + i, episodes_per_task=episodes_per_task, seed=seed,
-                          image_size=image_size, wrist=wrist, max_steps=max_steps, settle_steps=settle_steps,
+                          image_size=image_size, wrist=wrist, max_steps=int(caps[suite]), settle_steps=settle_steps,
                           tokens=None if tokens is None else tokens[i],
                           attention_mask=None if mask is None else mask[i])
-            for i, t in enumerate(tasks)]
+            for i, (suite, t) in enumerate(chosen)]
     return LiberoBatchEnv(envs, seed=seed)

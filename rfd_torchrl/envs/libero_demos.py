@@ -72,7 +72,7 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
     """
     from ..data.demos import record_demonstrations
     from ..data.lerobot import write_lerobot_dataset
-    from .libero import libero_env, libero_instruction
+    from .libero import LIBERO_FEATURES, libero_env, libero_instruction
 
     env = libero_env(suite, list(task_ids), num_envs, seed=seed, episodes_per_task=1, image_size=image_size,
                      wrist=wrist, max_steps=max_steps)
@@ -81,8 +81,7 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
                                       extra_keys=[("libero", "task_id")], seed=seed, progress=progress)
     finally:
         env.close()
-    names = {"image": "observation.images.image", "wrist_image": "observation.images.image2",
-             "state": "observation.state"}
+    names = {key: name for name, key in LIBERO_FEATURES.items()}  # env key -> LeRobot feature
     out, tasks = [], []
     for e in range(demos.num_episodes):
         ep = demos.episode(e)

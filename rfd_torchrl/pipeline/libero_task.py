@@ -15,15 +15,12 @@ from typing import Mapping, Sequence
 
 from torchrl.envs import EnvBase
 
+from ..envs.libero import LIBERO_FEATURES, LIBERO_SUITES, check_libero_tasks, suites_env
 from ..models.interface import FlowPolicy
 from .task import Task
 
-__all__ = ["LIBERO_FEATURES", "libero_task", "suites_env", "policy_inputs", "check_chunking", "suite_success",
-           "suite_table"]
+__all__ = ["libero_task", "policy_inputs", "check_chunking", "suite_success", "suite_table"]
 
-#: LeRobot's LIBERO feature names (the dataset's and the checkpoint's) -> the env's observation keys.
-LIBERO_FEATURES = {"observation.images.image": "image", "observation.images.image2": "wrist_image",
-                   "observation.state": "state"}
 
 
 def policy_inputs(checkpoint: str) -> tuple[dict[str, tuple[int, ...]], int]:
@@ -59,38 +56,6 @@ def _read_config(checkpoint: str) -> dict:
     if not file.is_file():
         raise OSError(f"{checkpoint!r} is not a SmolVLA checkpoint: it has no config.json")
     return json.loads(file.read_text())
-
-
-def suites_env(pairs: Sequence[tuple[str, int]], num_envs: int, *, seed: int = 0, first_index: int = 0,
-               episodes_per_task: int = 50, image_size: int = 256, wrist: bool = True,
-               max_steps: Mapping[str, int], settle_steps: int = 10, tokenize=None) -> EnvBase:
-    """:func:`~rfd_torchrl.envs.libero.libero_env` over several suites: one list of ``(suite, task id)`` pairs.
-
-    Env ``g`` (global index ``first_index + i``) plays ``pairs[(g // episodes_per_task) %
-    len(pairs)]`` from initial state ``g % episodes_per_task`` (its later episodes move on,
-    :func:`~rfd_torchrl.envs.libero.libero_schedule`), each suite with its own
-    ``max_steps[suite]``.
-
-    Example:
-        >>> env = suites_env([("libero_goal", 0), ("libero_spatial", 2)], 2, first_index=1, episodes_per_task=1,
-        ...                  image_size=32, wrist=False, max_steps={"libero_goal": 5, "libero_spatial": 5},
-        ...                  settle_steps=0)
-        >>> [(e.suite, e.task_id) for e in env.envs], env.reset()["libero", "init_state"].flatten().tolist()
-        ([('libero_spatial', 2), ('libero_goal', 0)], [0, 0])
-        >>> env.close()
-    """
-    from ..envs.libero import LiberoBatchEnv, LiberoTaskEnv, libero_instruction
-
-    chosen = [pairs[((first_index + i) // episodes_per_task) % len(pairs)] for i in range(num_envs)]
-    tokens = mask = None
-    if tokenize is not None:  # one padded row per env (the tokenizer pads to its fixed length)
-        tokens, mask = tokenize([libero_instruction(suite, t) for suite, t in chosen])
-    envs = [LiberoTaskEnv(suite, t, index=first_index + i, episodes_per_task=episodes_per_task, seed=seed,
-                          image_size=image_size, wrist=wrist, max_steps=int(max_steps[suite]),
-                          settle_steps=settle_steps, tokens=None if tokens is None else tokens[i],
-                          attention_mask=None if mask is None else mask[i])
-            for i, (suite, t) in enumerate(chosen)]
-    return LiberoBatchEnv(envs, seed=seed)
 
 
 def check_chunking(H: int, s: int, delays: Sequence[int], chunk_size: int | None = None) -> None:
@@ -136,8 +101,6 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         >>> task.pretrained == path, task.settings["tasks"], task.index_waves
         (True, [['libero_goal', 0], ['libero_goal', 3]], True)
     """
-    from ..envs.libero import LIBERO_SUITES, check_libero_tasks
-
     suites = list(suites)
     unknown = [s for s in suites if s not in LIBERO_SUITES]
     if unknown:
@@ -162,8 +125,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
     for name, shape in inputs.items():
         if name.startswith("observation.images.") and tuple(shape) != (3, image_size, image_size):
             raise ValueError(f"image_size = {image_size}, but the checkpoint reads {name} of shape {shape}")
-    features = {name: LIBERO_FEATURES[name] for name in inputs}
-    key_map = {name: key for name, key in features.items()}
+    features = {name: LIBERO_FEATURES[name] for name in inputs}  # also the policy's key_map
     tokenizers: dict = {}
 
     def tokenize(texts):
@@ -184,7 +146,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
     def make_policy() -> FlowPolicy:
         from ..models.smolvla import SmolVLAFlowPolicy
 
-        return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=key_map, horizon=horizon, trainable="none")
+        return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=features, horizon=horizon, trainable="none")
 
     def load_demos(episodes: int | None):
         from ..data.lerobot import load_lerobot_demos
