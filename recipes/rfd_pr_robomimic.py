@@ -68,7 +68,7 @@ def main(cfg: DictConfig) -> dict:
             task = robosuite_task(name, plain["env"], plain["policy"], horizon=cfg.chunk.H,
                                   max_steps=settings["max_steps"], event_prob=settings.get("event_prob"),
                                   miss_width=settings.get("miss_width", 0.01), max_envs=cfg.max_envs,
-                                  features=settings.get("features", "raw"))
+                                  features=settings.get("features", "raw"), recording=settings.get("recording"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
         task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
         jobs[name] = (task, submit_job(lanes, stores[name], task, plain,

@@ -63,6 +63,35 @@ def test_robosuite_lift_outcomes_do_not_depend_on_the_workers():
     assert 0 < int(one["success"].sum()) < 8 and len(set(one["length"].tolist())) > 1
 
 
+@pytest.mark.parametrize("use_buffers", [True, False])
+def test_partial_steps_through_the_workers_match_one_process(use_buffers):
+    """A per-entry ``"_step"`` mask reaches the slices' envs; a later step without one steps every entry.
+
+    (With shared buffers the mask is a state entry whose buffer would otherwise keep the last mask.)
+    """
+    env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=4, first_index=first_index), 4, workers=2,
+                      use_buffers=use_buffers)
+    ref = EmbeddedEnv(num_envs=4, seed=4)
+    try:
+        env.set_seed(4)
+        ref.set_seed(4)
+        td, td_ref = env.reset(), ref.reset()
+        gen = torch.Generator().manual_seed(0)
+        for mask in ([True, False, False, True], None, [False, True, False, False], None):
+            action = torch.rand(4, 2, generator=gen) * 2 - 1
+            inputs, inputs_ref = td.set("action", action), td_ref.set("action", action.clone())
+            if mask is not None:
+                inputs.set("_step", torch.tensor(mask))
+                inputs_ref.set("_step", torch.tensor(mask))
+            td, td_ref = env.step(inputs)["next"], ref.step(inputs_ref)["next"]
+            torch.testing.assert_close(td["observation"], td_ref["observation"])
+            torch.testing.assert_close(td["step_count"], td_ref["step_count"])
+        assert td["step_count"].reshape(-1).tolist() == [3, 3, 2, 3]
+        assert "_step" not in env.full_state_spec.keys()
+    finally:
+        env.close()
+
+
 def test_sharded_env_specs_and_slices():
     env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=4, first_index=first_index), 4, workers=2)
     try:

@@ -31,12 +31,13 @@ from typing import Callable
 
 import torch
 from tensordict import TensorDict
+from torchrl.data import Categorical
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
-from torchrl.envs.transforms import BatchSizeTransform
+from torchrl.envs.transforms import BatchSizeTransform, Transform
 
 from ..utils.checks import check_int
 
-__all__ = ["SameSeedParallelEnv", "FlattenWorkers", "sharded_env", "worker_count"]
+__all__ = ["SameSeedParallelEnv", "FlattenWorkers", "EntryStepMask", "sharded_env", "worker_count"]
 
 
 class SameSeedParallelEnv(ParallelEnv):
@@ -51,14 +52,14 @@ class SameSeedParallelEnv(ParallelEnv):
       may arrive flat, ``[W * n]`` (:class:`FlattenWorkers`): they are split by worker here.
     * A partial step (``"_step"`` ``[W, n]``) steps the workers with at least one live
       entry and sends them their rows of the mask, which the slice's env honours entry by
-      entry (``ParallelEnv`` accepts whole-worker masks only). Needs ``use_buffers=False``
-      (the default here): the mask travels with the step's data.
+      entry (``ParallelEnv`` accepts whole-worker masks only). Without buffers
+      (``use_buffers=False``, the default) the mask travels with the step's data; with
+      shared-memory buffers it is a state entry of the slices (:class:`EntryStepMask`),
+      written at every step (all ``True`` when the step has no mask).
     """
 
     def __init__(self, *args, use_buffers: bool = False, **kwargs):
-        if use_buffers:
-            raise ValueError("SameSeedParallelEnv sends per-entry step masks with the data: use_buffers must be False")
-        super().__init__(*args, use_buffers=False, **kwargs)
+        super().__init__(*args, use_buffers=use_buffers, **kwargs)
 
     def _reset(self, tensordict=None, **kwargs):
         if tensordict is not None and tensordict.batch_size != self.batch_size:
@@ -66,12 +67,27 @@ class SameSeedParallelEnv(ParallelEnv):
         return super()._reset(tensordict, **kwargs)
 
     def _step(self, tensordict):
-        # only what the workers' envs read travels through the pipes (the transforms above keep the rest)
-        inputs = [*self.full_action_spec.keys(True, True), *self.full_state_spec.keys(True, True), "_step"]
-        tensordict = tensordict.select(*inputs, strict=False)
         if tensordict.batch_size != self.batch_size:
             tensordict = tensordict.reshape(self.batch_size)
-        return super()._step(tensordict)
+        # only what the workers' envs read travels through the pipes (the transforms above keep the rest)
+        inputs = [*self.full_action_spec.keys(True, True), *self.full_state_spec.keys(True, True), "_step"]
+        sent = tensordict.select(*inputs, strict=False)
+        mask = sent.get("_step", None)
+        if self._use_buffers and mask is None:
+            # the mask is a state entry of the slices (EntryStepMask): its shared buffer keeps the last
+            # step's value unless every step writes it
+            sent.set("_step", torch.ones(self.batch_size, dtype=torch.bool, device=sent.device))
+        out = super()._step(sent)
+        if mask is not None:
+            # a worker without a live entry was not stepped: its rows keep their current values (as a
+            # batch-locked env's frozen entries do), not the zeros ParallelEnv fills in from the inputs sent
+            idle = ~self._step_worker_mask(mask)
+            if idle.any():
+                for key in out.keys(True, True):
+                    value = tensordict.get(key, None)
+                    if value is not None and value.shape == out.get(key).shape:
+                        out.get(key)[idle] = value[idle]
+        return out
 
     def _step_worker_mask(self, mask: torch.Tensor) -> torch.Tensor:
         return mask.reshape(self.num_workers, -1).any(-1)
@@ -98,7 +114,7 @@ def worker_count(num_envs: int, workers: int) -> int:
 
 
 def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: int,
-                mp_start_method: str | None = None) -> EnvBase:
+                mp_start_method: str | None = None, use_buffers: bool = True) -> EnvBase:
     """An env of ``batch_size [num_envs]`` whose envs run in up to ``workers`` processes.
 
     ``make_slice(n, first_index=i)`` builds the envs ``i .. i + n - 1`` of the batch (an
@@ -106,7 +122,9 @@ def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: i
     ``<= workers`` above 1, :func:`worker_count`) it is ``make_slice(num_envs,
     first_index=0)`` in this process. ``mp_start_method``: ``"fork"`` (default on CPU:
     the factories may be closures) or ``"spawn"`` (default once CUDA is initialised;
-    ``make_slice`` must then be picklable).
+    ``make_slice`` must then be picklable). ``use_buffers``: steps go through TorchRL's
+    shared-memory buffers (each message is then a few bytes; :class:`EntryStepMask`)
+    rather than pickled tensordicts through the pipes (``docs/scale.md`` measures both).
     """
     check_int("num_envs", num_envs, 1)
     w = worker_count(num_envs, check_int("workers", workers, 1))
@@ -115,10 +133,11 @@ def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: i
     n = num_envs // w
     if mp_start_method is None:
         mp_start_method = "spawn" if torch.cuda.is_initialized() else "fork"
-    factories = [_Slice(make_slice, n, k * n) for k in range(w)]
+    factories = [_Slice(make_slice, n, k * n, mask_entry=use_buffers) for k in range(w)]
     # one thread per worker; this process keeps its own thread count (ParallelEnv would set it to W + 1)
     workers_env = SameSeedParallelEnv(w, factories, mp_start_method=mp_start_method, num_sub_threads=1,
-                                      num_threads=torch.get_num_threads(), metadata_from_workers=True)
+                                      num_threads=torch.get_num_threads(), metadata_from_workers=True,
+                                      use_buffers=use_buffers)
     return TransformedEnv(workers_env, FlattenWorkers(num_envs))
 
 
@@ -136,6 +155,13 @@ class FlattenWorkers(BatchSizeTransform):
         self.num_envs = check_int("num_envs", num_envs, 1)
         super().__init__(reshape_fn=self._flatten)
 
+    def transform_input_spec(self, input_spec):
+        input_spec = super().transform_input_spec(input_spec)
+        state = input_spec["full_state_spec"]
+        if "_step" in state.keys():  # the slices' mask (EntryStepMask): SameSeedParallelEnv writes it itself
+            del state["_step"]
+        return input_spec
+
     def _flatten(self, td):
         return td.reshape(self.num_envs)
 
@@ -148,11 +174,37 @@ class FlattenWorkers(BatchSizeTransform):
         return tensordict
 
 
+class EntryStepMask(Transform):
+    """Declares TorchRL's partial-step mask ``"_step"`` ``[n]`` as a state entry of a slice env.
+
+    With shared-memory buffers (``ParallelEnv(use_buffers=True)``) only the entries of the
+    workers' specs travel: as a state entry, the per-entry mask has a buffer of its own, and
+    the worker's ``env.step`` finds it in its input (a batch-locked env keeps it for
+    ``_step``, which simulates the masked entries only). :class:`FlattenWorkers` hides it
+    from the env's users again.
+
+    Example:
+        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> env = TransformedEnv(EmbeddedEnv(num_envs=3, seed=0), EntryStepMask())
+        >>> env.full_state_spec["_step"].shape, env.full_state_spec["_step"].dtype
+        (torch.Size([3]), torch.bool)
+    """
+
+    def transform_input_spec(self, input_spec):
+        batch = self.parent.batch_size
+        input_spec["full_state_spec"]["_step"] = Categorical(2, shape=batch, dtype=torch.bool,
+                                                             device=input_spec.device)
+        return input_spec
+
+    def _reset(self, tensordict, tensordict_reset):
+        return tensordict_reset
+
+
 class _Slice:
     """``make_slice(n, first_index=first)`` as a zero-argument env factory (one worker's)."""
 
-    def __init__(self, make_slice, n: int, first: int):
-        self.make_slice, self.n, self.first = make_slice, n, first
+    def __init__(self, make_slice, n: int, first: int, mask_entry: bool = False):
+        self.make_slice, self.n, self.first, self.mask_entry = make_slice, n, first, mask_entry
 
     def __call__(self) -> EnvBase:
         from threadpoolctl import threadpool_limits
@@ -160,4 +212,9 @@ class _Slice:
         # one BLAS thread in the worker (robosuite's controllers call numpy's linear algebra):
         # W workers with one multi-threaded OpenBLAS each oversubscribe the cores
         threadpool_limits(1)
-        return self.make_slice(self.n, first_index=self.first)
+        env = self.make_slice(self.n, first_index=self.first)
+        if not self.mask_entry:
+            return env
+        if isinstance(env, TransformedEnv):
+            return env.append_transform(EntryStepMask())
+        return TransformedEnv(env, EntryStepMask())

@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 __all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
-           "DEMONSTRATORS"]
+           "LateReactionRecorder", "DEMONSTRATORS"]
 
 
 class SimSnapshot:
@@ -153,6 +153,8 @@ class ScriptedDemonstrator(TensorDictModuleBase):
 
     in_keys = ["observation", "step_count"]
     out_keys = ["action"]
+    #: Where the object the events move sits in ``"object-state"`` (position and quaternion).
+    object_pose: slice | None = None
 
     def __init__(self, env, *, non_markovian: bool = True, noise_std: float = 0.05, seed: int = 0):
         super().__init__()
@@ -265,6 +267,7 @@ class LiftDemonstrator(ScriptedDemonstrator):
 
     grasp_width = 0.046  # finger opening (m) once closed on the 4.0-4.4 cm cube
     yaw_gain = 2.0
+    object_pose = slice(0, 7)  # the cube's position and quaternion in "object-state"
 
     def new_episode(self, rng):
         return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
@@ -355,6 +358,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
         (True, True)
     """
 
+    object_pose = slice(7, 14)  # the nut's position and quaternion in "object-state"
     gain = 10.0  # far moves (saturated beyond 10 cm)
     near_gain = 25.0  # the last 3 cm to the handle and over the peg
     lift_gain = 25.0
@@ -446,6 +450,101 @@ class SquareDemonstrator(ScriptedDemonstrator):
         a[:2] = np.clip(err * gain, -1.0, 1.0)
         a[2] = np.clip((z - nut[2]) * self.lift_gain, -self.descent_max, 1.0)
         return a
+
+
+class LateReactionRecorder(TensorDictModuleBase):
+    """Records a robosuite demonstrator's labels along trajectories that react late to events (DART-style coverage).
+
+    The robosuite counterpart of :class:`rfd_torchrl.envs.demonstrator.LateReactionRecorder`.
+    A chunking policy sees an event only at its next chunk boundary, up to ``s - 1`` steps
+    after it: meanwhile it follows the plan it made for the object where it was, and then it
+    acts from states the synchronous demonstrator never visits (the gripper lower and nearer
+    the empty spot, or already closing there). After each event (``("info", "event")``),
+    with probability ``prob``, this wrapper executes ``k ~ U{1, ..., max_lag}`` more steps of
+    that stale route: the demonstrator's action for the observation with the object put back
+    at its pose before the event (``demo.object_pose``), while it writes the demonstrator's
+    own reaction at every visited state as the label
+    :data:`~rfd_torchrl.envs.demonstrator.LABEL_KEY`. Recording the labels
+    (``record_demonstrations(..., action_key=LABEL_KEY)``) trains policies to recover from
+    late reactions; the executed ``"action"`` is what moved the robot. Outside those steps
+    both are equal. Both draw the demonstrator's noise.
+
+    Args:
+        demo: a :class:`ScriptedDemonstrator` whose class sets ``object_pose``.
+
+    Keyword Args:
+        max_lag: the largest late-reaction length ``>= 1`` (``s - 1`` matches a
+            synchronous chunking policy's blind steps).
+        prob: the probability that an event is reacted to late.
+        seed: seed of the lag draws.
+
+    Example:
+        >>> from rfd_torchrl.envs.demonstrator import LABEL_KEY
+        >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
+        >>> env = RobosuiteEnv("Lift", 1, seed=0, events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0",
+        ...                                                              prob=1.0))
+        >>> rec = LateReactionRecorder(LiftDemonstrator(env), max_lag=9, prob=1.0, seed=0)
+        >>> traj = env.rollout(80, policy=rec, break_when_any_done=False)
+        >>> late = (traj["action"] - traj[LABEL_KEY]).norm(dim=-1) > 1e-6
+        >>> first = int(traj["next", "info", "event"].squeeze(-1).nonzero()[0, 1])  # the step the event fired in
+        >>> bool(late[0, first + 1]), bool(late[0, : first + 1].any())
+        (True, False)
+    """
+
+    def __init__(self, demo: ScriptedDemonstrator, *, max_lag: int, prob: float = 0.5, seed: int = 0):
+        super().__init__()
+        if not isinstance(demo, ScriptedDemonstrator):
+            raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
+        if demo.object_pose is None:
+            raise ValueError(f"{type(demo).__name__} does not say where its object's pose is (object_pose)")
+        if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
+            raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
+        if not 0 <= prob <= 1:
+            raise ValueError(f"prob must be in [0, 1], got {prob!r}")
+        from .demonstrator import LABEL_KEY
+
+        self.demo, self.env = demo, demo.env
+        self.max_lag, self.prob, self.seed = int(max_lag), float(prob), int(seed)
+        self.in_keys, self.out_keys = list(demo.in_keys), ["action", LABEL_KEY]
+        self._label_key = LABEL_KEY
+        start = demo.offsets["object-state"][0]
+        self._pose = slice(start + demo.object_pose.start, start + demo.object_pose.stop)
+        n = self.env.num_envs
+        self.remaining = [0] * n
+        self.ghost: list[np.ndarray | None] = [None] * n  # the object's pose before the event
+        self._last: list[np.ndarray | None] = [None] * n  # its pose in the previous observation
+        self._episode: list[tuple | None] = [None] * n
+        self._rng: list[np.random.Generator | None] = [None] * n
+
+    def _refresh(self, i: int) -> None:
+        seed = int(self.env.last_episode_seeds[i])
+        key = (seed, int(self.env._reset_count[i]))
+        if self._episode[i] != key:  # a new episode: its own lag draws (seed, episode seed)
+            self._episode[i], self.remaining[i], self._last[i] = key, 0, None
+            self._rng[i] = np.random.default_rng([self.seed, seed, 1])
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get("observation").numpy()
+        event = tensordict.get(("info", "event"), None)
+        fired = np.zeros(obs.shape[0], dtype=bool) if event is None else event.reshape(-1).numpy()
+        labels, executed = [], []
+        for i in range(obs.shape[0]):
+            self._refresh(i)
+            if fired[i] and self._last[i] is not None and self._rng[i].uniform() < self.prob:
+                self.remaining[i] = int(self._rng[i].integers(1, self.max_lag + 1))
+                self.ghost[i] = self._last[i]
+            label = self.demo._action(i, obs[i])
+            if self.remaining[i] > 0:
+                stale_obs = obs[i].copy()
+                stale_obs[self._pose] = self.ghost[i]
+                executed.append(self.demo._action(i, stale_obs))
+                self.remaining[i] -= 1
+            else:
+                executed.append(label)
+            labels.append(label)
+            self._last[i] = obs[i, self._pose].copy()
+        tensordict.set(self._label_key, torch.as_tensor(np.stack(labels), dtype=torch.float32))
+        return tensordict.set("action", torch.as_tensor(np.stack(executed), dtype=torch.float32))
 
 
 #: Task -> (demonstrator class, event factory).

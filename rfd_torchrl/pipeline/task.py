@@ -114,11 +114,7 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
 
     env_config = EmbeddedEnvConfig(**dict(env))
     demo_config = DemonstratorConfig(**dict(demonstrator or {}))
-    recording = {"late_lag": 0, "late_prob": 0.5, **dict(recording or {})}
-    unknown = set(recording) - {"late_lag", "late_prob"}
-    if unknown:
-        raise ValueError(f"unknown recording settings {sorted(unknown)}; expected late_lag, late_prob")
-    late = int(recording["late_lag"]) > 0
+    recording, late = _recording(recording)
     policy_kwargs = dict(policy)
     features = policy_kwargs.pop("features", "raw")
     if features not in ("raw", "relative"):
@@ -154,7 +150,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
 
 def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
                    max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
-                   noise_std: float = 0.05, max_envs: int | None = 16, features: str = "raw") -> Task:
+                   noise_std: float = 0.05, max_envs: int | None = 16, features: str = "raw",
+                   recording: Mapping[str, Any] | None = None) -> Task:
     """A RoboMimic task in robosuite (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) with its scripted demonstrator.
 
     ``name`` is a task of :data:`~rfd_torchrl.envs.robosuite_demos.DEMONSTRATORS` (Lift,
@@ -167,7 +164,10 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     ``max_steps`` control steps; at most ``max_envs`` simulators
     (about 140 MB each) are built at once (``docs/robomimic.md``). ``features`` names the
     policy's observation feature map (:func:`~rfd_torchrl.envs.robosuite_features.make_features`:
-    ``"raw"``, or ``"square"`` for NutAssemblySquare).
+    ``"raw"``, or ``"square"`` for NutAssemblySquare). ``recording`` (``late_lag``,
+    ``late_prob``) records the demonstrations with late reactions to the events
+    (:class:`~rfd_torchrl.envs.robosuite_demos.LateReactionRecorder`; ``late_lag: 0``, the
+    default, records the demonstrator as it is).
 
     Example:
         >>> task = robosuite_task("Lift", {"events": False}, {"width": 16, "depth": 1, "patch": 5}, horizon=10,
@@ -178,8 +178,9 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     """
     import dataclasses
 
+    from ..envs.demonstrator import LABEL_KEY
     from ..envs.robosuite import RobosuiteEnv
-    from ..envs.robosuite_demos import DEMONSTRATORS
+    from ..envs.robosuite_demos import DEMONSTRATORS, LateReactionRecorder
     from ..envs.robosuite_features import make_features
 
     if name not in DEMONSTRATORS:
@@ -190,6 +191,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     if event_prob is not None and not 0.0 <= float(event_prob) <= 1.0:
         raise ValueError(f"event_prob must be in [0, 1], got {event_prob!r}")
     non_markovian, events = bool(env.get("non_markovian", True)), bool(env.get("events", True))
+    recording, late = _recording(recording)
     demo_cls, event_factory = DEMONSTRATORS[name]
     event = event_factory() if event_prob is None else dataclasses.replace(event_factory(), prob=float(event_prob))
 
@@ -199,7 +201,11 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                             miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        return demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
+        demo = demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
+        if late:
+            return LateReactionRecorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]),
+                                        seed=seed + 1)
+        return demo
 
     obs_dim = _robosuite_obs_dim(name)
     make_features(features, name)  # an unknown name, or another task's map: an error now
@@ -217,9 +223,11 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
         settings={"task": name, "env": {"non_markovian": non_markovian, "events": events},
                   "event": _plain(dataclasses.asdict(event)), "noise_std": noise_std, "max_steps": int(max_steps),
                   "miss_width": float(miss_width),
-                  "policy": dict(policy), "horizon": horizon, **({"features": features} if features != "raw" else {})},
+                  "policy": dict(policy), "horizon": horizon, **({"features": features} if features != "raw" else {}),
+                  **({"recording": recording} if late else {})},
         event_key=("info", "event"),
         max_envs=max_envs,
+        action_key=LABEL_KEY if late else "action",
     )
 
 
@@ -281,6 +289,15 @@ def _robosuite_obs_dim(name: str) -> int:
 
 
 _OBS_DIMS: dict[str, int] = {}
+
+
+def _recording(recording: Mapping[str, Any] | None) -> tuple[dict, bool]:
+    """The recording settings with their defaults, and whether they ask for late reactions."""
+    recording = {"late_lag": 0, "late_prob": 0.5, **dict(recording or {})}
+    unknown = set(recording) - {"late_lag", "late_prob"}
+    if unknown:
+        raise ValueError(f"unknown recording settings {sorted(unknown)}; expected late_lag, late_prob")
+    return recording, int(recording["late_lag"]) > 0
 
 
 def _plain(config: dict) -> dict:
