@@ -3,9 +3,10 @@
 1. **Evaluation** on robosuite Lift: :func:`~rfd_torchrl.eval.closed_loop.evaluate` of a
    fixed chunk policy (:func:`~rfd_torchrl.envs.testing.lift_servo`, ``d = 2``, ``s = 5``)
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
-   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`), rounds
-   interleaved; throughput in simulated control steps per second, and a check that both
-   gave the same per-episode outcomes. Beside them, the machine's ceiling: the evaluation's
+   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`; the steps
+   through shared-memory buffers, the default, and through the pipes), rounds interleaved;
+   throughput in simulated control steps per second, and a check that all gave the same
+   per-episode outcomes. Beside them, the machine's ceiling: the evaluation's
    two waves of 16 as two independent one-process evaluations run at the same time (the
    same episodes, no pipes, no waiting for the slower slice); its ratio bounds what a
    2-process evaluation can reach here.
@@ -80,9 +81,10 @@ from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.task import robosuite_task
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 seed = int(sys.argv[5]) if len(sys.argv) > 5 else 0
+buffers = sys.argv[6] == "buffers" if len(sys.argv) > 6 else True
 task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
                       max_steps=max_steps, miss_width=0.03, max_envs=16)
-task = dataclasses.replace(task, eval_workers=workers)
+task = dataclasses.replace(task, eval_workers=workers, eval_buffers=buffers)
 t0 = time.perf_counter()
 result = evaluate(lambda n: task.eval_env(n, seed), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=seed,
                   progress=False, batch_size=task.max_envs)
@@ -91,12 +93,15 @@ torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
 """
 
 
-def _evaluate(workers: int, episodes: int, max_steps: int) -> tuple[float, dict]:
-    """One evaluation in a fresh process (each robosuite simulator keeps ~1.4 GB of address space mapped)."""
+def _evaluate(workers: int, episodes: int, max_steps: int, transport: str = "buffers") -> tuple[float, dict]:
+    """One evaluation in a fresh process (each robosuite simulator keeps ~1.4 GB of address space mapped).
+
+    ``transport``: how the workers exchange each step, ``"buffers"`` (shared memory) or ``"pipes"``.
+    """
     out = ROOT / "outputs" / f"_bench_scale_eval_{workers}.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, "-c", EVAL, str(workers), str(episodes), str(max_steps), str(out)], cwd=ROOT,
-                   capture_output=True, text=True, check=True)
+    subprocess.run([sys.executable, "-c", EVAL, str(workers), str(episodes), str(max_steps), str(out), "0",
+                    transport], cwd=ROOT, capture_output=True, text=True, check=True)
     got = torch.load(out, weights_only=True)
     out.unlink()
     return got["seconds"], got["per_episode"]
@@ -139,19 +144,20 @@ def main() -> None:
     from rfd_torchrl.utils.io import atomic_write_json
     from rfd_torchrl.utils.versions import library_versions
 
-    eval_s: dict[int, list[float]] = {1: [], 2: []}
+    # 1 process; 2 workers with shared-memory buffers (the default); 2 workers through the pipes
+    runs = {"1": (1, "buffers"), "2": (2, "buffers"), "2_pipes": (2, "pipes")}
+    eval_s: dict[str, list[float]] = {k: [] for k in runs}
     side_s: list[float] = []
     outcomes = {}
     for _ in range(args.rounds):
-        for w in (1, 2):
-            seconds, per_episode = _evaluate(w, args.episodes, args.max_steps)
-            eval_s[w].append(seconds)
-            outcomes[w] = per_episode
-        seconds, side_outcomes = _evaluate_side_by_side(args.episodes, args.max_steps, wave=16)
+        for k, (w, transport) in runs.items():
+            seconds, per_episode = _evaluate(w, args.episodes, args.max_steps, transport)
+            eval_s[k].append(seconds)
+            outcomes[k] = per_episode
+        seconds, outcomes["side"] = _evaluate_side_by_side(args.episodes, args.max_steps, wave=16)
         side_s.append(seconds)
-    same = all(torch.equal(outcomes[1][k], outcomes[2][k]) and torch.equal(outcomes[1][k], side_outcomes[k])
-               for k in outcomes[1])
-    sim_steps = int(outcomes[1]["length"].sum())
+    same = all(torch.equal(outcomes["1"][k], other[k]) for other in outcomes.values() for k in outcomes["1"])
+    sim_steps = int(outcomes["1"]["length"].sum())
     train_s = {b: {1: [], 2: []} for b in args.batches}
     for _ in range(args.rounds):
         for b in args.batches:
@@ -163,9 +169,10 @@ def main() -> None:
     result = {
         "evaluation": {"task": "Lift", "episodes": args.episodes, "max_steps": args.max_steps,
                        "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
-                       "steps_per_second": {w: sim_steps / s for w, s in best.items()},
-                       "speedup_2_workers": best[1] / best[2],
-                       "side_by_side_seconds": side_s, "ceiling_2_processes": best[1] / min(side_s)},
+                       "steps_per_second": {k: sim_steps / s for k, s in best.items()},
+                       "speedup_2_workers": best["1"] / best["2"],
+                       "speedup_2_workers_pipes": best["1"] / best["2_pipes"],
+                       "side_by_side_seconds": side_s, "ceiling_2_processes": best["1"] / min(side_s)},
         "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
                      "by_global_batch": training},
         "cpus": os.cpu_count(), "versions": library_versions(),
@@ -173,10 +180,12 @@ def main() -> None:
     out = ROOT / "outputs" / "bench_scale.json"
     atomic_write_json(out, result)
     ev = result["evaluation"]
+    sps = ev["steps_per_second"]
     print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
-          f"{ev['steps_per_second'][1]:.1f} -> {ev['steps_per_second'][2]:.1f} steps/s, "
-          f"{ev['speedup_2_workers']:.2f}x with 2 workers (same outcomes: {same}); its two waves as two "
-          f"independent processes: {ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
+          f"{sps['1']:.1f} -> {sps['2']:.1f} steps/s, {ev['speedup_2_workers']:.2f}x with 2 workers "
+          f"(shared buffers; through the pipes {sps['2_pipes']:.1f} steps/s, {ev['speedup_2_workers_pipes']:.2f}x; "
+          f"same outcomes: {same}); its two waves as two independent processes: "
+          f"{ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
     for b, t in training.items():
         ups = t["updates_per_second"]
         print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")

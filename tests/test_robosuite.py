@@ -12,7 +12,8 @@ from rfd_torchrl import keys
 from rfd_torchrl.data.robomimic import env_from_robomimic, load_robomimic, write_robomimic
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv, make_robosuite
-from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LiftDemonstrator, SimSnapshot
+from rfd_torchrl.envs.demonstrator import LABEL_KEY
+from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LateReactionRecorder, LiftDemonstrator, SimSnapshot
 from rfd_torchrl.envs.testing import lateral_offset
 from rfd_torchrl.eval import evaluate
 
@@ -141,6 +142,50 @@ def test_displace_object_moves_the_cube_before_the_grasp():
         assert float((after - before).norm()) > 0.04
     # reacting at once, the demonstrator still lifts every cube
     assert bool(td["next", "success"].any(1).all())
+
+
+def _late_reaction_steps(prob: float, max_lag: int, steps: int = 90):
+    env = RobosuiteEnv("Lift", 4, seed=2, horizon=200, miss_fails=True,
+                       events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0))
+    demo = LiftDemonstrator(env, noise_std=0.0)
+    rec = LateReactionRecorder(demo, max_lag=max_lag, prob=prob, seed=0)
+    td, rows = env.reset(), []
+    for _ in range(steps):
+        td = rec(td)
+        rows.append(td.exclude("reward").clone())
+        td = env.step(td)["next"]
+    sides = [demo.mem[i]["side"] for i in range(4)]
+    env.close()
+    return torch.stack(rows, 1), sides, demo
+
+
+def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reaction():
+    """After each event the recorder executes 1..max_lag steps of the route to where the cube was (the
+    demonstrator's action with the cube put back, computed here from the recorded observations), and
+    labels every step with the demonstrator's own action; elsewhere both are the demonstrator's."""
+    traj, sides, demo = _late_reaction_steps(prob=1.0, max_lag=5)
+    pose = slice(demo.offsets["object-state"][0], demo.offsets["object-state"][0] + 7)
+    for i in range(4):
+        seen = traj["info", "event"][i].squeeze(-1)  # the observation after the step the event fired in
+        assert int(seen.sum()) == 1
+        t_event = int(seen.nonzero()[0])
+        late = (traj["action"][i] - traj[LABEL_KEY][i]).norm(dim=-1) > 1e-6
+        lag = int(late.sum())
+        assert 1 <= lag <= 5 and bool(late[t_event:t_event + lag].all()), (i, t_event, late.nonzero().flatten())
+        ghost = traj["observation"][i, t_event - 1, pose].numpy()  # the cube's pose before the event
+        for t in range(t_event, t_event + lag):
+            obs = traj["observation"][i, t].numpy().copy()
+            obs[pose] = ghost
+            expected = np.clip(demo.act(demo.parse(obs), {"side": sides[i]}), -1.0, 1.0)
+            np.testing.assert_allclose(traj["action"][i, t].numpy(), expected, atol=1e-6)
+            label = np.clip(demo.act(demo.parse(traj["observation"][i, t].numpy()), {"side": sides[i]}), -1.0, 1.0)
+            np.testing.assert_allclose(traj[LABEL_KEY][i, t].numpy(), label, atol=1e-6)
+    never, _, _ = _late_reaction_steps(prob=0.0, max_lag=5, steps=70)
+    assert torch.equal(never["action"], never[LABEL_KEY])
+    with pytest.raises(ValueError, match="max_lag must be an integer >= 1, got 0"):
+        LateReactionRecorder(demo, max_lag=0)
+    with pytest.raises(ValueError, match=r"prob must be in \[0, 1\], got 1.5"):
+        LateReactionRecorder(demo, max_lag=3, prob=1.5)
 
 
 def test_missed_grasp_fails_the_episode():

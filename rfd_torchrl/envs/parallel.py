@@ -27,6 +27,7 @@ Example:
 """
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import torch
@@ -56,6 +57,9 @@ class SameSeedParallelEnv(ParallelEnv):
       (``use_buffers=False``, the default) the mask travels with the step's data; with
       shared-memory buffers it is a state entry of the slices (:class:`EntryStepMask`),
       written at every step (all ``True`` when the step has no mask).
+    * With buffers this process waits for the workers by polling their done flags with
+      growing sleeps (10 us to 0.5 ms), not in the busy loop of ``ParallelEnv``, which
+      takes a whole core from the workers when there are no more cores than workers.
     """
 
     def __init__(self, *args, use_buffers: bool = False, **kwargs):
@@ -88,6 +92,31 @@ class SameSeedParallelEnv(ParallelEnv):
                     if value is not None and value.shape == out.get(key).shape:
                         out.get(key)[idle] = value[idle]
         return out
+
+    def _wait_for_workers(self, workers_range):
+        if not self._use_buffers:
+            return super()._wait_for_workers(workers_range)
+        flags, index = self._shm_done_flags, self._worker_indices
+        pending = list(workers_range)
+        deadline = time.monotonic() + self.BATCHED_PIPE_TIMEOUT
+        pause, polls = 1e-5, 0
+        while pending:
+            pending = [i for i in pending if not flags[index[i]]]
+            if not pending:
+                break
+            polls += 1
+            if polls % 256 == 0:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"workers {pending} did not finish within {self.BATCHED_PIPE_TIMEOUT} s "
+                                       "(BATCHED_PIPE_TIMEOUT)")
+                dead = [i for i in pending if not self._workers[i].is_alive()]
+                if dead:
+                    self._shutdown_workers()
+                    raise RuntimeError(f"env workers {dead} died")
+            time.sleep(pause)
+            pause = min(2 * pause, 5e-4)
+        for i in workers_range:
+            flags[index[i]] = 0
 
     def _step_worker_mask(self, mask: torch.Tensor) -> torch.Tensor:
         return mask.reshape(self.num_workers, -1).any(-1)

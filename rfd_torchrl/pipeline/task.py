@@ -47,6 +47,9 @@ class Task:
             instead of recording (``make_demonstrator`` is not called).
         eval_workers: processes that simulate the closed-loop and rollout-state envs
             (:meth:`eval_env`); the outcomes do not depend on it.
+        eval_buffers: with ``eval_workers > 1``, steps go through TorchRL's shared-memory
+            buffers (default) rather than as pickled tensordicts through the pipes
+            (``docs/scale.md`` measures both); the outcomes do not depend on it.
         pretrained: for a task whose VLA is a released checkpoint, its name (hub id or
             directory): ``make_policy()`` returns it trained, and the base-policy stage
             records it instead of training (LIBERO's SmolVLA); ``None`` (default): the base
@@ -68,6 +71,7 @@ class Task:
     max_envs: int | None = None
     load_demos: Callable[[int], Any] | None = None
     eval_workers: int = 1
+    eval_buffers: bool = True
     pretrained: str | None = None
     index_waves: bool = False
 
@@ -92,7 +96,7 @@ class Task:
             return self.make_env(num_envs, seed) if first_index == 0 else self.make_env(num_envs, seed, first_index)
         start = int(first_index)
         return sharded_env(lambda n, first_index: self.make_env(n, seed, first_index=start + first_index), num_envs,
-                           workers=self.eval_workers)
+                           workers=self.eval_workers, use_buffers=self.eval_buffers)
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
