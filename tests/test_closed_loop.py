@@ -158,8 +158,9 @@ def test_skipping_finished_envs_changes_no_scored_episode(delay):
 
 @pytest.mark.parametrize("delay", [0, 2, RandomDelay(DelayDistribution.uniform(3))])
 def test_finished_envs_are_not_simulated(delay):
-    """With ``skip_finished`` the env steps exactly the scored episodes' steps: none after an episode ends."""
-    simulated = []
+    """With ``skip_finished`` the env steps exactly the scored episodes' steps, none after an episode ends, and
+    resets each env once (the collector does not reset an ended one: it is never scored again)."""
+    simulated, resets = [], []
 
     class Tally(IntegratorEnv):
         def _step(self, tensordict):
@@ -167,12 +168,20 @@ def test_finished_envs_are_not_simulated(delay):
             simulated.append(self.num_envs if live is None else int(live.sum()))
             return super()._step(tensordict)
 
+        def _reset(self, tensordict, **kwargs):
+            mask = None if tensordict is None else tensordict.get("_reset", None)
+            resets.append(self.num_envs if mask is None else int(mask.sum()))
+            return super()._reset(tensordict, **kwargs)
+
     make = lambda n: Tally(n, A, **ENV_KW)  # noqa: E731
     live = evaluate(make, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False)
     assert sum(simulated) == int(live.per_episode["length"].sum())
+    assert sum(resets) == E
     simulated.clear()
+    resets.clear()
     full = evaluate(make, Gain(1.0), episodes=E, delay=delay, s=S, H=H, seed=7, progress=False, skip_finished=False)
     assert sum(simulated) > int(full.per_episode["length"].sum())
+    assert sum(resets) > E
     assert torch.equal(full.per_episode["success"], live.per_episode["success"])
 
 

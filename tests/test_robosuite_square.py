@@ -149,11 +149,4 @@ def test_square_features_are_the_simulator_geometry():
         np.testing.assert_allclose(f[i, 28:30].numpy(), [np.cos(nut_yaw), np.sin(nut_yaw)], atol=2e-4)
         fingers = data.qpos[sim.robots[0]._ref_gripper_joint_pos_indexes["right"]]
         assert abs(float(f[i, 32]) - abs(fingers[0] - fingers[1])) < 1e-5
-    # the fine-scale map ("square_fine") appends tanh(offset / 1 cm) of the grasp point and of the peg offset
-    fine = SquareFeatures(fine=True)(td["observation"])
-    assert fine.shape == (3, 38) and torch.equal(fine[:, :33], f)
-    torch.testing.assert_close(fine[:, 33:36], torch.tanh(f[:, 23:26] / 0.01))
-    torch.testing.assert_close(fine[:, 36:38], torch.tanh(f[:, 30:32] / 0.01))
-    with pytest.raises(ValueError, match="fine_scale must be > 0 metres, got 0.0"):
-        SquareFeatures(fine=True, fine_scale=0.0)
     env.close()

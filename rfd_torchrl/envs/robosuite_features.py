@@ -35,19 +35,13 @@ class SquareFeatures(nn.Module):
     :class:`~rfd_torchrl.envs.robosuite_demos.SquareDemonstrator` grasps), the cosine and
     sine of twice the nut's yaw relative to the gripper's (2; the fingers are symmetric
     under a half turn), the cosine and sine of the nut's yaw (2), the nut's horizontal
-    offset from the peg (2) and the finger opening (1). With ``fine=True`` (``[*B, 38]``,
-    the map ``square_fine``) also ``tanh(x / fine_scale)`` of the grasp point minus the eef
-    (3) and of the offset from the peg (2): standardised over the demonstrations, the
-    plain offsets span several centimetres, while the grasp and the insertion need a few
-    millimetres (the hole leaves 6.75 mm), which the saturating copies resolve.
+    offset from the peg (2) and the finger opening (1).
 
     Args:
         grasp_offset: metres along the nut's x axis to the grasp point (default the
             demonstrator's).
         peg_xy: the square peg's position (fixed in robosuite's NutAssemblySquare; default the
             demonstrator's).
-        fine: add the saturating fine-scale offsets.
-        fine_scale: their scale in metres.
 
     Example:
         >>> obs = torch.zeros(1, 23)
@@ -62,14 +56,9 @@ class SquareFeatures(nn.Module):
     out_dim = 33
 
     def __init__(self, grasp_offset: float = SquareDemonstrator.grasp_offset,
-                 peg_xy: tuple[float, float] = tuple(SquareDemonstrator.peg), *, fine: bool = False,
-                 fine_scale: float = 0.01):
+                 peg_xy: tuple[float, float] = tuple(SquareDemonstrator.peg)):
         super().__init__()
         self.grasp_offset = float(grasp_offset)
-        self.fine, self.fine_scale = bool(fine), float(fine_scale)
-        if not self.fine_scale > 0:
-            raise ValueError(f"fine_scale must be > 0 metres, got {fine_scale!r}")
-        self.out_dim = 38 if self.fine else 33
         self.register_buffer("peg_xy", torch.tensor(peg_xy, dtype=torch.float32), persistent=False)
 
     def forward(self, obs: Tensor) -> Tensor:
@@ -84,16 +73,11 @@ class SquareFeatures(nn.Module):
         rel = 2 * (nut_yaw - torch.atan2(eef_axis[..., 1], eef_axis[..., 0]))
         width = (obs[..., 21] - obs[..., 22]).abs()
         angles = torch.stack([rel.cos(), rel.sin(), nut_yaw.cos(), nut_yaw.sin()], -1)
-        peg = nut[..., :2] - self.peg_xy.to(obs.dtype)
-        out = [obs, grasp, angles, peg, width[..., None]]
-        if self.fine:
-            out.append(torch.tanh(torch.cat([grasp, peg], -1) / self.fine_scale))
-        return torch.cat(out, -1)
+        return torch.cat([obs, grasp, angles, nut[..., :2] - self.peg_xy.to(obs.dtype), width[..., None]], -1)
 
 
 #: Feature maps by name, per task (``raw``: the observation as it is).
-FEATURES = {"square": ("NutAssemblySquare", SquareFeatures),
-            "square_fine": ("NutAssemblySquare", lambda: SquareFeatures(fine=True))}
+FEATURES = {"square": ("NutAssemblySquare", SquareFeatures)}
 
 
 def make_features(name: str, task: str) -> nn.Module | None:

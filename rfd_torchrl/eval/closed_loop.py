@@ -93,6 +93,12 @@ class DelayedRollout:
             :class:`~rfd_torchrl.envs.latency.DelayStrategy`).
         seed: seeds the env and the transform's delay generator.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
+        reset_finished: ``True`` (default): the collector resets an env whose episode
+            ended, as TorchRL's collectors do. ``False``: every env plays one episode;
+            an ended env is not reset again, and the actor must stop stepping it
+            (:func:`live_only` with ``freeze=True``, as :func:`evaluate` does). A reset
+            of a robosuite simulator costs about 0.23 s and LIBERO's about 3 s, for an
+            episode that would never be scored.
 
     Example:
         >>> from rfd_torchrl.envs.testing import IntegratorEnv
@@ -113,6 +119,7 @@ class DelayedRollout:
         H: int,
         seed: int = 0,
         transform_kwargs: dict | None = None,
+        reset_finished: bool = True,
     ):
         check_int("num_envs", num_envs)
         base = env if isinstance(env, EnvBase) else env(num_envs)
@@ -122,7 +129,8 @@ class DelayedRollout:
             raise ValueError(f"the env batch must be [num_envs]=[{num_envs}], got {tuple(base.batch_size)}")
         base.set_seed(seed)
         self.num_envs = num_envs
-        self.env = TransformedEnv(base, DelayTransform(delay, s=s, H=H, seed=seed, **(transform_kwargs or {})))
+        wrapper = TransformedEnv if reset_finished else _OneEpisodePerEnv
+        self.env = wrapper(base, DelayTransform(delay, s=s, H=H, seed=seed, **(transform_kwargs or {})))
         returns = RewardSum(in_keys=list(self.env.reward_keys))
         self.env.append_transform(returns)
         #: Where the episode returns accumulate (one per reward key).
@@ -165,6 +173,17 @@ class DelayedRollout:
         """``[E]``: the current episode's return so far (:class:`RewardSum`, summed over the reward keys)."""
         E = self.num_envs
         return torch.stack([_flat(nxt.get(k), E).sum(-1) for k in self.return_keys]).sum(0)
+
+
+class _OneEpisodePerEnv(TransformedEnv):
+    """A ``TransformedEnv`` that does not reset an env whose episode ended (``DelayedRollout(reset_finished=False)``).
+
+    TorchRL's collectors reset ended envs through ``maybe_reset``; here it leaves them as
+    they are (still done), and the actor freezes them.
+    """
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
 
 
 def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[[], torch.Tensor], *,
@@ -247,8 +266,9 @@ def evaluate(
             counted in ``unfinished`` and scored as they stand.
         progress: show a tqdm bar over finished episodes.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
-        skip_finished: once an env's first episode has ended, the actor skips its row
-            and the env does not step it (:func:`live_only` with ``freeze=True``); the
+        skip_finished: once an env's first episode has ended, the actor skips its row,
+            the env does not step it (:func:`live_only` with ``freeze=True``) and the
+            collector does not reset it (``DelayedRollout(reset_finished=False)``); the
             scored episodes are the same either way, only faster.
         batch_size: at most this many envs at once (simulators that hold a lot of memory
             each, e.g. robosuite's ~140 MB): the episodes run in consecutive waves of
@@ -325,8 +345,9 @@ def wave_seed(seed: int, wave: int) -> int:
 def _run_wave(env, actor, *, num_envs: int, delay, s: int, H: int, seed: int, max_macro_steps: int,
               transform_kwargs, skip_finished: bool, bar) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
     """One batch of ``num_envs`` episodes: their per-episode tensors and the summed ``("info", *)`` counts."""
+    # one scored episode per env: with the finished ones frozen, resetting them would only cost time
     rollout = DelayedRollout(env, num_envs=num_envs, delay=delay, s=s, H=H, seed=seed,
-                             transform_kwargs=transform_kwargs)
+                             transform_kwargs=transform_kwargs, reset_finished=not skip_finished)
     E = num_envs
     finished = torch.zeros(E, dtype=torch.bool)
     if skip_finished:
