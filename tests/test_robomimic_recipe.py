@@ -127,6 +127,15 @@ def test_task_settings_are_checked_and_recorded():
     assert env.miss_fails and env.miss_width == 0.03 and env.horizon == 20
     assert all(ev.prob == 1.0 for ev in env.events) and env.events[0] is not env.events[1]
     assert task.settings["event"]["prob"] == 1.0 and task.max_envs == 16
+    assert task.action_key == "action" and "recording" not in task.settings
+    # late-reaction demonstrations: the recorder, its label as the demonstrated action, the settings recorded
+    late = robosuite_task("Lift", {"events": True}, small, horizon=10, max_steps=20,
+                          recording={"late_lag": 4, "late_prob": 1.0})
+    recorder = late.make_demonstrator(env, 3)
+    assert type(recorder).__name__ == "LateReactionRecorder" and recorder.max_lag == 4 and recorder.prob == 1.0
+    assert late.action_key == "expert_action" and late.settings["recording"] == {"late_lag": 4, "late_prob": 1.0}
+    with pytest.raises(ValueError, match="'lag'"):
+        robosuite_task("Lift", {}, small, horizon=10, max_steps=20, recording={"lag": 3})
     env.close()
     with pytest.raises(ValueError, match="'evaluations'"):
         submit_job(StageLanes(1), StageStore(ROOT / "unused", log=lambda m: None), task, {}, here=("evaluations",))

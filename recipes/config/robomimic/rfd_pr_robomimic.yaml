@@ -28,6 +28,7 @@ env:                                # the control switches (shared by the tasks)
 robomimic:                          # per-task env settings (fixed from the demonstrator, see above)
   Lift: {max_steps: 200, event_prob: 1.0, miss_width: 0.03}
   NutAssemblySquare: {max_steps: 250, event_prob: 0.75, features: square}   # policy features: envs/robosuite_features.py
+  # a task may also set recording: {late_lag: 9, late_prob: 1.0} (late-reaction demonstrations, docs/robomimic.md)
 max_envs: 16                        # simulators built at once per stage (~140 MB each)
 
 chunk:
