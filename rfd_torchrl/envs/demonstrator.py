@@ -31,7 +31,7 @@ from torch import Tensor
 
 from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
 
-__all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY"]
+__all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY", "check_late_reaction"]
 
 #: Where :class:`LateReactionRecorder` writes the demonstrator's label (the recorded action).
 LABEL_KEY = "expert_action"
@@ -247,6 +247,22 @@ class ScriptedDemonstrator(TensorDictModuleBase):
 
 
 
+def check_late_reaction(max_lag, prob) -> None:
+    """Refuses a late-reaction length below 1 (or not an integer) and a probability outside ``[0, 1]``.
+
+    Example:
+        >>> check_late_reaction(9, 1.0)
+        >>> check_late_reaction(0, 0.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: max_lag must be an integer >= 1, got 0
+    """
+    if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
+        raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
+    if not 0 <= prob <= 1:
+        raise ValueError(f"prob must be in [0, 1], got {prob!r}")
+
+
 class LateReactionRecorder(TensorDictModuleBase):
     """Records the demonstrator's labels along trajectories that react late to events (DART-style coverage).
 
@@ -283,10 +299,7 @@ class LateReactionRecorder(TensorDictModuleBase):
         super().__init__()
         if not isinstance(demo, ScriptedDemonstrator):
             raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
-        if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
-            raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
-        if not 0 <= prob <= 1:
-            raise ValueError(f"prob must be in [0, 1], got {prob!r}")
+        check_late_reaction(max_lag, prob)
         self.demo, self.env = demo, demo.env
         self.max_lag, self.prob = int(max_lag), float(prob)
         self.in_keys, self.out_keys = [], ["action", LABEL_KEY]

@@ -469,14 +469,9 @@ class LateReactionRecorder(TensorDictModuleBase):
     late reactions; the executed ``"action"`` is what moved the robot. Outside those steps
     both are equal. Both draw the demonstrator's noise.
 
-    Args:
-        demo: a :class:`ScriptedDemonstrator` whose class sets ``object_pose``.
-
-    Keyword Args:
-        max_lag: the largest late-reaction length ``>= 1`` (``s - 1`` matches a
-            synchronous chunking policy's blind steps).
-        prob: the probability that an event is reacted to late.
-        seed: seed of the lag draws.
+    ``demo`` is a :class:`ScriptedDemonstrator` whose class sets ``object_pose``;
+    ``max_lag``, ``prob`` and ``seed`` (of the lag draws, per episode) are those of the
+    embedded env's recorder.
 
     Example:
         >>> from rfd_torchrl.envs.demonstrator import LABEL_KEY
@@ -497,11 +492,9 @@ class LateReactionRecorder(TensorDictModuleBase):
             raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
         if demo.object_pose is None:
             raise ValueError(f"{type(demo).__name__} does not say where its object's pose is (object_pose)")
-        if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
-            raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
-        if not 0 <= prob <= 1:
-            raise ValueError(f"prob must be in [0, 1], got {prob!r}")
-        from .demonstrator import LABEL_KEY
+        from .demonstrator import LABEL_KEY, check_late_reaction
+
+        check_late_reaction(max_lag, prob)
 
         self.demo, self.env = demo, demo.env
         self.max_lag, self.prob, self.seed = int(max_lag), float(prob), int(seed)
