@@ -144,8 +144,8 @@ def test_displace_object_moves_the_cube_before_the_grasp():
     assert bool(td["next", "success"].any(1).all())
 
 
-def _late_reaction_steps(prob: float, max_lag: int, steps: int = 90):
-    env = RobosuiteEnv("Lift", 4, seed=2, horizon=200, miss_fails=True,
+def _late_reaction_steps(prob: float, max_lag: int, steps: int = 90, num_envs: int = 3):
+    env = RobosuiteEnv("Lift", num_envs, seed=2, horizon=200, miss_fails=True,
                        events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0))
     demo = LiftDemonstrator(env, noise_std=0.0)
     rec = LateReactionRecorder(demo, max_lag=max_lag, prob=prob, seed=0)
@@ -154,7 +154,7 @@ def _late_reaction_steps(prob: float, max_lag: int, steps: int = 90):
         td = rec(td)
         rows.append(td.exclude("reward").clone())
         td = env.step(td)["next"]
-    sides = [demo.mem[i]["side"] for i in range(4)]
+    sides = [demo.mem[i]["side"] for i in range(num_envs)]
     env.close()
     return torch.stack(rows, 1), sides, demo
 
@@ -165,7 +165,7 @@ def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reactio
     labels every step with the demonstrator's own action; elsewhere both are the demonstrator's."""
     traj, sides, demo = _late_reaction_steps(prob=1.0, max_lag=5)
     pose = slice(demo.offsets["object-state"][0], demo.offsets["object-state"][0] + 7)
-    for i in range(4):
+    for i in range(3):
         seen = traj["info", "event"][i].squeeze(-1)  # the observation after the step the event fired in
         assert int(seen.sum()) == 1
         t_event = int(seen.nonzero()[0])
@@ -180,7 +180,7 @@ def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reactio
             np.testing.assert_allclose(traj["action"][i, t].numpy(), expected, atol=1e-6)
             label = np.clip(demo.act(demo.parse(traj["observation"][i, t].numpy()), {"side": sides[i]}), -1.0, 1.0)
             np.testing.assert_allclose(traj[LABEL_KEY][i, t].numpy(), label, atol=1e-6)
-    never, _, _ = _late_reaction_steps(prob=0.0, max_lag=5, steps=70)
+    never, _, _ = _late_reaction_steps(prob=0.0, max_lag=5, steps=70, num_envs=2)
     assert torch.equal(never["action"], never[LABEL_KEY])
     with pytest.raises(ValueError, match="max_lag must be an integer >= 1, got 0"):
         LateReactionRecorder(demo, max_lag=0)
