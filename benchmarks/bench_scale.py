@@ -16,7 +16,7 @@
    ``torchrun --nproc_per_node 2`` (gloo, one thread per rank, half the rows each);
    throughput in updates per second.
 
-    python benchmarks/bench_scale.py                 # about 5 minutes here
+    python benchmarks/bench_scale.py                 # about 12 minutes here (10 with --batches 256)
     python benchmarks/bench_scale.py --rounds 3 --steps 300   # episodes: two waves of 16 (the ceiling splits them)
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
