@@ -100,7 +100,7 @@ class SameSeedParallelEnv(ParallelEnv):
         pending = list(workers_range)
         deadline = time.monotonic() + self.BATCHED_PIPE_TIMEOUT
         pause, polls = 1e-5, 0
-        while pending:
+        while True:
             pending = [i for i in pending if not flags[index[i]]]
             if not pending:
                 break

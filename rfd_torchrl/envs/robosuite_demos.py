@@ -26,6 +26,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from .demonstrator import LABEL_KEY, check_late_reaction
+
 __all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
            "LateReactionRecorder", "DEMONSTRATORS"]
 
@@ -492,14 +494,10 @@ class LateReactionRecorder(TensorDictModuleBase):
             raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
         if demo.object_pose is None:
             raise ValueError(f"{type(demo).__name__} does not say where its object's pose is (object_pose)")
-        from .demonstrator import LABEL_KEY, check_late_reaction
-
         check_late_reaction(max_lag, prob)
-
         self.demo, self.env = demo, demo.env
         self.max_lag, self.prob, self.seed = int(max_lag), float(prob), int(seed)
         self.in_keys, self.out_keys = list(demo.in_keys), ["action", LABEL_KEY]
-        self._label_key = LABEL_KEY
         start = demo.offsets["object-state"][0]
         self._pose = slice(start + demo.object_pose.start, start + demo.object_pose.stop)
         n = self.env.num_envs
@@ -510,11 +508,11 @@ class LateReactionRecorder(TensorDictModuleBase):
         self._rng: list[np.random.Generator | None] = [None] * n
 
     def _refresh(self, i: int) -> None:
-        seed = int(self.env.last_episode_seeds[i])
-        key = (seed, int(self.env._reset_count[i]))
-        if self._episode[i] != key:  # a new episode: its own lag draws (seed, episode seed)
+        self.demo._refresh(i)
+        key = self.demo._episode[i]  # (episode seed, reset count), as the demonstrator tells episodes apart
+        if self._episode[i] != key:  # a new episode: its own lag draws
             self._episode[i], self.remaining[i], self._last[i] = key, 0, None
-            self._rng[i] = np.random.default_rng([self.seed, seed, 1])
+            self._rng[i] = np.random.default_rng([self.seed, key[0], 1])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation").numpy()
@@ -536,7 +534,7 @@ class LateReactionRecorder(TensorDictModuleBase):
                 executed.append(label)
             labels.append(label)
             self._last[i] = obs[i, self._pose].copy()
-        tensordict.set(self._label_key, torch.as_tensor(np.stack(labels), dtype=torch.float32))
+        tensordict.set(LABEL_KEY, torch.as_tensor(np.stack(labels), dtype=torch.float32))
         return tensordict.set("action", torch.as_tensor(np.stack(executed), dtype=torch.float32))
 
 

@@ -128,11 +128,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed, first_index=first_index)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        demo = ScriptedDemonstrator(env_, demo_config, seed=seed)
-        if late:
-            return LateReactionRecorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]),
-                                        seed=seed + 1)
-        return demo
+        return _late_reactions(LateReactionRecorder, ScriptedDemonstrator(env_, demo_config, seed=seed), recording,
+                               seed)
 
     def make_policy() -> FlowPolicy:
         obs_features = RelativeFeatures(env_config.hazard_radius) if features == "relative" else None
@@ -205,11 +202,8 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                             miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        demo = demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std, seed=seed)
-        if late:
-            return LateReactionRecorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]),
-                                        seed=seed + 1)
-        return demo
+        return _late_reactions(LateReactionRecorder, demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std,
+                                                              seed=seed), recording, seed)
 
     obs_dim = _robosuite_obs_dim(name)
     make_features(features, name)  # an unknown name, or another task's map: an error now
@@ -302,6 +296,13 @@ def _recording(recording: Mapping[str, Any] | None) -> tuple[dict, bool]:
     if unknown:
         raise ValueError(f"unknown recording settings {sorted(unknown)}; expected late_lag, late_prob")
     return recording, int(recording["late_lag"]) > 0
+
+
+def _late_reactions(recorder, demo, recording: dict, seed: int):
+    """``demo`` itself, or wrapped in its env's late-reaction ``recorder`` when ``recording`` asks for it."""
+    if int(recording["late_lag"]) <= 0:
+        return demo
+    return recorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]), seed=seed + 1)
 
 
 def _plain(config: dict) -> dict:
