@@ -16,8 +16,9 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from rfd_torchrl.delays import DelayDistribution
-from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.embedded import EmbeddedEnv
+from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
+from rfd_torchrl import keys
+from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.envs.latency import RandomDelay
 from rfd_torchrl.envs.parallel import sharded_env, worker_count
 from rfd_torchrl.envs.testing import lift_servo
@@ -90,6 +91,31 @@ def test_partial_steps_through_the_workers_match_one_process(use_buffers):
         assert "_step" not in env.full_state_spec.keys()
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("use_buffers", [True, False])
+def test_delayed_rollout_with_resets_through_the_workers_matches_one_process(use_buffers):
+    """The alignment's collection path (``DelayedRollout``, which resets ended envs) under a random delay, from
+    reset through the first handoff and the partial resets: every macro-step's outputs equal one process's."""
+    from rfd_torchrl.eval.closed_loop import DelayedRollout
+
+    def make(n, first_index=0):
+        return EmbeddedEnv(EmbeddedEnvConfig(max_steps=12), num_envs=n, seed=2, first_index=first_index)
+
+    def actor(td):  # deterministic: a chunk read from the handoff observation
+        obs = td[keys.OBS_MINUS]
+        return td.set(keys.ACTION_CHUNK, obs[:, None, :2].expand(-1, 6, -1).clamp(-1, 1) * -0.5)
+
+    delay = RandomDelay(DelayDistribution.uniform(2))
+    one = DelayedRollout(make, num_envs=4, delay=delay, s=3, H=6, seed=1)
+    two = DelayedRollout(lambda n: sharded_env(make, n, workers=2, use_buffers=use_buffers), num_envs=4,
+                         delay=RandomDelay(DelayDistribution.uniform(2)), s=3, H=6, seed=1)
+    ref, got = list(one.steps(actor, max_macro_steps=10)), list(two.steps(actor, max_macro_steps=10))
+    assert len(ref) == len(got) == 10
+    for a, b in zip(ref, got):
+        for key in ("observation", "step_count", "done", EXECUTED_STEPS):
+            torch.testing.assert_close(a[key], b[key])
+    assert sum(int(one.done(a).sum()) for a in ref[:-1]) > 0  # episodes ended and were reset on the way
 
 
 def test_sharded_env_specs_and_slices():
