@@ -185,6 +185,24 @@ def test_finished_envs_are_not_simulated(delay):
     assert torch.equal(full.per_episode["success"], live.per_episode["success"])
 
 
+def test_envs_built_by_a_factory_are_closed_and_given_ones_are_not():
+    """Each wave's env, built from the factory, is closed when the wave ends (its simulators freed); an env given
+    as an instance is the caller's. (A plain ``EnvBase`` reports ``is_closed=True`` from the start.)"""
+    closed = []
+
+    class Closing(IntegratorEnv):
+        def close(self, *, raise_if_closed: bool = True):
+            closed.append(self.num_envs)
+            return super().close(raise_if_closed=raise_if_closed)
+
+    evaluate(lambda n: Closing(n, A, **ENV_KW), Gain(1.0), episodes=5, delay=1, s=S, H=H, progress=False,
+             batch_size=3)
+    assert closed == [3, 2]
+    closed.clear()
+    evaluate(Closing(E, A, **ENV_KW), Gain(1.0), episodes=E, delay=1, s=S, H=H, progress=False)
+    assert closed == []
+
+
 @pytest.mark.parametrize("delay", [0, 2])
 def test_waves_are_the_runs_of_their_seeds_concatenated(delay):
     """``batch_size``: episodes in waves of at most that many envs, wave ``w`` seeded with ``wave_seed(seed, w)``."""

@@ -1,4 +1,6 @@
 """DelayTransform against a hand-written control-rate loop (method.md, Execution timeline)."""
+import re
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -257,6 +259,31 @@ def test_determinism_under_seed():
     a, b, c = run(1), run(1), run(2)
     assert (a == b).all()
     assert not torch.equal(a["next", keys.DELAY], c["next", keys.DELAY])
+
+
+def test_shards_draw_the_whole_batch_delays_and_keep_their_rows():
+    """``shard=(first, total)``: two half-batch transforms see the delays of one whole-batch transform."""
+    strategy = lambda: RandomDelay(DelayDistribution.uniform(3))  # noqa: E731
+
+    def delays(env):
+        td, out = env.reset(), []
+        for _ in range(6):
+            td = env.step(policy(td))["next"]
+            out.append(td[keys.DELAY].clone())
+        return torch.stack(out)
+
+    whole = delays(TransformedEnv(IntegratorEnv(4, A, **ENV_KW), DelayTransform(strategy(), s=4, H=8, seed=5)))
+    halves = [delays(TransformedEnv(IntegratorEnv(2, A, **ENV_KW),
+                                    DelayTransform(strategy(), s=4, H=8, seed=5, shard=(first, 4))))
+              for first in (0, 2)]
+    assert torch.equal(torch.cat(halves, dim=1), whole)
+    assert len(whole.unique()) == 4  # random: 0 .. 3 all drawn
+    for bad in ((2, 2), (-1, 4), (0.5, 4), (1,)):
+        with pytest.raises(ValueError, match=f"shard must be \\(first, total\\) .*got {re.escape(repr(bad))}"):
+            DelayTransform(1, s=2, H=4, shard=bad)
+    env = TransformedEnv(IntegratorEnv(3, A, **ENV_KW), DelayTransform(strategy(), s=4, H=8, shard=(2, 4)))
+    with pytest.raises(ValueError, match="first \\+ n <= total, got \\(3,\\)"):
+        env.step(policy(env.reset()))
 
 
 @pytest.mark.parametrize("kwargs,match", [

@@ -9,6 +9,7 @@ as soon as one episode starts elsewhere (e.g. with TorchRL's own per-worker seed
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import pytest
 import torch
@@ -27,10 +28,13 @@ from rfd_torchrl.pipeline.methods import make_actor
 from rfd_torchrl.pipeline.task import embedded_task, robosuite_task
 
 
-def _outcomes(task, actor_factory, *, workers: int, **kwargs) -> dict[str, torch.Tensor]:
+def _outcomes(task, actor_factory, *, workers: int, inside: bool = False, **kwargs) -> dict[str, torch.Tensor]:
+    """``inside``: the factory takes ``slice_transform``, so the delay transform runs in the workers."""
     task = dataclasses.replace(task, eval_workers=workers)
+    seed = kwargs["seed"]
+    factory = functools.partial(task.eval_env, seed=seed) if inside else (lambda n: task.eval_env(n, seed))
     with torch.no_grad():
-        result = evaluate(lambda n: task.eval_env(n, kwargs["seed"]), actor_factory(), progress=False, **kwargs)
+        result = evaluate(factory, actor_factory(), progress=False, **kwargs)
     return result.per_episode
 
 
@@ -50,8 +54,9 @@ def test_embedded_outcomes_do_not_depend_on_the_workers():
                           generator=torch.Generator().manual_seed(1))
 
     kw = dict(episodes=12, delay=RandomDelay(DelayDistribution.uniform(3)), s=5, H=10, seed=3, batch_size=8)
-    one, two = _outcomes(task, actor, workers=1, **kw), _outcomes(task, actor, workers=2, **kw)
-    _assert_same(one, two)
+    one = _outcomes(task, actor, workers=1, **kw)
+    for workers, inside in ((2, False), (1, True), (2, True)):  # delay transform in this process / in the slices
+        _assert_same(one, _outcomes(task, actor, workers=workers, inside=inside, **kw))
     assert len(set(one["length"].tolist())) > 3  # the episodes differ from each other
 
 
@@ -59,8 +64,9 @@ def test_robosuite_lift_outcomes_do_not_depend_on_the_workers():
     task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10, max_steps=80,
                           miss_width=0.03)
     kw = dict(episodes=8, delay=RandomDelay(DelayDistribution.uniform(3)), s=5, H=10, seed=5)
-    one, two = _outcomes(task, lambda: lift_servo, workers=1, **kw), _outcomes(task, lambda: lift_servo, workers=2, **kw)
-    _assert_same(one, two)
+    one = _outcomes(task, lambda: lift_servo, workers=1, **kw)
+    for inside in (False, True):  # the delay transform in this process, then in the workers
+        _assert_same(one, _outcomes(task, lambda: lift_servo, workers=2, inside=inside, **kw))
     assert 0 < int(one["success"].sum()) < 8 and len(set(one["length"].tolist())) > 1
 
 
@@ -93,10 +99,13 @@ def test_partial_steps_through_the_workers_match_one_process(use_buffers):
         env.close()
 
 
-@pytest.mark.parametrize("use_buffers", [True, False])
-def test_delayed_rollout_with_resets_through_the_workers_matches_one_process(use_buffers):
+@pytest.mark.parametrize("use_buffers, inside", [(True, False), (False, False), (True, True)])
+def test_delayed_rollout_with_resets_through_the_workers_matches_one_process(use_buffers, inside):
     """The alignment's collection path (``DelayedRollout``, which resets ended envs) under a random delay, from
-    reset through the first handoff and the partial resets: every macro-step's outputs equal one process's."""
+    reset through the first handoff and the partial resets: every macro-step's outputs equal one process's.
+
+    ``inside``: the factory takes ``slice_transform``, so each worker runs its own delay transform (its rows of
+    the whole batch's delay draws, ``DelayTransform(shard=...)``)."""
     from rfd_torchrl.eval.closed_loop import DelayedRollout
 
     def make(n, first_index=0):
@@ -108,13 +117,20 @@ def test_delayed_rollout_with_resets_through_the_workers_matches_one_process(use
 
     delay = RandomDelay(DelayDistribution.uniform(2))
     one = DelayedRollout(make, num_envs=4, delay=delay, s=3, H=6, seed=1)
-    two = DelayedRollout(lambda n: sharded_env(make, n, workers=2, use_buffers=use_buffers), num_envs=4,
-                         delay=RandomDelay(DelayDistribution.uniform(2)), s=3, H=6, seed=1)
+    if inside:
+        def sharded(n, slice_transform=None):
+            return sharded_env(make, n, workers=2, use_buffers=use_buffers, slice_transform=slice_transform)
+    else:
+        def sharded(n):
+            return sharded_env(make, n, workers=2, use_buffers=use_buffers)
+    two = DelayedRollout(sharded, num_envs=4, delay=RandomDelay(DelayDistribution.uniform(2)), s=3, H=6, seed=1)
     ref, got = list(one.steps(actor, max_macro_steps=10)), list(two.steps(actor, max_macro_steps=10))
+    one.close(), two.close()
     assert len(ref) == len(got) == 10
     for a, b in zip(ref, got):
-        for key in ("observation", "step_count", "done", EXECUTED_STEPS):
+        for key in ("observation", "step_count", "done", EXECUTED_STEPS, keys.DELAY, keys.OBS_MINUS, keys.PREFIX):
             torch.testing.assert_close(a[key], b[key])
+    assert len({int(d) for a in ref for d in a[keys.DELAY]}) == 3  # the delays were random: 0, 1 and 2
     assert sum(int(one.done(a).sum()) for a in ref[:-1]) > 0  # episodes ended and were reset on the way
 
 

@@ -67,6 +67,29 @@ def test_partial_reset_leaves_other_envs_alone():
     assert not torch.allclose(out["observation"][0, :3], nxt["observation"][0, :3])
 
 
+def test_closing_a_batch_runs_one_garbage_collection():
+    """robosuite's ``MjSim.free`` runs a full ``gc.collect()`` per simulator (0.2-0.3 s each with torch loaded);
+    closing a batch runs one for all of them (``one_collection``)."""
+    import gc
+
+    full = []
+    callback = lambda phase, info: full.append(1) if phase == "start" and info["generation"] == 2 else None  # noqa: E731
+    gc.callbacks.append(callback)
+    try:
+        sims = [make_robosuite("Lift", seed=i) for i in range(3)]
+        full.clear()
+        for sim in sims[:2]:
+            sim.close()
+        assert len(full) == 2  # robosuite's own: one per simulator
+        env = RobosuiteEnv("Lift", 3, seed=0)
+        full.clear()
+        env.close()
+        assert len(full) == 1 and env.sims == []
+        sims[2].close()
+    finally:
+        gc.callbacks.remove(callback)
+
+
 def test_lift_demonstrator_succeeds_and_its_latent_bends_the_route():
     env = RobosuiteEnv("Lift", 6, seed=0, horizon=120)
     demo = LiftDemonstrator(env)

@@ -117,6 +117,12 @@ class DelayTransform(Transform):
             (default zeros; only ever seen at the first handoff, where ``d = 0`` and
             :data:`keys.PREV_VALID` is ``False`` everywhere).
         seed: seed of the transform's delay generator (see :meth:`set_seed`).
+        shard: ``(first, total)`` when this transform serves the rows ``first ..
+            first + n - 1`` of a batch of ``total`` envs spread over processes
+            (:func:`~rfd_torchrl.envs.parallel.sharded_env` with ``slice_transform``): the
+            strategy draws the delays of all ``total`` rows and this transform keeps its
+            own, so every row gets the delays it would get in one process. ``None``
+            (default): the transform's batch is the whole batch.
 
     Subclasses may override :meth:`form_prefix` (how ``P'`` is formed),
     :meth:`form_prev_chunk` (how ``Y`` is formed) and :meth:`prev_chunk_valid` (where it
@@ -154,8 +160,15 @@ class DelayTransform(Transform):
         aggregation: Mapping[NestedKey, str] | None = None,
         neutral_action: torch.Tensor | None = None,
         seed: int = 0,
+        shard: tuple[int, int] | None = None,
     ):
         super().__init__()
+        if shard is not None:
+            if (len(tuple(shard)) != 2 or any(isinstance(v, bool) or int(v) != v for v in shard)
+                    or not 0 <= shard[0] < shard[1]):
+                raise ValueError(f"shard must be (first, total) with 0 <= first < total, got {shard!r}")
+            shard = (int(shard[0]), int(shard[1]))
+        self.shard = shard
         if isinstance(delay, int) and not isinstance(delay, bool):
             delay = FixedDelay(delay)
         if not isinstance(delay, DelayStrategy):
@@ -439,7 +452,7 @@ class DelayTransform(Transform):
         if chunk.shape[-2] != self.H:
             raise ValueError(f"expected a chunk with H={self.H} positions at {self.chunk_key!r}, got {tuple(chunk.shape)}")
         delay = self._delay.to(device)
-        next_delay = self.strategy.sample(tuple(batch), self._generator).to(device=device, dtype=torch.long)
+        next_delay = self._sample_delays(batch).to(device=device, dtype=torch.long)
         if next_delay.shape != batch or bool((next_delay < 0).any() or (next_delay > self.d_max).any()):
             raise ValueError(f"the delay strategy returned {next_delay.tolist()}, expected shape {tuple(batch)} in 0..{self.d_max}")
         index = delay.unsqueeze(-1) + torch.arange(self.s, device=device)
@@ -469,6 +482,16 @@ class DelayTransform(Transform):
             captured=reach, batch=batch,
             window={k: torch.zeros(plan["specs"][k].shape, dtype=torch.bool, device=device) for k in plan["window_keys"]},
         )
+
+    def _sample_delays(self, batch: torch.Size) -> torch.Tensor:
+        """The next handoff's delays ``[*batch]``; with a ``shard``, this transform's rows of the whole batch's draw."""
+        if self.shard is None:
+            return self.strategy.sample(tuple(batch), self._generator)
+        first, total = self.shard
+        if len(batch) != 1 or first + batch[0] > total:
+            raise ValueError(f"shard {self.shard} needs a batch [n] with first + n <= total, got {tuple(batch)}")
+        delays = self.strategy.sample((total,), self._generator)
+        return delays[first:first + batch[0]] if delays.shape == (total,) else delays
 
     def _finalize(self, state: dict) -> TensorDictBase:
         plan = self._plan()

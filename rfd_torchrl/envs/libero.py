@@ -516,9 +516,12 @@ class LiberoBatchEnv(EnvBase):
         return self._stack(reward=True)
 
     def close(self, *, raise_if_closed: bool = True):
-        for env in getattr(self, "envs", []):
-            if not env.is_closed:
-                env.close()
+        from .robosuite import one_collection
+
+        with one_collection():  # LIBERO's simulators are robosuite's: one garbage collection for all
+            for env in getattr(self, "envs", []):
+                if not env.is_closed:
+                    env.close()
         return super().close(raise_if_closed=raise_if_closed)
 
 

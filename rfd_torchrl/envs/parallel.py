@@ -143,7 +143,8 @@ def worker_count(num_envs: int, workers: int) -> int:
 
 
 def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: int,
-                mp_start_method: str | None = None, use_buffers: bool = True) -> EnvBase:
+                mp_start_method: str | None = None, use_buffers: bool = True,
+                slice_transform: Callable[[int, int], Transform] | None = None) -> EnvBase:
     """An env of ``batch_size [num_envs]`` whose envs run in up to ``workers`` processes.
 
     ``make_slice(n, first_index=i)`` builds the envs ``i .. i + n - 1`` of the batch (an
@@ -154,15 +155,34 @@ def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: i
     ``make_slice`` must then be picklable). ``use_buffers``: steps go through TorchRL's
     shared-memory buffers (each message is then a few bytes; :class:`EntryStepMask`)
     rather than pickled tensordicts through the pipes (``docs/scale.md`` measures both).
+    ``slice_transform(first, num_envs)``: a transform for the slice starting at batch row
+    ``first``, appended to it inside its worker (in this process with one worker), e.g.
+    the :class:`~rfd_torchrl.envs.delay.DelayTransform` of an evaluation
+    (``DelayTransform(..., shard=(first, num_envs))``): its ``s`` control steps per
+    handoff then cost one exchange with the workers instead of ``s``
+    (:class:`~rfd_torchrl.eval.closed_loop.DelayedRollout` does this for factories that
+    take ``slice_transform``).
+
+    Example:
+        >>> from rfd_torchrl.envs.delay import DelayTransform
+        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=0, first_index=first_index), 4,
+        ...                   workers=2, slice_transform=lambda first, total: DelayTransform(
+        ...                       1, s=2, H=4, shard=(first, total)))
+        >>> env.reset()["handoff", "delay"].tolist()
+        [0, 0, 0, 0]
+        >>> env.close()
     """
     check_int("num_envs", num_envs, 1)
     w = worker_count(num_envs, check_int("workers", workers, 1))
     if w == 1:
-        return make_slice(num_envs, first_index=0)
+        env = make_slice(num_envs, first_index=0)
+        return env if slice_transform is None else _append(env, slice_transform(0, num_envs))
     n = num_envs // w
     if mp_start_method is None:
         mp_start_method = "spawn" if torch.cuda.is_initialized() else "fork"
-    factories = [_Slice(make_slice, n, k * n, mask_entry=use_buffers) for k in range(w)]
+    factories = [_Slice(make_slice, n, k * n, mask_entry=use_buffers, transform=slice_transform, total=num_envs)
+                 for k in range(w)]
     # one thread per worker; this process keeps its own thread count (ParallelEnv would set it to W + 1)
     workers_env = SameSeedParallelEnv(w, factories, mp_start_method=mp_start_method, num_sub_threads=1,
                                       num_threads=torch.get_num_threads(), metadata_from_workers=True,
@@ -230,10 +250,15 @@ class EntryStepMask(Transform):
 
 
 class _Slice:
-    """``make_slice(n, first_index=first)`` as a zero-argument env factory (one worker's)."""
+    """``make_slice(n, first_index=first)`` as a zero-argument env factory (one worker's).
 
-    def __init__(self, make_slice, n: int, first: int, mask_entry: bool = False):
+    ``transform(first, total)``: a transform appended to the slice inside the worker
+    (``sharded_env(slice_transform=...)``); ``mask_entry``: then :class:`EntryStepMask`.
+    """
+
+    def __init__(self, make_slice, n: int, first: int, mask_entry: bool = False, transform=None, total: int = 0):
         self.make_slice, self.n, self.first, self.mask_entry = make_slice, n, first, mask_entry
+        self.transform, self.total = transform, total
 
     def __call__(self) -> EnvBase:
         from threadpoolctl import threadpool_limits
@@ -242,8 +267,13 @@ class _Slice:
         # W workers with one multi-threaded OpenBLAS each oversubscribe the cores
         threadpool_limits(1)
         env = self.make_slice(self.n, first_index=self.first)
-        if not self.mask_entry:
-            return env
-        if isinstance(env, TransformedEnv):
-            return env.append_transform(EntryStepMask())
-        return TransformedEnv(env, EntryStepMask())
+        if self.transform is not None:
+            env = _append(env, self.transform(self.first, self.total))
+        return _append(env, EntryStepMask()) if self.mask_entry else env
+
+
+def _append(env: EnvBase, transform: Transform) -> EnvBase:
+    if isinstance(env, TransformedEnv):
+        env.append_transform(transform)
+        return env
+    return TransformedEnv(env, transform)

@@ -26,8 +26,10 @@ Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``../shared/docs/stack.md`
 from __future__ import annotations
 
 import contextlib
+import gc
 import io
 import logging
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,7 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "reseed"]
+__all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,33 @@ def _quiet():
     """robosuite logs every controller load at INFO and prints warnings; keep them out of progress bars."""
     logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
     return contextlib.redirect_stdout(io.StringIO())
+
+
+@contextlib.contextmanager
+def one_collection():
+    """Frees any number of robosuite simulators with one ``gc.collect()`` instead of one each.
+
+    robosuite's ``MjSim.free`` (called by ``env.close()``) ends with a full garbage
+    collection, which walks every object of the process: 0.2-0.3 s in a process that has
+    imported torch, paid once per simulator (about 4 s for a 16-env batch). Inside this
+    context those collections are skipped; one runs on leaving it, so the simulators'
+    memory is released as before.
+
+    Example:
+        >>> env = RobosuiteEnv("Lift", 2)
+        >>> with one_collection():
+        ...     for sim in env.sims:
+        ...         sim.close()
+    """
+    from robosuite.utils import binding_utils
+
+    real = binding_utils.gc
+    binding_utils.gc = types.SimpleNamespace(collect=lambda *args, **kwargs: 0)
+    try:
+        yield
+    finally:
+        binding_utils.gc = real
+        gc.collect()
 
 
 def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon: int | None = None,
@@ -314,7 +343,8 @@ class RobosuiteEnv(EnvBase):
         return min(widths) < self.miss_width
 
     def close(self, *, raise_if_closed: bool = True):
-        for sim in getattr(self, "sims", []):
-            sim.close()
-        self.sims = []
+        with one_collection():
+            for sim in getattr(self, "sims", []):
+                sim.close()
+            self.sims = []
         return super().close(raise_if_closed=raise_if_closed)

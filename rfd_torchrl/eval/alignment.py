@@ -149,14 +149,17 @@ def rollout_states(
     actor = VLAPlanActor(vla, generator=_generator(seed, vla.action_loc.device))
     collected: list[TensorDict] = []
     total = 0
-    with torch.no_grad():
-        for nxt in rollout.steps(actor, max_macro_steps=max_handoffs):
-            keep = ~rollout.done(nxt)
-            if bool(keep.any()):
-                collected.append(nxt.select(*HANDOFF_KEYS)[keep].clone())
-                total += int(keep.sum())
-            if total >= num_states:
-                break
+    try:
+        with torch.no_grad():
+            for nxt in rollout.steps(actor, max_macro_steps=max_handoffs):
+                keep = ~rollout.done(nxt)
+                if bool(keep.any()):
+                    collected.append(nxt.select(*HANDOFF_KEYS)[keep].clone())
+                    total += int(keep.sum())
+                if total >= num_states:
+                    break
+    finally:
+        rollout.close()
     if total == 0:
         raise RuntimeError(f"no live handoff state was collected from {max_handoffs} macro-steps of the rollouts")
     states = torch.cat(collected)

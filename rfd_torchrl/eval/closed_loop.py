@@ -23,6 +23,7 @@ appeared after inference started: reactions no proposer could foresee).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator
 
@@ -85,7 +86,14 @@ class DelayedRollout:
 
     Args:
         env: a control-rate env with ``batch_size [num_envs]``, or a factory
-            ``num_envs -> env``.
+            ``num_envs -> env``. A factory that takes a ``slice_transform`` keyword
+            (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`, e.g.
+            ``functools.partial(task.eval_env, seed=seed)``) gets the delay transform
+            that way and returns the env with it inside: with
+            :func:`~rfd_torchrl.envs.parallel.sharded_env` each worker then runs the ``s``
+            control steps of a macro-step on its own, one exchange per handoff instead of
+            ``s``, with the same delays per env as in one process
+            (``DelayTransform(shard=...)``).
 
     Keyword Args:
         num_envs: ``E``.
@@ -122,17 +130,26 @@ class DelayedRollout:
         reset_finished: bool = True,
     ):
         check_int("num_envs", num_envs)
-        base = env if isinstance(env, EnvBase) else env(num_envs)
+        delay_slice = _DelaySlice(delay, s=s, H=H, seed=seed, kwargs=dict(transform_kwargs or {}))
+        inside = not isinstance(env, EnvBase) and _takes_slice_transform(env)
+        if isinstance(env, EnvBase):
+            base = env
+        else:
+            base = env(num_envs, slice_transform=delay_slice) if inside else env(num_envs)
         if not isinstance(base, EnvBase):
             raise TypeError(f"env must be an EnvBase or a factory returning one, got {base!r}")
         if tuple(base.batch_size) != (num_envs,):
             raise ValueError(f"the env batch must be [num_envs]=[{num_envs}], got {tuple(base.batch_size)}")
         base.set_seed(seed)
         self.num_envs = num_envs
+        self._owns_env = not isinstance(env, EnvBase)
         wrapper = TransformedEnv if reset_finished else _OneEpisodePerEnv
-        self.env = wrapper(base, DelayTransform(delay, s=s, H=H, seed=seed, **(transform_kwargs or {})))
-        returns = RewardSum(in_keys=list(self.env.reward_keys))
-        self.env.append_transform(returns)
+        returns = RewardSum(in_keys=list(base.reward_keys))
+        if inside:  # the factory put the delay transform into its env (into every worker's slice)
+            self.env = wrapper(base, returns)
+        else:
+            self.env = wrapper(base, delay_slice(0, num_envs, shard=False))
+            self.env.append_transform(returns)
         #: Where the episode returns accumulate (one per reward key).
         self.return_keys = list(returns.out_keys)
         #: The env's done entries (an episode ends when any of them is set).
@@ -164,6 +181,15 @@ class DelayedRollout:
         finally:
             collector.shutdown()
 
+    def close(self) -> None:
+        """Closes the env if this rollout built it from a factory (frees its simulators or worker processes).
+
+        An env given as an instance is left open: it is the caller's. (A plain TorchRL
+        ``EnvBase`` reports ``is_closed=True`` from the start, so the flag cannot tell.)
+        """
+        if self._owns_env:
+            self.env.close(raise_if_closed=False)
+
     def done(self, nxt: TensorDictBase) -> torch.Tensor:
         """``[E]`` bool: the episode ended in this macro-step (any of :attr:`done_keys`)."""
         E = self.num_envs
@@ -173,6 +199,30 @@ class DelayedRollout:
         """``[E]``: the current episode's return so far (:class:`RewardSum`, summed over the reward keys)."""
         E = self.num_envs
         return torch.stack([_flat(nxt.get(k), E).sum(-1) for k in self.return_keys]).sum(0)
+
+
+class _DelaySlice:
+    """Builds the :class:`DelayTransform` of a :class:`DelayedRollout` for the batch rows ``first ..`` of ``total``.
+
+    A picklable callable (``sharded_env``'s ``slice_transform``, also for spawned workers).
+    """
+
+    def __init__(self, delay, *, s: int, H: int, seed: int, kwargs: dict):
+        self.delay, self.s, self.H, self.seed, self.kwargs = delay, s, H, seed, kwargs
+
+    def __call__(self, first: int, total: int, shard: bool = True) -> DelayTransform:
+        return DelayTransform(self.delay, s=self.s, H=self.H, seed=self.seed,
+                              shard=(first, total) if shard else None, **self.kwargs)
+
+
+def _takes_slice_transform(factory: Callable) -> bool:
+    """Whether ``factory`` accepts a ``slice_transform`` keyword (named, not only through ``**kwargs``)."""
+    import inspect
+
+    try:
+        return "slice_transform" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):  # no signature (some builtins)
+        return False
 
 
 class _OneEpisodePerEnv(TransformedEnv):
@@ -306,7 +356,7 @@ def evaluate(
     runs = []
     with tqdm(total=episodes, disable=not progress, desc=f"eval d={delay}") as bar:
         for w, start, n in waves:
-            make = (lambda n, start=start: env(n, first_index=start)) if index_waves else env
+            make = functools.partial(env, first_index=start) if index_waves else env
             runs.append(_run_wave(make, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
                                   max_macro_steps=max_macro_steps, transform_kwargs=transform_kwargs,
                                   skip_finished=skip_finished, bar=bar))
@@ -361,28 +411,29 @@ def _run_wave(env, actor, *, num_envs: int, delay, s: int, H: int, seed: int, ma
     success = torch.zeros(E, dtype=torch.bool)
     seam_sum, seam_max, violations = torch.zeros(E), torch.zeros(E), torch.zeros(E)
     events = {k: torch.zeros(E) for k in info_keys}
-    for nxt in rollout.steps(actor, max_macro_steps=max_macro_steps):
-        live = ~finished
-        ret = torch.where(live, rollout.episode_return(nxt), ret)
-        length += torch.where(live, nxt[EXECUTED_STEPS].reshape(E), 0)
-        handoffs += live.long()
-        if "success" in spec_keys:
-            success |= live & _flat(nxt["success"], E).any(-1)
-        if SEAM in spec_keys:
-            seam = _flat(nxt[SEAM], E).float().sum(-1)
-            seam_sum += torch.where(live, seam, 0.0)
-            seam_max = torch.where(live, torch.maximum(seam_max, seam), seam_max)
-        if SEAM_VIOLATION in spec_keys:
-            violations += (live & _flat(nxt[SEAM_VIOLATION], E).any(-1)).float()
-        for k in info_keys:
-            events[k] += torch.where(live, _flat(nxt[k], E).float().sum(-1), 0.0)
-        newly = live & rollout.done(nxt)
-        finished |= newly
-        bar.update(int(newly.sum()))
-        if bool(finished.all()):
-            break
-    if not isinstance(env, EnvBase) and not rollout.env.is_closed:  # a factory's env is ours: free its simulators
-        rollout.env.close()
+    try:
+        for nxt in rollout.steps(actor, max_macro_steps=max_macro_steps):
+            live = ~finished
+            ret = torch.where(live, rollout.episode_return(nxt), ret)
+            length += torch.where(live, nxt[EXECUTED_STEPS].reshape(E), 0)
+            handoffs += live.long()
+            if "success" in spec_keys:
+                success |= live & _flat(nxt["success"], E).any(-1)
+            if SEAM in spec_keys:
+                seam = _flat(nxt[SEAM], E).float().sum(-1)
+                seam_sum += torch.where(live, seam, 0.0)
+                seam_max = torch.where(live, torch.maximum(seam_max, seam), seam_max)
+            if SEAM_VIOLATION in spec_keys:
+                violations += (live & _flat(nxt[SEAM_VIOLATION], E).any(-1)).float()
+            for k in info_keys:
+                events[k] += torch.where(live, _flat(nxt[k], E).float().sum(-1), 0.0)
+            newly = live & rollout.done(nxt)
+            finished |= newly
+            bar.update(int(newly.sum()))
+            if bool(finished.all()):
+                break
+    finally:
+        rollout.close()
     n_handoffs = handoffs.clamp_min(1).float()
     per_episode = dict(success=success, ret=ret, length=length, handoffs=handoffs, seam_mean=seam_sum / n_handoffs,
                        seam_max=seam_max, violation_rate=violations / n_handoffs, finished=finished, seam_sum=seam_sum)

@@ -23,6 +23,7 @@ latency) and :mod:`.training`; this module wires them to the cache.
 """
 from __future__ import annotations
 
+import functools
 import shutil
 import time
 from pathlib import Path
@@ -274,7 +275,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
             states = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon,
                                           num_states=num_states, seed=seed)
         else:
-            states = rollout_states(lambda n: task.eval_env(n, seed), vla, delay=delay, s=s, horizon=horizon,
+            states = rollout_states(functools.partial(task.eval_env, seed=seed), vla, delay=delay, s=s, horizon=horizon,
                                     num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64))
         # One generator per method: a method's proposals do not depend on which others are listed.
         proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
@@ -314,7 +315,7 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
                            generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
-            result = evaluate(lambda n, first_index=0: task.eval_env(n, seed, first_index), actor, episodes=episodes,
+            result = evaluate(functools.partial(task.eval_env, seed=seed), actor, episodes=episodes,
                               delay=delay, s=s, H=horizon, seed=seed, progress=progress, batch_size=task.max_envs,
                               index_waves=task.index_waves)
         out = result.as_dict()

@@ -13,7 +13,7 @@ from typing import Any, Callable, Mapping
 import numpy as np  # noqa: F401  (doctest namespace)
 import torch  # noqa: F401  (doctest namespace)
 
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, Transform
 
 from ..models.interface import FlowPolicy
 from ..models.mixer import MixerFlowPolicy
@@ -75,12 +75,17 @@ class Task:
     pretrained: str | None = None
     index_waves: bool = False
 
-    def eval_env(self, num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
+    def eval_env(self, num_envs: int, seed: int | None = None, first_index: int = 0, *,
+                 slice_transform: Callable[[int, int], Transform] | None = None) -> EnvBase:
         """The env of evaluation: ``make_env(num_envs, seed, first_index)``, simulated by up to :attr:`eval_workers` processes.
 
         TorchRL's ``ParallelEnv`` over slices of the batch
         (:func:`~rfd_torchrl.envs.parallel.sharded_env`); the policy stays batched in this
         process, and every episode is the one ``make_env(num_envs, seed)`` would give.
+        ``slice_transform(first, num_envs)`` is appended to every slice inside its worker
+        (to the env itself with one worker): :class:`~rfd_torchrl.eval.closed_loop.DelayedRollout`
+        passes its delay transform this way, given a factory such as
+        ``functools.partial(task.eval_env, seed=seed)``.
 
         Example:
             >>> task = dataclasses.replace(embedded_task({}, {"width": 8, "depth": 1, "patch": 5}, horizon=10),
@@ -92,11 +97,16 @@ class Task:
         """
         from ..envs.parallel import sharded_env
 
-        if self.eval_workers == 1:  # also for a make_env without first_index
-            return self.make_env(num_envs, seed) if first_index == 0 else self.make_env(num_envs, seed, first_index)
         start = int(first_index)
-        return sharded_env(lambda n, first_index: self.make_env(n, seed, first_index=start + first_index), num_envs,
-                           workers=self.eval_workers, use_buffers=self.eval_buffers)
+        workers = self.eval_workers
+        if workers == 1:  # also for a make_env without first_index
+            def make_slice(n, first_index):
+                return self.make_env(n, seed) if start == 0 else self.make_env(n, seed, start)
+        else:
+            def make_slice(n, first_index):
+                return self.make_env(n, seed, first_index=start + first_index)
+        return sharded_env(make_slice, num_envs, workers=workers, use_buffers=self.eval_buffers,
+                           slice_transform=slice_transform)
 
 
 def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
