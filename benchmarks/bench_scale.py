@@ -3,8 +3,9 @@
 1. **Evaluation** on robosuite Lift: :func:`~rfd_torchrl.eval.closed_loop.evaluate` of a
    fixed chunk policy (:func:`~rfd_torchrl.envs.testing.lift_servo`, ``d = 2``, ``s = 5``)
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
-   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`; the steps
-   through shared-memory buffers, the default, and through the pipes), rounds interleaved;
+   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`, shared-memory
+   buffers; the delay transform inside the workers, the default, and in this process,
+   which steps the workers once per control step), rounds interleaved;
    throughput in simulated control steps per second, and a check that all gave the same
    per-episode outcomes. Beside them, the machine's ceiling: the evaluation's
    two waves of 16 as two independent one-process evaluations run at the same time (the
@@ -74,34 +75,38 @@ def _train_seconds(steps: int, ranks: int, batch: int) -> float:
 
 
 EVAL = r"""
-import dataclasses, sys, time, torch
+import dataclasses, functools, sys, time, torch
 torch.set_num_threads(1)
 from rfd_torchrl.envs.testing import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.task import robosuite_task
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 seed = int(sys.argv[5]) if len(sys.argv) > 5 else 0
-buffers = sys.argv[6] == "buffers" if len(sys.argv) > 6 else True
+mode = sys.argv[6] if len(sys.argv) > 6 else "inside"
 task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
                       max_steps=max_steps, miss_width=0.03, max_envs=16)
-task = dataclasses.replace(task, eval_workers=workers, eval_buffers=buffers)
+task = dataclasses.replace(task, eval_workers=workers, eval_buffers=mode != "pipes")
+# "inside": the factory takes slice_transform, so the delay transform runs in the workers (the job's path)
+factory = functools.partial(task.eval_env, seed=seed) if mode == "inside" else (lambda n: task.eval_env(n, seed))
 t0 = time.perf_counter()
-result = evaluate(lambda n: task.eval_env(n, seed), lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=seed,
+result = evaluate(factory, lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=seed,
                   progress=False, batch_size=task.max_envs)
 seconds = time.perf_counter() - t0
 torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
 """
 
 
-def _evaluate(workers: int, episodes: int, max_steps: int, transport: str = "buffers") -> tuple[float, dict]:
+def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside") -> tuple[float, dict]:
     """One evaluation in a fresh process (each robosuite simulator keeps ~1.4 GB of address space mapped).
 
-    ``transport``: how the workers exchange each step, ``"buffers"`` (shared memory) or ``"pipes"``.
+    ``mode``: ``"inside"`` (the delay transform in the workers, one exchange per handoff; the
+    default path), ``"outside"`` (the delay transform in this process, one exchange per
+    control step, shared buffers) or ``"pipes"`` (as ``"outside"``, through the pipes).
     """
     out = ROOT / "outputs" / f"_bench_scale_eval_{workers}.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
     subprocess.run([sys.executable, "-c", EVAL, str(workers), str(episodes), str(max_steps), str(out), "0",
-                    transport], cwd=ROOT, capture_output=True, text=True, check=True)
+                    mode], cwd=ROOT, capture_output=True, text=True, check=True)
     got = torch.load(out, weights_only=True)
     out.unlink()
     return got["seconds"], got["per_episode"]
@@ -144,8 +149,9 @@ def main() -> None:
     from rfd_torchrl.utils.io import atomic_write_json
     from rfd_torchrl.utils.versions import library_versions
 
-    # 1 process; 2 workers with shared-memory buffers (the default); 2 workers through the pipes
-    runs = {"1": (1, "buffers"), "2": (2, "buffers"), "2_pipes": (2, "pipes")}
+    # 1 process; 2 workers running the delay transform (the default); 2 workers stepped control step by control
+    # step from this process's delay transform (shared buffers)
+    runs = {"1": (1, "inside"), "2": (2, "inside"), "2_outside": (2, "outside")}
     eval_s: dict[str, list[float]] = {k: [] for k in runs}
     side_s: list[float] = []
     outcomes = {}
@@ -171,7 +177,7 @@ def main() -> None:
                        "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
                        "steps_per_second": {k: sim_steps / s for k, s in best.items()},
                        "speedup_2_workers": best["1"] / best["2"],
-                       "speedup_2_workers_pipes": best["1"] / best["2_pipes"],
+                       "speedup_2_workers_delay_outside": best["1"] / best["2_outside"],
                        "side_by_side_seconds": side_s, "ceiling_2_processes": best["1"] / min(side_s)},
         "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
                      "by_global_batch": training},
@@ -183,7 +189,8 @@ def main() -> None:
     sps = ev["steps_per_second"]
     print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
           f"{sps['1']:.1f} -> {sps['2']:.1f} steps/s, {ev['speedup_2_workers']:.2f}x with 2 workers "
-          f"(shared buffers; through the pipes {sps['2_pipes']:.1f} steps/s, {ev['speedup_2_workers_pipes']:.2f}x; "
+          f"(the delay transform in the workers; stepped from this process {sps['2_outside']:.1f} steps/s, "
+          f"{ev['speedup_2_workers_delay_outside']:.2f}x; "
           f"same outcomes: {same}); its two waves as two independent processes: "
           f"{ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
     for b, t in training.items():

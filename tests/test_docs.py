@@ -68,8 +68,10 @@ def test_smolvla_example_runs(capsys):
 
 def test_scale_example_runs(capsys):
     blocks = _python_blocks(DOCS / "scale.md")
-    assert len(blocks) == 1
+    assert len(blocks) == 2
+    exec(compile(blocks[0], "docs/scale.md", "exec"), {})
+    assert capsys.readouterr().out.splitlines()[-1].startswith("[0, 0, 0, 0]")
     namespace: dict = {}
-    exec(compile(blocks[0], "docs/scale.md", "exec"), namespace)
+    exec(compile(blocks[1], "docs/scale.md", "exec"), namespace)
     assert "same outcomes: True" in capsys.readouterr().out
     assert len(set(namespace["outcomes"][2]["length"].tolist())) > 1  # the episodes differ
