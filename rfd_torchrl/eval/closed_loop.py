@@ -305,7 +305,10 @@ def evaluate(
 
     Args:
         env: a control-rate env with ``batch_size [episodes]`` (or ``[batch_size]``), or a
-            factory ``num_envs -> env``; it is seeded here.
+            factory ``num_envs -> env``; it is seeded here, and an env the factory built is
+            closed after its wave. A factory with a ``slice_transform`` parameter
+            (``functools.partial(task.eval_env, seed=seed)``) runs the delay transform
+            inside its env workers (:class:`DelayedRollout`).
         actor: writes :data:`keys.ACTION_CHUNK` ``[E, H, A]`` from the handoff entries.
 
     Keyword Args:
