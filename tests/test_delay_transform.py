@@ -433,3 +433,42 @@ def test_composite_observation_packs_its_entries_like_the_plain_observation(dela
     assert not torch.equal(a[keys.OBS_MINUS], a[keys.OBS_PLUS])  # d > 0: the two differ
     if not isinstance(delay, int):
         assert len(delays) > 1  # the delay did vary
+
+
+def _composite_slice(n, first_index=0):
+    return _CompositeIntegrator(n, 1, max_steps=7, seed=3 + first_index)
+
+
+def test_delay_transform_inside_the_workers_equals_the_one_outside():
+    """``sharded_env(slice_transform=...)``: each worker packs its slice's composite o- / o+ (LIBERO's layout) and
+    draws its rows of the batch's random delays; every output equals the same slices under one transform in this
+    process, from reset, through the first handoff, ended episodes and a partial reset."""
+    from rfd_torchrl.envs.parallel import sharded_env
+
+    s, H = 3, 6
+    strategy = lambda: RandomDelay(DelayDistribution.uniform(3))  # noqa: E731
+    outside = TransformedEnv(sharded_env(_composite_slice, 4, workers=2),
+                             DelayTransform(strategy(), s=s, H=H, seed=1))
+    inside = sharded_env(_composite_slice, 4, workers=2, slice_transform=lambda first, total: DelayTransform(
+        strategy(), s=s, H=H, seed=1, shard=(first, total)))
+    try:
+        a, b = outside.reset(), inside.reset()
+        gen, delays = torch.Generator().manual_seed(0), set()
+        keys_compared = [("observation", "pos"), ("observation", "twice"), (keys.OBS_MINUS, "twice"),
+                         (keys.OBS_PLUS, "pos"), keys.DELAY, keys.PREFIX, keys.PREV_CHUNK, keys.PREV_VALID,
+                         EXECUTED_STEPS, "done"]
+        for step in range(6):
+            if step == 4:  # a partial reset of envs 1 and 2 (one in each worker)
+                mask = torch.tensor([[False], [True], [True], [False]])
+                a, b = outside.reset(a.set("_reset", mask)), inside.reset(b.set("_reset", mask.clone()))
+            chunk = torch.randn(4, H, 1, generator=gen)
+            a = outside.step(a.set(keys.ACTION_CHUNK, chunk))["next"]
+            b = inside.step(b.set(keys.ACTION_CHUNK, chunk.clone()))["next"]
+            for key in keys_compared:
+                torch.testing.assert_close(b[key], a[key], msg=f"{key} at macro-step {step}")
+            delays |= set(a[keys.DELAY].tolist())
+        assert delays == {0, 1, 2, 3}  # random delays
+        check_env_specs(inside)  # last: its rollout draws from the slices' generators
+    finally:
+        outside.close()
+        inside.close()
