@@ -92,12 +92,14 @@ def one_collection():
     """
     from robosuite.utils import binding_utils
 
-    real = binding_utils.gc
-    binding_utils.gc = types.SimpleNamespace(collect=lambda *args, **kwargs: 0)
+    real = getattr(binding_utils, "gc", None)  # robosuite 1.5.2's module-level `import gc`
+    if real is not None:
+        binding_utils.gc = types.SimpleNamespace(collect=lambda *args, **kwargs: 0)
     try:
         yield
     finally:
-        binding_utils.gc = real
+        if real is not None:
+            binding_utils.gc = real
         gc.collect()
 
 
