@@ -17,6 +17,7 @@ global torch generator, so the results depend on the arguments only.
 """
 from __future__ import annotations
 
+import contextlib
 from typing import Callable, Mapping
 
 import torch
@@ -149,17 +150,14 @@ def rollout_states(
     actor = VLAPlanActor(vla, generator=_generator(seed, vla.action_loc.device))
     collected: list[TensorDict] = []
     total = 0
-    try:
-        with torch.no_grad():
-            for nxt in rollout.steps(actor, max_macro_steps=max_handoffs):
-                keep = ~rollout.done(nxt)
-                if bool(keep.any()):
-                    collected.append(nxt.select(*HANDOFF_KEYS)[keep].clone())
-                    total += int(keep.sum())
-                if total >= num_states:
-                    break
-    finally:
-        rollout.close()
+    with contextlib.closing(rollout), torch.no_grad():
+        for nxt in rollout.steps(actor, max_macro_steps=max_handoffs):
+            keep = ~rollout.done(nxt)
+            if bool(keep.any()):
+                collected.append(nxt.select(*HANDOFF_KEYS)[keep].clone())
+                total += int(keep.sum())
+            if total >= num_states:
+                break
     if total == 0:
         raise RuntimeError(f"no live handoff state was collected from {max_handoffs} macro-steps of the rollouts")
     states = torch.cat(collected)

@@ -24,6 +24,7 @@ appeared after inference started: reactions no proposer could foresee).
 from __future__ import annotations
 
 import functools
+import inspect
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterator
 
@@ -131,8 +132,9 @@ class DelayedRollout:
     ):
         check_int("num_envs", num_envs)
         delay_slice = _DelaySlice(delay, s=s, H=H, seed=seed, kwargs=dict(transform_kwargs or {}))
-        inside = not isinstance(env, EnvBase) and _takes_slice_transform(env)
-        if isinstance(env, EnvBase):
+        self._owns_env = not isinstance(env, EnvBase)
+        inside = self._owns_env and _takes_slice_transform(env)
+        if not self._owns_env:
             base = env
         else:
             base = env(num_envs, slice_transform=delay_slice) if inside else env(num_envs)
@@ -142,13 +144,12 @@ class DelayedRollout:
             raise ValueError(f"the env batch must be [num_envs]=[{num_envs}], got {tuple(base.batch_size)}")
         base.set_seed(seed)
         self.num_envs = num_envs
-        self._owns_env = not isinstance(env, EnvBase)
         wrapper = TransformedEnv if reset_finished else _OneEpisodePerEnv
         returns = RewardSum(in_keys=list(base.reward_keys))
         if inside:  # the factory put the delay transform into its env (into every worker's slice)
             self.env = wrapper(base, returns)
         else:
-            self.env = wrapper(base, delay_slice(0, num_envs, shard=False))
+            self.env = wrapper(base, delay_slice(0, num_envs))  # shard (0, E): the whole batch's draws
             self.env.append_transform(returns)
         #: Where the episode returns accumulate (one per reward key).
         self.return_keys = list(returns.out_keys)
@@ -210,15 +211,12 @@ class _DelaySlice:
     def __init__(self, delay, *, s: int, H: int, seed: int, kwargs: dict):
         self.delay, self.s, self.H, self.seed, self.kwargs = delay, s, H, seed, kwargs
 
-    def __call__(self, first: int, total: int, shard: bool = True) -> DelayTransform:
-        return DelayTransform(self.delay, s=self.s, H=self.H, seed=self.seed,
-                              shard=(first, total) if shard else None, **self.kwargs)
+    def __call__(self, first: int, total: int) -> DelayTransform:
+        return DelayTransform(self.delay, s=self.s, H=self.H, seed=self.seed, shard=(first, total), **self.kwargs)
 
 
 def _takes_slice_transform(factory: Callable) -> bool:
     """Whether ``factory`` accepts a ``slice_transform`` keyword (named, not only through ``**kwargs``)."""
-    import inspect
-
     try:
         return "slice_transform" in inspect.signature(factory).parameters
     except (TypeError, ValueError):  # no signature (some builtins)

@@ -305,12 +305,16 @@ def _recording(recording: Mapping[str, Any] | None) -> tuple[dict, bool]:
     unknown = set(recording) - {"late_lag", "late_prob"}
     if unknown:
         raise ValueError(f"unknown recording settings {sorted(unknown)}; expected late_lag, late_prob")
-    return recording, int(recording["late_lag"]) > 0
+    return recording, _asks_late(recording)
+
+
+def _asks_late(recording: Mapping[str, Any]) -> bool:
+    return int(recording["late_lag"]) > 0
 
 
 def _late_reactions(recorder, demo, recording: dict, seed: int):
     """``demo`` itself, or wrapped in its env's late-reaction ``recorder`` when ``recording`` asks for it."""
-    if int(recording["late_lag"]) <= 0:
+    if not _asks_late(recording):
         return demo
     return recorder(demo, max_lag=int(recording["late_lag"]), prob=float(recording["late_prob"]), seed=seed + 1)
 
