@@ -67,6 +67,20 @@ def test_partial_reset_leaves_other_envs_alone():
     assert not torch.allclose(out["observation"][0, :3], nxt["observation"][0, :3])
 
 
+def test_reset_observation_holds_the_nut_in_the_gripper_frame():
+    """robosuite 1.5's reset observation leaves Square's nut-to-gripper entries at zero (they read a cache that is
+    filled after them). The env's first observation holds the nut's position in the gripper's frame,
+    R_eef^T (p_nut - p_eef), from the same observation's nut and gripper poses (the arm is at rest at a reset; later
+    observations carry robosuite's own values, sampled within the control step)."""
+    from rfd_torchrl.envs.robosuite_demos import _rotation
+
+    env = RobosuiteEnv("NutAssemblySquare", 2, seed=3)
+    for o in env.reset()["observation"].numpy().astype(np.float64):
+        obj, eef, eef_quat = o[:14], o[14:17], o[17:21]  # object-state, robot0_eef_pos, robot0_eef_quat
+        np.testing.assert_allclose(obj[0:3], _rotation(eef_quat).T @ (obj[7:10] - eef), atol=1e-5)
+        assert abs(np.linalg.norm(obj[3:7]) - 1.0) < 1e-4  # a unit quaternion, not zeros
+
+
 def test_closing_a_batch_runs_one_garbage_collection():
     """robosuite's ``MjSim.free`` runs a full ``gc.collect()`` per simulator (0.2-0.3 s each with torch loaded);
     closing a batch runs one for all of them (``one_collection``)."""

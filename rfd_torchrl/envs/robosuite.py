@@ -136,6 +136,36 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
         return robosuite.make(spec.env_name, **options)
 
 
+def _reset_observation(env) -> dict:
+    """``env.reset()``'s observation, with the object-to-gripper poses robosuite leaves at zero filled in.
+
+    robosuite 1.5's reset observation holds zeros for the observables that read other
+    observables' values of the same update from a cache filled after them:
+    NutAssemblySquare's ``SquareNut_to_robot0_eef_pos`` and ``_quat``, seven entries of
+    ``object-state``. This computes them as robosuite's sensors do (the object's pose in
+    the gripper's frame, from the same observation's poses) and rebuilds the modality
+    vectors. The observables themselves are left alone: a second forced update would
+    shift when they sample later observations (by about a millimetre, in Lift too).
+    """
+    from robosuite.utils import transform_utils as T
+
+    raw = env.reset()
+    for key in [k for k in raw if k.endswith("eef_pos") and "_to_" in k]:
+        obj, prefix = key[: -len("eef_pos")].split("_to_")
+        quat_key = f"{obj}_to_{prefix}eef_quat"
+        if np.any(raw[key]) or quat_key not in raw or np.any(raw[quat_key]):
+            continue
+        gripper_in_world = T.pose2mat((raw[f"{prefix}eef_pos"], raw[f"{prefix}eef_quat"]))
+        pose = T.pose_in_A_to_pose_in_B(T.pose2mat((raw[f"{obj}_pos"], raw[f"{obj}_quat"])), T.pose_inv(gripper_in_world))
+        raw[key], raw[quat_key] = T.mat2pose(pose)
+    modalities: dict[str, list[np.ndarray]] = {}
+    for name, observable in env._observables.items():
+        if observable.is_enabled() and observable.is_active() and observable.modality != "image":
+            modalities.setdefault(observable.modality + "-state", []).append(np.asarray(raw[name]).reshape(-1))
+    raw.update({k: np.concatenate(v) for k, v in modalities.items()})
+    return raw
+
+
 def reseed(env, seed: int) -> None:
     """Reseeds robosuite's own RNG in place (its placement samplers hold a reference to it).
 
@@ -290,7 +320,7 @@ class RobosuiteEnv(EnvBase):
                 self._episode_index[i] += 1
                 reseed(self.sims[i], seed)
                 self._rngs[i] = np.random.default_rng([seed, 1])
-                self._read(i, self.sims[i].reset())
+                self._read(i, _reset_observation(self.sims[i]))
                 if self.events is not None:
                     self.events[i].reset(self._rngs[i])
                 self.last_episode_seeds[i] = seed
