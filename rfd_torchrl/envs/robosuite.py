@@ -151,9 +151,10 @@ def _reset_observation(env) -> dict:
 
     raw = env.reset()
     for key in [k for k in raw if k.endswith("eef_pos") and "_to_" in k]:
-        obj, prefix = key[: -len("eef_pos")].split("_to_")
+        obj, prefix = key[: -len("eef_pos")].rsplit("_to_", 1)
         quat_key = f"{obj}_to_{prefix}eef_quat"
-        if np.any(raw[key]) or quat_key not in raw or np.any(raw[quat_key]):
+        needed = (quat_key, f"{obj}_pos", f"{obj}_quat", f"{prefix}eef_pos", f"{prefix}eef_quat")
+        if np.any(raw[key]) or any(k not in raw for k in needed) or np.any(raw[quat_key]):
             continue
         gripper_in_world = T.pose2mat((raw[f"{prefix}eef_pos"], raw[f"{prefix}eef_quat"]))
         pose = T.pose_in_A_to_pose_in_B(T.pose2mat((raw[f"{obj}_pos"], raw[f"{obj}_quat"])), T.pose_inv(gripper_in_world))
