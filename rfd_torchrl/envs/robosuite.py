@@ -144,12 +144,14 @@ def _reset_observation(env) -> dict:
     NutAssemblySquare's ``SquareNut_to_robot0_eef_pos`` and ``_quat``, seven entries of
     ``object-state``. This computes them as robosuite's sensors do (the object's pose in
     the gripper's frame, from the same observation's poses) and rebuilds the modality
-    vectors. The observables themselves are left alone: a second forced update would
-    shift when they sample later observations (by about a millimetre, in Lift too).
+    vectors that hold them; everything else is returned as robosuite gave it. The
+    observables themselves are left alone: a second forced update would shift when they
+    sample later observations (by up to 2 mm, in Lift too).
     """
     from robosuite.utils import transform_utils as T
 
     raw = env.reset()
+    filled = []
     for key in [k for k in raw if k.endswith("eef_pos") and "_to_" in k]:
         obj, prefix = key[: -len("eef_pos")].rsplit("_to_", 1)
         quat_key = f"{obj}_to_{prefix}eef_quat"
@@ -159,11 +161,11 @@ def _reset_observation(env) -> dict:
         gripper_in_world = T.pose2mat((raw[f"{prefix}eef_pos"], raw[f"{prefix}eef_quat"]))
         pose = T.pose_in_A_to_pose_in_B(T.pose2mat((raw[f"{obj}_pos"], raw[f"{obj}_quat"])), T.pose_inv(gripper_in_world))
         raw[key], raw[quat_key] = T.mat2pose(pose)
-    modalities: dict[str, list[np.ndarray]] = {}
-    for name, observable in env._observables.items():
-        if observable.is_enabled() and observable.is_active() and observable.modality != "image":
-            modalities.setdefault(observable.modality + "-state", []).append(np.asarray(raw[name]).reshape(-1))
-    raw.update({k: np.concatenate(v) for k, v in modalities.items()})
+        filled += [key, quat_key]
+    for modality in {env._observables[k].modality for k in filled}:  # rebuild the vectors that hold them
+        raw[modality + "-state"] = np.concatenate([np.asarray(raw[name]).reshape(-1)
+                                                   for name, o in env._observables.items()
+                                                   if o.modality == modality and o.is_enabled() and o.is_active()])
     return raw
 
 
