@@ -39,18 +39,19 @@ RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "config" / "robomimic
 
 
 def task_settings(task: str) -> dict:
-    """The recipe's ``robomimic.<task>`` settings (``max_steps``, ``event_prob``, ``miss_width``)."""
+    """The recipe's ``robomimic.<task>`` settings (``max_steps``, ``event_prob``, ``miss_width``, ``control``)."""
     from omegaconf import OmegaConf
 
     settings = OmegaConf.to_container(OmegaConf.load(RECIPE).robomimic)
     if task not in settings:
         raise ValueError(f"task {task!r} has no settings in {RECIPE} (known: {sorted(settings)})")
-    env = {"max_steps": None, "event_prob": None, "miss_width": 0.01, **settings[task]}
-    return {k: env[k] for k in ("max_steps", "event_prob", "miss_width")}  # not the policy's (e.g. features)
+    env = {"max_steps": None, "event_prob": None, "miss_width": 0.01, "control": "delta", **settings[task]}
+    return {k: env[k] for k in ("max_steps", "event_prob", "miss_width", "control")}  # not the policy's (features)
 
 
 def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, events: bool, markovian: bool,
-                  seed: int, max_steps: int, event_prob: float | None = None, miss_width: float = 0.01) -> dict:
+                  seed: int, max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
+                  control: str = "delta") -> dict:
     torch.set_num_threads(1)
     from rfd_torchrl.envs.robosuite import RobosuiteEnv
     from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
@@ -63,7 +64,7 @@ def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, e
     for b, start in enumerate(range(0, episodes, batch)):
         n = min(batch, episodes - start)
         env = RobosuiteEnv(task, n, seed=seed + b, horizon=max_steps, miss_fails=True,
-                           miss_width=miss_width, events=event if events else None)
+                           miss_width=miss_width, events=event if events else None, control=control)
         demo = demo_cls(env, non_markovian=not markovian, seed=seed)
         ok, failed = demonstrator_success(env, demo, d=d, s=s, horizon=s + (d or 0) if d is not None else s,
                                           max_steps=max_steps)

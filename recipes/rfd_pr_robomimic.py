@@ -65,10 +65,11 @@ def main(cfg: DictConfig) -> dict:
             task = robomimic_dataset_task(plain["dataset"], plain["policy"], horizon=cfg.chunk.H,
                                           max_steps=settings["max_steps"], max_envs=cfg.max_envs)
         else:
-            task = robosuite_task(name, plain["env"], plain["policy"], horizon=cfg.chunk.H,
-                                  max_steps=settings["max_steps"], event_prob=settings.get("event_prob"),
-                                  miss_width=settings.get("miss_width", 0.01), max_envs=cfg.max_envs,
-                                  features=settings.get("features", "raw"), recording=settings.get("recording"))
+            task = robosuite_task(name, plain["env"], {**plain["policy"], **settings.get("policy", {})},
+                                  horizon=cfg.chunk.H, max_steps=settings["max_steps"],
+                                  event_prob=settings.get("event_prob"), miss_width=settings.get("miss_width", 0.01),
+                                  max_envs=cfg.max_envs, features=settings.get("features", "raw"),
+                                  recording=settings.get("recording"), control=settings.get("control", "delta"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
         task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
         jobs[name] = (task, submit_job(lanes, stores[name], task, plain,

@@ -340,3 +340,10 @@ def test_robomimic_hdf5_round_trip_and_mismatches(tmp_path):
         f.create_dataset("data/demo_0/actions", data=np.zeros((3, 7)))
     with pytest.raises(ValueError, match="flat"):
         load_robomimic(tmp_path / "flat.hdf5")
+    # a file whose actions are absolute poses (robosuite 1.4's control_delta, 1.5's input_type): named, not misread
+    for controller in ({"type": "OSC_POSE", "control_delta": False},
+                       {"type": "BASIC", "body_parts": {"right": {"type": "OSC_POSE", "input_type": "absolute"}}}):
+        args = dict(env_args, env_kwargs={"control_freq": 20, "controller_configs": controller})
+        absolute = write_robomimic(tmp_path / "absolute.hdf5", episodes, args)
+        with pytest.raises(ValueError, match="absolute poses.*(control_delta: false|right.input_type: absolute)"):
+            env_from_robomimic(absolute, 1)

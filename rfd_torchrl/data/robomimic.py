@@ -108,6 +108,16 @@ def _default_keys(task_low_dim: Sequence[str]) -> list[str]:
     return [inverse.get(k, k) for k in task_low_dim]
 
 
+def _absolute_controller(config: dict) -> str:
+    """Where a file's ``controller_configs`` (robosuite 1.4 or 1.5 layout) say the arm reads absolute poses ('' if not)."""
+    if config.get("control_delta") is False:  # robosuite 1.4, RoboMimic's v1.4 datasets
+        return "control_delta: false"
+    for name, part in (config.get("body_parts") or {}).items():  # robosuite 1.5
+        if isinstance(part, dict) and part.get("input_type") == "absolute":
+            return f"body_parts.{name}.input_type: absolute"
+    return ""
+
+
 def env_from_robomimic(path: str | os.PathLike, num_envs: int = 1, *, obs_keys: Sequence[str] | None = None, **kwargs):
     """The :class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv` a RoboMimic file was recorded in, checked against it.
 
@@ -121,6 +131,10 @@ def env_from_robomimic(path: str | os.PathLike, num_envs: int = 1, *, obs_keys: 
     if name not in TASKS:
         raise ValueError(f"{path}: env_name {name!r} is not a RoboMimic task here ({sorted(TASKS)})")
     env_kwargs = dict(args.get("env_kwargs", {}))
+    absolute = _absolute_controller(env_kwargs.get("controller_configs") or {})
+    if absolute:
+        raise ValueError(f"{path}: its actions are absolute poses ({absolute}); only RoboMimic's delta actions load "
+                         f"here (this library's absolute control has a 6D rotation, not a rotation vector)")
     keys = list(obs_keys or _default_keys(TASKS[name].low_dim_keys))
     env = RobosuiteEnv(name, num_envs, obs_keys=tuple(ENV_KEY_OF.get(k, k) for k in keys),
                        control_freq=int(env_kwargs.get("control_freq", 20)), **kwargs)

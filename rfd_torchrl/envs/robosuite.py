@@ -38,6 +38,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .robosuite_control import CONTROLS, absolute_to_robosuite, action_bounds, controller_config
+
 __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
 
 
@@ -104,13 +106,17 @@ def one_collection():
 
 
 def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon: int | None = None,
-                   cameras: tuple[str, ...] = (), image_size: int = 84, hard_reset: bool = True, **kwargs):
+                   cameras: tuple[str, ...] = (), image_size: int = 84, hard_reset: bool = True, control: str = "delta",
+                   **kwargs):
     """One robosuite environment of a RoboMimic ``task`` (low-dim; cameras optional), seeded.
 
     ``hard_reset=True`` (robosuite's default) rebuilds the model at every reset, about
     300 ms here; ``False`` resets it in place (3 ms) but keeps what the model draws when it
     is built, e.g. Lift's cube size (2.0-2.2 cm half-width, drawn per episode otherwise),
     so it changes the initial-state distribution.
+    ``control``: the arms' action space, ``"delta"`` (robosuite's default) or ``"absolute"``
+    (:mod:`~rfd_torchrl.envs.robosuite_control`; robosuite then reads its own absolute
+    poses: step it with :func:`~rfd_torchrl.envs.robosuite_control.absolute_to_robosuite`).
     ``kwargs`` go to ``robosuite.make`` (e.g. ``env_configuration`` for Transport).
 
     Example:
@@ -131,6 +137,9 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
         options.update(camera_names=list(cameras), camera_heights=image_size, camera_widths=image_size)
     if task == "TwoArmTransport":
         options.setdefault("env_configuration", "opposed")
+    config = controller_config(spec.robots[0], control)
+    if config is not None:
+        options["controller_configs"] = config
     options.update(kwargs)
     with _quiet():
         return robosuite.make(spec.env_name, **options)
@@ -203,6 +212,10 @@ class RobosuiteEnv(EnvBase):
             episode's seed.
         miss_fails: a grasp that closes the gripper on nothing (finger opening below
             ``miss_width`` metres) fails the episode (``("info", "failure")``, terminated).
+        control: the arms' action space: ``"delta"`` (robosuite's default: pose changes,
+            ``[-1, 1]`` for 5 cm and 0.5 rad; 7 entries per arm) or ``"absolute"`` (goal poses in
+            the robot's base frame, the rotation in 6D; 10 entries per arm:
+            :mod:`~rfd_torchrl.envs.robosuite_control`).
         seed: seeds the episode seeds (:meth:`episode_seed`).
         first_index: the global index of this batch's first env (a slice of a larger
             batch in another process, :func:`~rfd_torchrl.envs.parallel.sharded_env`).
@@ -219,7 +232,8 @@ class RobosuiteEnv(EnvBase):
     def __init__(self, task: str, num_envs: int = 1, *, obs_keys: tuple[str, ...] | None = None,
                  cameras: tuple[str, ...] = (), image_size: int = 84, horizon: int | None = None,
                  terminate_on_success: bool = True, events=None, miss_fails: bool = False, miss_width: float = 0.01,
-                 control_freq: int = 20, seed: int = 0, first_index: int = 0, device=None, **robosuite_kwargs):
+                 control: str = "delta", control_freq: int = 20, seed: int = 0, first_index: int = 0, device=None,
+                 **robosuite_kwargs):
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if task not in TASKS:
@@ -234,9 +248,13 @@ class RobosuiteEnv(EnvBase):
         self.terminate_on_success = bool(terminate_on_success)
         self.cameras, self.image_size = tuple(cameras), int(image_size)
         self.miss_fails, self.miss_width = bool(miss_fails), float(miss_width)
+        if control not in CONTROLS:
+            raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
+        self.control = control
         self.events = None if events is None else [events() for _ in range(int(num_envs))]
         self.sims = [make_robosuite(task, seed=i, control_freq=control_freq, horizon=self.horizon + 1,
-                                    cameras=self.cameras, image_size=self.image_size, **robosuite_kwargs)
+                                    cameras=self.cameras, image_size=self.image_size, control=control,
+                                    **robosuite_kwargs)
                      for i in range(self.num_envs)]
         raw = self.sims[0].reset()
         self.obs_keys = tuple(obs_keys or self.spec.low_dim_keys)
@@ -244,7 +262,7 @@ class RobosuiteEnv(EnvBase):
         if missing:
             raise KeyError(f"robosuite {task} has no observation {missing}; it has {sorted(raw)}")
         self.obs_sizes = {k: int(np.asarray(raw[k]).size) for k in self.obs_keys}
-        low, high = self.sims[0].action_spec
+        low, high = self.sims[0].action_spec if control == "delta" else action_bounds(len(self.spec.robots), control)
         n, dim = self.num_envs, sum(self.obs_sizes.values())
         flag = lambda: Categorical(2, shape=(n, 1), dtype=torch.bool)  # noqa: E731
         obs = dict(observation=Unbounded((n, dim)), success=flag(), step_count=Unbounded((n, 1), dtype=torch.long),
@@ -295,6 +313,10 @@ class RobosuiteEnv(EnvBase):
         return int(state[0] & 0x7FFFFFFF)
 
     # ------------------------------------------------------------------ observations
+    def robosuite_action(self, action: np.ndarray) -> np.ndarray:
+        """One env's action as its robosuite simulator takes it (``absolute_to_robosuite`` under absolute control)."""
+        return absolute_to_robosuite(action) if self.control == "absolute" else action
+
     def flat_observation(self, raw: dict) -> np.ndarray:
         """robosuite's observation dict as this env's ``"observation"`` vector (``obs_keys`` concatenated)."""
         return np.concatenate([np.asarray(raw[k], dtype=np.float32).reshape(-1) for k in self.obs_keys])
@@ -353,7 +375,7 @@ class RobosuiteEnv(EnvBase):
                 step = int(self._steps[i]) + 1
                 if self.events is not None:
                     event[i] = bool(self.events[i](sim, self._rngs[i]))
-                raw, _, _, _ = sim.step(actions[i])
+                raw, _, _, _ = sim.step(self.robosuite_action(actions[i]))
                 self._read(i, raw)
                 success[i] = bool(sim._check_success())
                 if self.miss_fails and not success[i]:

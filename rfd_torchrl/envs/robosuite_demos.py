@@ -27,6 +27,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from .demonstrator import LABEL_KEY, check_late_reaction
+from .robosuite_control import delta_to_absolute
 
 __all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
            "LateReactionRecorder", "DEMONSTRATORS"]
@@ -218,7 +219,10 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         a = self.act(self.parse(obs), mem)
         if noise and self.noise_std > 0:
             a[:-1] = a[:-1] + self.noise_std * mem["noise"].standard_normal(len(a) - 1)
-        return np.clip(a, -1.0, 1.0)
+        a = np.clip(a, -1.0, 1.0)
+        if self.env.control == "absolute":  # the goal this delta sets, as an absolute pose: the same motion
+            a = delta_to_absolute(self.env.sims[i], a).astype(np.float32)
+        return a
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation").numpy()
@@ -241,7 +245,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             for j in range(int(horizon)):
                 a = prefix[i, j].numpy() if j < d else self._action(i, obs, noise)
                 out[i, j] = a
-                raw, *_ = sim.step(a)
+                raw, *_ = sim.step(self.env.robosuite_action(a))
                 obs = self.env.flat_observation(raw)
             snap.restore()
             self.mem[i]["noise"].bit_generator.state = noise_state  # a plan is what it would do next

@@ -162,7 +162,7 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
 def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
                    max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
                    noise_std: float = 0.05, max_envs: int | None = 16, features: str = "raw",
-                   recording: Mapping[str, Any] | None = None) -> Task:
+                   recording: Mapping[str, Any] | None = None, control: str = "delta") -> Task:
     """A RoboMimic task in robosuite (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) with its scripted demonstrator.
 
     ``name`` is a task of :data:`~rfd_torchrl.envs.robosuite_demos.DEMONSTRATORS` (Lift,
@@ -175,7 +175,9 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     ``max_steps`` control steps; at most ``max_envs`` simulators
     (about 140 MB each) are built at once (``docs/robomimic.md``). ``features`` names the
     policy's observation feature map (:func:`~rfd_torchrl.envs.robosuite_features.make_features`:
-    ``"raw"``, or ``"square"`` for NutAssemblySquare). ``recording`` (``late_lag``,
+    ``"raw"``, or ``"square"`` for NutAssemblySquare). ``control`` is the arms' action space,
+    ``"delta"`` or ``"absolute"`` goal poses (:mod:`~rfd_torchrl.envs.robosuite_control`: the
+    demonstrator moves the same way in both). ``recording`` (``late_lag``,
     ``late_prob``) records the demonstrations with late reactions to the events
     (:class:`~rfd_torchrl.envs.robosuite_demos.LateReactionRecorder`; ``late_lag: 0``, the
     default, records the demonstrator as it is).
@@ -190,7 +192,8 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     import dataclasses
 
     from ..envs.demonstrator import LABEL_KEY
-    from ..envs.robosuite import RobosuiteEnv
+    from ..envs.robosuite import TASKS, RobosuiteEnv
+    from ..envs.robosuite_control import ARM_ACTION_DIM, CONTROLS
     from ..envs.robosuite_demos import DEMONSTRATORS, LateReactionRecorder
     from ..envs.robosuite_features import make_features
 
@@ -206,9 +209,12 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     demo_cls, event_factory = DEMONSTRATORS[name]
     event = event_factory() if event_prob is None else dataclasses.replace(event_factory(), prob=float(event_prob))
 
+    if control not in CONTROLS:
+        raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
+
     def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
         return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, first_index=first_index,
-                            horizon=max_steps, miss_fails=True,
+                            horizon=max_steps, miss_fails=True, control=control,
                             miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
@@ -216,10 +222,11 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                                                               seed=seed), recording, seed)
 
     obs_dim = _robosuite_obs_dim(name)
+    action_dim = ARM_ACTION_DIM[control] * len(TASKS[name].robots)
     make_features(features, name)  # an unknown name, or another task's map: an error now
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon,
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=action_dim, horizon=horizon,
                                obs_features=make_features(features, name), **dict(policy))
 
     return Task(
@@ -232,6 +239,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                   "event": _plain(dataclasses.asdict(event)), "noise_std": noise_std, "max_steps": int(max_steps),
                   "miss_width": float(miss_width),
                   "policy": dict(policy), "horizon": horizon, **({"features": features} if features != "raw" else {}),
+                  **({"control": control} if control != "delta" else {}),
                   **({"recording": recording} if late else {})},
         event_key=("info", "event"),
         max_envs=max_envs,
@@ -264,7 +272,9 @@ def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int
 
     path = str(path)
     name = read_env_args(path).get("env_name")
-    env_from_robomimic(path, 1, horizon=max_steps).close()  # the file's keys match its env, or a named error
+    probe = env_from_robomimic(path, 1, horizon=max_steps)  # the file's keys match its env, or a named error
+    action_dim = probe.action_spec.shape[-1]  # 7 per arm
+    probe.close()
 
     def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
         return env_from_robomimic(path, num_envs, seed=0 if seed is None else seed, first_index=first_index,
@@ -276,7 +286,7 @@ def robomimic_dataset_task(path: str, policy: Mapping[str, Any], *, horizon: int
     obs_dim = _robosuite_obs_dim(name)
 
     def make_policy() -> FlowPolicy:
-        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=7, horizon=horizon, **dict(policy))
+        return MixerFlowPolicy(obs_dim=obs_dim, action_dim=action_dim, horizon=horizon, **dict(policy))
 
     return Task(name=name, make_env=make_env, make_demonstrator=make_demonstrator, make_policy=make_policy,
                 max_steps=int(max_steps),
