@@ -99,6 +99,9 @@ def test_default_configuration_is_the_issue_protocol():
     assert set(cfg.methods.closed_loop) == {"naive", "rtc", "ttrtc", "paint", "rfd"}
     assert all(5 <= d <= 10 for d in cfg.closed_loop.delays) and cfg.delays.train_max == 10
     assert cfg.workers == 2
+    # Square: absolute goal poses and one token per action (docs/robomimic.md); Lift as robosuite gives it
+    assert cfg.robomimic.NutAssemblySquare.control == "absolute" and cfg.robomimic.NutAssemblySquare.policy.patch == 1
+    assert "control" not in cfg.robomimic.Lift and cfg.policy.patch == 5
 
 
 def test_task_settings_are_checked_and_recorded():
@@ -122,6 +125,12 @@ def test_task_settings_are_checked_and_recorded():
     policy = square.make_policy()
     assert type(policy.obs_features).__name__ == "SquareFeatures" and square.settings["features"] == "square"
     assert policy.encode(torch.randn(3, 23))["embedding"].shape[0] == 3
+    assert policy.action_dim == 7 and "control" not in square.settings  # delta: robosuite's default, hashes as before
+    absolute = robosuite_task("NutAssemblySquare", {}, small, horizon=10, max_steps=20, control="absolute")
+    assert absolute.make_policy().action_dim == 10 and absolute.settings["control"] == "absolute"
+    assert absolute.make_env(1, 0).action_spec.shape == (1, 10)
+    with pytest.raises(ValueError, match="'relative'"):
+        robosuite_task("Lift", {}, small, horizon=10, max_steps=20, control="relative")
     task = robosuite_task("Lift", {"events": True}, small, horizon=10, max_steps=20, event_prob=1.0, miss_width=0.03)
     env = task.make_env(2, 0)
     assert env.miss_fails and env.miss_width == 0.03 and env.horizon == 20
