@@ -38,7 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .robosuite_control import CONTROLS, absolute_to_robosuite, action_bounds, controller_config
+from .robosuite_control import absolute_to_robosuite, action_bounds, check_control, controller_config
 
 __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
 
@@ -248,9 +248,7 @@ class RobosuiteEnv(EnvBase):
         self.terminate_on_success = bool(terminate_on_success)
         self.cameras, self.image_size = tuple(cameras), int(image_size)
         self.miss_fails, self.miss_width = bool(miss_fails), float(miss_width)
-        if control not in CONTROLS:
-            raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
-        self.control = control
+        self.control = check_control(control)
         self.events = None if events is None else [events() for _ in range(int(num_envs))]
         self.sims = [make_robosuite(task, seed=i, control_freq=control_freq, horizon=self.horizon + 1,
                                     cameras=self.cameras, image_size=self.image_size, control=control,

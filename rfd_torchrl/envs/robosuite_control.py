@@ -27,7 +27,7 @@ import copy
 
 import numpy as np
 
-__all__ = ["CONTROLS", "DELTA_OUTPUT", "ARM_ACTION_DIM", "controller_config", "action_bounds", "rotation_6d",
+__all__ = ["CONTROLS", "DELTA_OUTPUT", "ARM_ACTION_DIM", "check_control", "controller_config", "action_bounds", "rotation_6d",
            "rotation_from_6d", "absolute_to_robosuite", "delta_to_absolute"]
 
 #: The action spaces of :class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`.
@@ -64,6 +64,18 @@ def rotation_from_6d(six: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.cross(x, y)], -1)
 
 
+def check_control(control: str) -> str:
+    """``control`` if it is one of :data:`CONTROLS`; otherwise a ``ValueError`` quoting it.
+
+    Example:
+        >>> check_control("absolute")
+        'absolute'
+    """
+    if control not in CONTROLS:
+        raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
+    return control
+
+
 def controller_config(robot: str, control: str) -> dict | None:
     """robosuite's default composite controller config of ``robot`` for ``control`` (``None``: robosuite's default).
 
@@ -77,9 +89,7 @@ def controller_config(robot: str, control: str) -> dict | None:
         >>> controller_config("Panda", "absolute")["body_parts"]["right"]["input_type"]
         'absolute'
     """
-    if control not in CONTROLS:
-        raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
-    if control == "delta":
+    if check_control(control) == "delta":
         return None
     from robosuite.controllers import load_composite_controller_config
 

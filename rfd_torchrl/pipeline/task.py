@@ -193,7 +193,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
 
     from ..envs.demonstrator import LABEL_KEY
     from ..envs.robosuite import TASKS, RobosuiteEnv
-    from ..envs.robosuite_control import ARM_ACTION_DIM, CONTROLS
+    from ..envs.robosuite_control import ARM_ACTION_DIM, check_control
     from ..envs.robosuite_demos import DEMONSTRATORS, LateReactionRecorder
     from ..envs.robosuite_features import make_features
 
@@ -209,8 +209,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     demo_cls, event_factory = DEMONSTRATORS[name]
     event = event_factory() if event_prob is None else dataclasses.replace(event_factory(), prob=float(event_prob))
 
-    if control not in CONTROLS:
-        raise ValueError(f"control must be one of {CONTROLS}, got {control!r}")
+    check_control(control)
 
     def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
         return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, first_index=first_index,
