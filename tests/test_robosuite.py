@@ -237,10 +237,11 @@ def test_missed_grasp_fails_the_episode():
     assert bool(nxt["info", "failure"]) and bool(nxt["terminated"]) and not bool(nxt["success"])
 
 
-def test_delay_transform_at_d0_is_plain_chunked_execution():
-    """Same seed, same chunks: DelayTransform(0) executes exactly the s-step chunked loop."""
+@pytest.mark.parametrize("control", ["delta", "absolute"])
+def test_delay_transform_at_d0_is_plain_chunked_execution(control):
+    """Same seed, same chunks: DelayTransform(0) executes exactly the s-step chunked loop (either action space)."""
     s, H, steps = 5, 10, 40
-    ref_env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps)
+    ref_env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps, control=control)
     ref_demo = LiftDemonstrator(ref_env, noise_std=0.0)
     td = ref_env.reset()
     ref_actions, ref_success = [], torch.zeros(2, dtype=torch.bool)
@@ -253,7 +254,7 @@ def test_delay_transform_at_d0_is_plain_chunked_execution():
         ref_success |= nxt["success"].reshape(2)
         td = nxt
 
-    env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps)
+    env = RobosuiteEnv("Lift", 2, seed=11, horizon=steps, control=control)
     demo = LiftDemonstrator(env, noise_std=0.0)
     executed = []
 
