@@ -93,3 +93,7 @@ def test_bad_control_and_bad_shapes_are_named():
     sim = RobosuiteEnv("Lift", 1).sims[0]
     with pytest.raises(ValueError, match=r"\(6,\)"):
         delta_to_absolute(sim, np.zeros(6))
+    with pytest.raises(ValueError, match="non-parallel.*0.0, 0.0, 0.0"):
+        absolute_to_robosuite(np.zeros(10))  # a zero action names no orientation
+    with pytest.raises(ValueError, match=r"\[1.0, 0.0, 0.0, 2.0, 0.0, 0.0\]"):
+        rotation_from_6d(np.array([[1.0, 0, 0, 0, 1, 0], [1, 0, 0, 2, 0, 0]]))  # parallel columns, the second row

@@ -50,7 +50,10 @@ def rotation_6d(matrix: np.ndarray) -> np.ndarray:
 
 
 def rotation_from_6d(six: np.ndarray) -> np.ndarray:
-    """The rotation matrix ``[..., 3, 3]`` of a 6D vector: Gram-Schmidt on its two columns (any nonzero input).
+    """The rotation matrix ``[..., 3, 3]`` of a 6D vector: Gram-Schmidt on its two columns.
+
+    The columns must be nonzero and not parallel (a zero action, for example, names no
+    orientation): otherwise a ``ValueError`` quotes the first such vector.
 
     Example:
         >>> bool(np.allclose(rotation_from_6d(np.array([2.0, 0, 0, 0.5, 3.0, 0])), np.eye(3)))
@@ -58,9 +61,15 @@ def rotation_from_6d(six: np.ndarray) -> np.ndarray:
     """
     six = np.asarray(six, dtype=np.float64)
     a, b = six[..., :3], six[..., 3:6]
-    x = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    na = np.linalg.norm(a, axis=-1, keepdims=True)
+    x = a / np.maximum(na, 1e-12)
     b = b - (x * b).sum(-1, keepdims=True) * x
-    y = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    nb = np.linalg.norm(b, axis=-1, keepdims=True)
+    bad = (na[..., 0] < 1e-6) | (nb[..., 0] < 1e-6)
+    if bad.any():
+        raise ValueError("a 6D rotation needs two nonzero, non-parallel columns (the gripper's x and y axes), got "
+                         f"{six[..., :6][bad][0].tolist()}")
+    y = b / nb
     return np.stack([x, y, np.cross(x, y)], -1)
 
 
