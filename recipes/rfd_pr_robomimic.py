@@ -72,16 +72,17 @@ def main(cfg: DictConfig) -> dict:
                                   recording=settings.get("recording"), control=settings.get("control", "delta"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
         task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
-        jobs[name] = (task, submit_job(lanes, stores[name], task, plain,
+        task_cfg = {**plain, "base": {**plain["base"], **settings.get("base", {})}}  # per-task base overrides
+        jobs[name] = (task, task_cfg, submit_job(lanes, stores[name], task, task_cfg,
                                        logger=_logger(root / name, name) if where.main else None,
                                        prefix=f"{name}.", simulation_priority=float(i)))
     versions = library_versions()
     results = {}
-    for name, (task, job) in jobs.items():
+    for name, (task, task_cfg, job) in jobs.items():
         out = job.results()  # every rank, in the same order (each cached stage is one collective decision)
         if not where.main:
             continue
-        res, report = finish_job(root / name, out, cfg=plain, variant=variant, store=stores[name], lanes=lanes,
+        res, report = finish_job(root / name, out, cfg=task_cfg, variant=variant, store=stores[name], lanes=lanes,
                                  start=start, task=name, versions=versions)
         print(f"{name}: {report}")
         results[name] = res

@@ -272,3 +272,97 @@ def test_make_handoff_buffer_passes_weights_through(demos):
     ref = HandoffSampler(demos, horizon=H, delays=delays, batch_size=32, seed=4, weights=w)
     for _ in range(3):
         assert_same_batch(rb.sample(), ref.sample())
+
+
+# -- chunks cut at events (the base policy's ``event_cut``) -----------------------------------
+def demos_with_events() -> Demonstrations:
+    g = torch.Generator().manual_seed(1)
+    eps = []
+    for n in LENGTHS:
+        ev = torch.rand(n, generator=g) < 0.2
+        eps.append(TensorDict({"observation": torch.randn(n, OBS, generator=g), "action": torch.randn(n, A, generator=g),
+                               "info": {"event": ev[:, None]}}, [n]))
+    eps[4]["info", "event"][[3, 4, 19]] = True  # back-to-back events and one on the last step
+    return Demonstrations.from_episodes(eps)
+
+
+def test_cut_chunks_stop_at_the_next_event_like_a_reference_loop():
+    demos = demos_with_events()
+    storage = DemoWindowStorage(demos, horizon=H, base=True, cut_key=("info", "event"))
+    sampler = _LeanWindowSampler(demos.starts, demos.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
+    for e in range(demos.num_episodes):
+        ep = demos.episode(e)
+        flags = ep["info", "event"].reshape(-1).tolist()
+        n = len(flags)
+        for t in range(n):
+            t_e = next((j for j in range(t, n) if flags[j]), n - 1)  # the chunk's last action: an event's step or the end
+            want = torch.stack([ep["action"][min(t + i, t_e)] for i in range(H)])
+            td = storage.get(sampler.window(torch.tensor([e]), torch.tensor([t]), torch.tensor([0])))
+            assert torch.equal(td[keys.ACTION_CHUNK][0], want), (e, t)
+            assert td[keys.ACTION_IS_PAD][0].tolist() == [t + i > t_e for i in range(H)], (e, t)
+            assert torch.equal(td[keys.OBSERVATION][0], ep["observation"][t])
+
+
+def test_cut_chunks_equal_the_chunks_of_episodes_split_after_their_events():
+    demos = demos_with_events()
+    segments = []
+    for e in range(demos.num_episodes):
+        ep = demos.episode(e)
+        cuts = [0] + [t + 1 for t in ep["info", "event"].reshape(-1).nonzero().flatten().tolist()] + [ep.shape[0]]
+        segments += [ep[a:b].clone() for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    split = Demonstrations.from_episodes(segments)
+    assert split.num_steps == demos.num_steps and split.num_episodes > demos.num_episodes
+    idx = torch.arange(demos.num_steps)  # the same stored steps in the same order: row i is step i in both
+    cut = DemoWindowStorage(demos, horizon=H, base=True, cut_key=("info", "event"))
+    plain = DemoWindowStorage(split, horizon=H, base=True)
+    zero = torch.zeros(len(idx), dtype=torch.long)
+
+    def windows(d):
+        s = _LeanWindowSampler(d.starts, d.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
+        e = torch.repeat_interleave(torch.arange(d.num_episodes), d.lengths)
+        return s.window(e, idx - d.starts[e], zero)
+
+    a, b = cut.get(windows(demos)), plain.get(windows(split))
+    for k in (keys.ACTION_CHUNK, keys.ACTION_IS_PAD, keys.OBSERVATION):
+        assert torch.equal(a[k], b[k]), k
+    # without events to cut at, the batches are the uncut ones
+    quiet = Demonstrations.from_episodes([demos.episode(e).clone().set(("info", "event"), torch.zeros(n, 1, dtype=torch.bool))
+                                          for e, n in enumerate(LENGTHS)])
+    w = windows(quiet)
+    a, b = DemoWindowStorage(quiet, horizon=H, base=True, cut_key=("info", "event")).get(w), \
+        DemoWindowStorage(quiet, horizon=H, base=True).get(w)
+    assert_same_batch(a, b)
+
+
+def test_cut_key_errors_name_the_problem():
+    demos = demos_with_events()
+    with pytest.raises(ValueError, match="handoff tuples"):
+        DemoWindowStorage(demos, horizon=H, d_max=2, cut_key=("info", "event"))
+    with pytest.raises(KeyError, match="'hazard'"):
+        DemoWindowStorage(demos, horizon=H, base=True, cut_key="hazard")
+
+
+def test_event_cut_trains_the_base_policy_as_on_episodes_split_after_their_events():
+    from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
+
+    demos = demos_with_events()
+    segments = []
+    for e in range(demos.num_episodes):
+        ep = demos.episode(e)
+        cuts = [0] + [t + 1 for t in ep["info", "event"].reshape(-1).nonzero().flatten().tolist()] + [ep.shape[0]]
+        segments += [ep[a:b].clone() for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    split = Demonstrations.from_episodes(segments)
+
+    def fit(d, cut):
+        torch.manual_seed(0)
+        policy = MixerFlowPolicy(obs_dim=OBS, action_dim=A, horizon=H, width=8, depth=1)
+        fit_base_policy(policy, d, TrainSettings(steps=4, batch_size=8, event_cut=cut), progress=False,
+                        event_key=("info", "event"))
+        return policy.state_dict()
+
+    cut, ref, uncut = fit(demos, True), fit(split, False), fit(demos, False)
+    assert all(torch.equal(cut[k], ref[k]) for k in cut)
+    assert not all(torch.equal(cut[k], uncut[k]) for k in cut)  # the cut changed what was learned
+    with pytest.raises(ValueError, match="event_cut=True needs the task's event_key"):
+        fit_base_policy(MixerFlowPolicy(obs_dim=OBS, action_dim=A, horizon=H, width=8, depth=1), demos,
+                        TrainSettings(steps=1, batch_size=8, event_cut=True), progress=False)

@@ -139,6 +139,13 @@ class DemoWindowStorage(TensorStorage):
         horizon: ``H``. d_max: width of :data:`~rfd_torchrl.keys.PREFIX` (handoffs).
         base: base-policy batches instead of handoff tuples.
         obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
+        cut_key: base batches only: a recorded boolean entry (an event flag, e.g.
+            ``("info", "event")``) that ends the chunks. An event fires on the step whose
+            transition brought it, so the actions after it answer something ``o_t`` does
+            not show: a chunk ``a_{t:t+H}`` keeps its actions up to the next flagged step
+            ``t_e >= t`` and is padded beyond it, like a chunk running past its episode's
+            end (masked in :data:`~rfd_torchrl.keys.ACTION_IS_PAD`, ``a_{t_e}`` repeated).
+            This equals splitting each episode after its events.
 
     Example:
         >>> acts = torch.arange(5.0)[:, None]           # one 5-step episode, a_t = t, o_t = 10 + t
@@ -151,10 +158,14 @@ class DemoWindowStorage(TensorStorage):
         >>> base = DemoWindowStorage(demos, horizon=3, base=True).get(torch.tensor([[2, 3, 4, 4, 3]]))  # t=3
         >>> base["observation"].tolist(), base["vla_action", "chunk"][0, :, 0].tolist(), base["step"].tolist()
         ([[13.0]], [3.0, 4.0, 4.0], [3])
+        >>> demos.data["event"] = torch.tensor([False, True, False, False, False])  # the transition of step 1
+        >>> cut = DemoWindowStorage(demos, horizon=3, base=True, cut_key="event").get(torch.tensor([[0, 0, 1, 2, 0]]))
+        >>> cut["vla_action", "chunk"][0, :, 0].tolist(), cut["action_is_pad"].tolist()  # t = 0: a_0, a_1, then cut
+        ([0.0, 1.0, 1.0], [[False, False, True]])
     """
 
     def __init__(self, demos: Demonstrations, *, horizon: int, d_max: int = 0, base: bool = False,
-                 obs_key: NestedKey | None = None):
+                 obs_key: NestedKey | None = None, cut_key: NestedKey | None = None):
         if not isinstance(demos, Demonstrations):
             raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
         self.horizon = check_int("horizon", horizon, 1)
@@ -176,6 +187,17 @@ class DemoWindowStorage(TensorStorage):
         episode = torch.repeat_interleave(torch.arange(lengths.numel()), lengths)
         step = torch.arange(demos.num_steps) - torch.repeat_interleave(demos.starts, lengths)
         self._table = torch.stack([episode, step, lengths[episode] - 1 - step], 1)  # (e, t, L_e - 1 - t) per step
+        self.cut_key = cut_key
+        if cut_key is not None:  # base chunks end at the next flagged step: (e, t, t_e - t) per step instead
+            if not base:
+                raise ValueError(f"cut_key={cut_key!r} ends base-policy chunks; handoff tuples (base=False) keep theirs")
+            if cut_key not in set(demos.data.keys(include_nested=True)):
+                raise KeyError(f"cut_key {cut_key!r} is not stored in the demonstrations")
+            ends = demos.data[cut_key][:].reshape(demos.num_steps).bool()
+            ends[demos.starts + lengths - 1] = True  # every episode's last step ends its last segment
+            last = ends.nonzero().flatten()
+            index = torch.arange(demos.num_steps)
+            self._table[:, 2] = last[torch.searchsorted(last, index)] - index
         self._pos = torch.arange(self.horizon)
         self._pos1 = torch.arange(1, self.d_max + 1)
 
@@ -188,8 +210,11 @@ class DemoWindowStorage(TensorStorage):
         plus = self._table.index_select(0, index[:, H + 1])  # (e, t, L_e - 1 - t) of o+
         actions = _gather_rows(self._action, index)  # [B, H + 2, A]
         if self.base:  # d = 0: o- = o+ = o_t
+            chunk = actions[:, 1 : H + 1]
+            if self.cut_key is not None:  # repeat a_{t_e} past the cut (the window clamps at the episode's end only)
+                chunk = chunk.gather(1, torch.minimum(self._pos, plus[:, 2:3])[..., None].expand_as(chunk))
             entries = {keys.OBSERVATION: _gather_rows(self._obs, index[:, 1]),
-                       keys.ACTION_CHUNK: actions[:, 1 : H + 1],
+                       keys.ACTION_CHUNK: chunk,
                        keys.ACTION_IS_PAD: self._pos > plus[:, 2:3]}
         else:
             obs = _gather_rows(self._obs, index[:, 1 :: H])  # columns 1 and H + 1
@@ -340,6 +365,7 @@ def make_training_buffer(
     bank_samples: int | None = None,
     seed: int = 0,
     obs_key: NestedKey | None = None,
+    cut_key: NestedKey | None = None,
 ) -> TrainingReplayBuffer:
     """The replay buffer of a training stage: base-policy batches, handoff tuples, or those with teacher chunks.
 
@@ -387,6 +413,8 @@ def make_training_buffer(
         bank_samples: draw among the first ``m`` bank chunks only (needs ``bank``).
         seed: seed of the sampler (``seed``) and of the teacher draws (``seed + 1``).
         obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
+        cut_key: base batches only: chunks end at the steps this flag marks
+            (:class:`DemoWindowStorage`).
 
     Example:
         >>> from rfd_torchrl.data.handoff import HandoffSampler
@@ -413,7 +441,8 @@ def make_training_buffer(
     base = delays is None
     law = DelayDistribution.fixed(0) if base else delays
     sampler = _LeanWindowSampler(demos.starts, demos.lengths, horizon=horizon, delays=law, seed=seed, weights=weights)
-    storage = DemoWindowStorage(demos, horizon=horizon, d_max=sampler.d_max, base=base, obs_key=obs_key)
+    storage = DemoWindowStorage(demos, horizon=horizon, d_max=sampler.d_max, base=base, obs_key=obs_key,
+                                cut_key=cut_key)
     transforms = []
     if bank is not None:
         if not isinstance(bank, TeacherBank):

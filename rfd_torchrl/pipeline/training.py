@@ -52,6 +52,9 @@ class TrainSettings:
     are drawn ``1 + event_boost`` times as often
     (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
     section sets them identically for the base policy and every student).
+    ``event_cut`` (base policy): its chunks end at the demonstrations' events, so that no
+    chunk ``a_{t:t+H}`` holds a reaction to an event ``o_t`` does not show
+    (:class:`~rfd_torchrl.data.replay.DemoWindowStorage`'s ``cut_key``; ``docs/robomimic.md``).
     ``fused``: PyTorch's fused AdamW (:class:`~rfd_torchrl.utils.training.OptimConfig`).
     ``checkpoint_every``: steps between the trainer's checkpoints (when a stage gives a
     ``checkpoint_dir``; one save costs about 0.25 s here).
@@ -71,6 +74,7 @@ class TrainSettings:
     time_sampler: str = "beta"
     event_window: int = 0
     event_boost: float = 0.0
+    event_cut: bool = False
     checkpoint_every: int = 500
     fused: bool = False
 
@@ -121,6 +125,9 @@ def fit_base_policy(
 ) -> tuple[FlowPolicy, list[dict]]:
     """Flow matching of the base policy on ``(o_t, a_{t:t+H})`` (padding masked), from a replay buffer.
 
+    With ``settings.event_cut`` the chunks end at the recorded ``event_key`` flags (the
+    actions after an event are masked as padding).
+
     Batches: :func:`~rfd_torchrl.data.replay.make_training_buffer` with ``delays=None``
     (``o_t`` drawn with the event-window weights of ``settings``); training:
     :func:`~rfd_torchrl.utils.trainer.train_with_trainer`, checkpointed into
@@ -137,8 +144,11 @@ def fit_base_policy(
     """
     torch.manual_seed(seed)
     set_normalization(policy, demos)
+    if settings.event_cut and event_key is None:
+        raise ValueError("event_cut=True needs the task's event_key (the recorded event flag)")
     buffer = make_training_buffer(demos, horizon=policy.horizon, batch_size=settings.batch_size, seed=seed,
-                                  weights=sampling_weights(demos, settings, event_key))
+                                  weights=sampling_weights(demos, settings, event_key),
+                                  cut_key=event_key if settings.event_cut else None)
     loss = FlowMatchingLoss(policy, time_sampler=settings.time_sampler)
     history = _train(loss, buffer, settings, desc="base policy", progress=progress, logger=logger,
                      checkpoint_dir=checkpoint_dir)

@@ -28,9 +28,10 @@ env:                                # the control switches (shared by the tasks)
 robomimic:                          # per-task env settings (fixed from the demonstrator, see above)
   Lift: {max_steps: 200, event_prob: 1.0, miss_width: 0.03}
   NutAssemblySquare: {max_steps: 250, event_prob: 0.75, features: square,   # policy features: envs/robosuite_features.py
-                      control: absolute, policy: {patch: 1}}   # goal-pose actions, one token per action (docs/robomimic.md)
+                      control: absolute, policy: {patch: 1},   # goal-pose actions, one token per action (docs/robomimic.md)
+                      base: {event_cut: true}}   # the VLA's chunks end at the demonstrations' events (docs/robomimic.md)
   # a task may also set recording: {late_lag: 9, late_prob: 1.0} (late-reaction demonstrations, docs/robomimic.md);
-  # control: delta | absolute (the arms' action space); policy: {...} (overrides of policy: below)
+  # control: delta | absolute (the arms' action space); policy: {...} and base: {...} (overrides of policy: and base:)
 max_envs: 16                        # simulators built at once per stage (~140 MB each)
 
 chunk:
