@@ -286,6 +286,16 @@ def demos_with_events() -> Demonstrations:
     return Demonstrations.from_episodes(eps)
 
 
+def split_after_events(demos: Demonstrations) -> Demonstrations:
+    """The reference: each episode split after every flagged step (the same stored steps, in order)."""
+    segments = []
+    for e in range(demos.num_episodes):
+        ep = demos.episode(e)
+        cuts = [0] + [t + 1 for t in ep["info", "event"].reshape(-1).nonzero().flatten().tolist()] + [ep.shape[0]]
+        segments += [ep[a:b].clone() for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    return Demonstrations.from_episodes(segments)
+
+
 def test_cut_chunks_stop_at_the_next_event_like_a_reference_loop():
     demos = demos_with_events()
     storage = DemoWindowStorage(demos, horizon=H, base=True, cut_key=("info", "event"))
@@ -305,12 +315,7 @@ def test_cut_chunks_stop_at_the_next_event_like_a_reference_loop():
 
 def test_cut_chunks_equal_the_chunks_of_episodes_split_after_their_events():
     demos = demos_with_events()
-    segments = []
-    for e in range(demos.num_episodes):
-        ep = demos.episode(e)
-        cuts = [0] + [t + 1 for t in ep["info", "event"].reshape(-1).nonzero().flatten().tolist()] + [ep.shape[0]]
-        segments += [ep[a:b].clone() for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-    split = Demonstrations.from_episodes(segments)
+    split = split_after_events(demos)
     assert split.num_steps == demos.num_steps and split.num_episodes > demos.num_episodes
     idx = torch.arange(demos.num_steps)  # the same stored steps in the same order: row i is step i in both
     cut = DemoWindowStorage(demos, horizon=H, base=True, cut_key=("info", "event"))
@@ -346,12 +351,7 @@ def test_event_cut_trains_the_base_policy_as_on_episodes_split_after_their_event
     from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
 
     demos = demos_with_events()
-    segments = []
-    for e in range(demos.num_episodes):
-        ep = demos.episode(e)
-        cuts = [0] + [t + 1 for t in ep["info", "event"].reshape(-1).nonzero().flatten().tolist()] + [ep.shape[0]]
-        segments += [ep[a:b].clone() for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-    split = Demonstrations.from_episodes(segments)
+    split = split_after_events(demos)
 
     def fit(d, cut):
         torch.manual_seed(0)
