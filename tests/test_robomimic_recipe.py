@@ -54,6 +54,11 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
     assert results["demonstrations"]["episodes"] == 6 and results["demonstrations"]["mean_length"] <= 150
+    # the per-task base override (robomimic.Lift.base in size=smoke) reached the base policy's stage, and only it
+    (base_stage,) = stages.glob("base_policy-*")
+    assert json.loads((base_stage / "stage.json").read_text())["config"]["cfg"]["event_cut"] is True
+    (rfd_stage,) = stages.glob("student_rfd-*")
+    assert "event_cut" not in json.dumps(json.loads((rfd_stage / "stage.json").read_text())["config"])
     # closed loop: the reported rates are the per-episode outcomes the stages saved
     expected = {("sync", "0", "K1"), ("naive", "10", "K1"), ("naive", "10", "K8"), ("rfd", "10", "K1"),
                 ("rfd", "10", "K8")}
