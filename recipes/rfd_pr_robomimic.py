@@ -39,6 +39,10 @@ from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.versions import library_versions
 
 
+#: Sections of the config a task may override under ``robomimic.<task>`` (e.g. ``demos: {episodes: 128}``).
+TASK_SECTIONS = ("demos", "base")
+
+
 @hydra.main(version_base=None, config_path="config/robomimic", config_name="rfd_pr_robomimic")
 def main(cfg: DictConfig) -> dict:
     start = time.perf_counter()
@@ -72,7 +76,7 @@ def main(cfg: DictConfig) -> dict:
                                   recording=settings.get("recording"), control=settings.get("control", "delta"))
         # Later tasks' simulation stages first: they are the longest (Square), so they start early.
         task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
-        task_cfg = {**plain, "base": {**plain["base"], **settings.get("base", {})}}  # per-task base overrides
+        task_cfg = {**plain, **{k: {**plain[k], **settings[k]} for k in TASK_SECTIONS if k in settings}}
         jobs[name] = (task, task_cfg, submit_job(lanes, stores[name], task, task_cfg,
                                        logger=_logger(root / name, name) if where.main else None,
                                        prefix=f"{name}.", simulation_priority=float(i)))

@@ -53,7 +53,8 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
     # demonstrations: the scripted demonstrator's successful episodes, as recorded by the stage
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
-    assert results["demonstrations"]["episodes"] == 6 and results["demonstrations"]["mean_length"] <= 150
+    # 5: the per-task demos override (robomimic.Lift.demos in size=smoke) over the size's 6
+    assert results["demonstrations"]["episodes"] == 5 and results["demonstrations"]["mean_length"] <= 150
     # the per-task base override (robomimic.Lift.base in size=smoke) reached the base policy's stage, and only it
     (base_stage,) = stages.glob("base_policy-*")
     assert json.loads((base_stage / "stage.json").read_text())["config"]["cfg"]["event_cut"] is True

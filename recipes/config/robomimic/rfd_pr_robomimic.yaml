@@ -31,7 +31,7 @@ robomimic:                          # per-task env settings (fixed from the demo
                       control: absolute, policy: {patch: 1},   # goal-pose actions, one token per action (docs/robomimic.md)
                       base: {event_cut: true}}   # the VLA's chunks end at the demonstrations' events (docs/robomimic.md)
   # a task may also set recording: {late_lag: 9, late_prob: 1.0} (late-reaction demonstrations, docs/robomimic.md);
-  # control: delta | absolute (the arms' action space); policy: {...} and base: {...} (overrides of policy: and base:)
+  # control: delta | absolute (the arms' action space); policy: {...}, demos: {...} and base: {...} (overrides of policy:, demos: and base:)
 max_envs: 16                        # simulators built at once per stage (~140 MB each)
 
 chunk:

@@ -2,8 +2,8 @@
 # Reduced sizes: every kind of stage runs end to end through the real simulator in about three
 # minutes (CI, tests/test_robomimic_recipe.py). The numbers mean nothing at this size.
 tasks: [Lift]
-robomimic:   # Lift's base cuts its chunks at events here, to run a per-task base override through the recipe
-  Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03, base: {event_cut: true}}
+robomimic:   # per-task demos and base overrides here (5 demos, chunks cut at events), to run them through the recipe
+  Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03, demos: {episodes: 5}, base: {event_cut: true}}
 max_envs: 8
 demos: {episodes: 6, num_envs: 4}
 base: {steps: 60, batch_size: 64, lr: 1.0e-3, warmup_steps: 10}
