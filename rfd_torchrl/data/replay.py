@@ -207,7 +207,7 @@ class DemoWindowStorage(TensorStorage):
         if not (isinstance(index, Tensor) and index.dim() == 2 and index.shape[1] == H + 2):
             return super().get(index)
         index = index.contiguous()
-        plus = self._table.index_select(0, index[:, H + 1])  # (e, t, L_e - 1 - t) of o+
+        plus = self._table.index_select(0, index[:, H + 1])  # (e, t, L_e - 1 - t) of o+ (t_e - t with cut_key)
         actions = _gather_rows(self._action, index)  # [B, H + 2, A]
         if self.base:  # d = 0: o- = o+ = o_t
             chunk = actions[:, 1 : H + 1]
