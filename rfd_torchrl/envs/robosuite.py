@@ -45,7 +45,14 @@ __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collectio
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """A RoboMimic task: robosuite env name, robots, low-dim observation keys, episode length."""
+    """A RoboMimic task: robosuite env name, robots, low-dim observation keys, episode length.
+
+    Example:
+        >>> TASKS["TwoArmTransport"].low_dim_keys[:4]
+        ('object-state', 'robot0_eef_pos', 'robot0_eef_quat', 'robot0_gripper_qpos')
+        >>> TaskSpec("Lift", ("Panda",), horizon=200).low_dim_keys[1:]
+        ('robot0_eef_pos', 'robot0_eef_quat', 'robot0_gripper_qpos')
+    """
 
     env_name: str
     robots: tuple[str, ...]

@@ -28,6 +28,14 @@ class TimeSampler:
     """Draws training flow times ``tau`` in ``(0, 1]``; subclasses define the law.
 
     Call it with a shape, a device and an optional ``torch.Generator``.
+
+    Example (a law of one's own: ``tau`` uniform on ``(0, 1]``):
+        >>> class Uniform(TimeSampler):
+        ...     def __call__(self, shape, *, device=None, generator=None):
+        ...         return 1.0 - torch.rand(tuple(shape), device=device, generator=generator)
+        >>> tau = Uniform()((4, 1), generator=torch.Generator().manual_seed(0))
+        >>> tuple(tau.shape), bool(((tau > 0) & (tau <= 1)).all())
+        ((4, 1), True)
     """
 
     def __call__(

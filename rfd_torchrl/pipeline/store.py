@@ -91,12 +91,32 @@ def seeded(seed: int) -> Iterator[None]:
 
 
 class NotCached(LookupError):
-    """Raised by :meth:`StageStore.run` inside :meth:`StageStore.cached_only` for a stage that has not finished."""
+    """Raised by :meth:`StageStore.run` inside :meth:`StageStore.cached_only` for a stage that has not finished.
+
+    Example:
+        >>> import tempfile
+        >>> store = StageStore(tempfile.mkdtemp(), log=lambda msg: None)
+        >>> with store.cached_only():
+        ...     try:
+        ...         store.run("train", {"steps": 10}, lambda path: {})
+        ...     except NotCached:
+        ...         print("not finished yet")
+        not finished yet
+    """
 
 
 @dataclass
 class Stage:
-    """One stage: its folder, settings, upstream keys and (once finished) its summary."""
+    """One stage: its folder, settings, upstream keys and (once finished) its summary.
+
+    Example:
+        >>> import tempfile
+        >>> store = StageStore(tempfile.mkdtemp(), log=lambda msg: None)
+        >>> data = store.run("data", {"n": 3}, lambda path: {"rows": 3})
+        >>> model = store.run("model", {"lr": 0.1}, lambda path: {"loss": 0.5}, deps=[data])
+        >>> model.done, model.summary, model.deps == [data.key], model.seed == int(model.key, 16)
+        (True, {'loss': 0.5}, True, True)
+    """
 
     name: str
     key: str

@@ -29,6 +29,7 @@ robomimic:                          # per-task env settings (fixed from the demo
   Lift: {max_steps: 200, event_prob: 1.0, miss_width: 0.03}
   NutAssemblySquare: {max_steps: 250, event_prob: 0.75, features: square,   # policy features: envs/robosuite_features.py
                       control: absolute, policy: {patch: 1},   # goal-pose actions, one token per action (docs/robomimic.md)
+                      demos: {episodes: 128},  # twice Lift's demonstrations (docs/robomimic.md)
                       base: {event_cut: true}}   # the VLA's chunks end at the demonstrations' events (docs/robomimic.md)
   # a task may also set recording: {late_lag: 9, late_prob: 1.0} (late-reaction demonstrations, docs/robomimic.md);
   # control: delta | absolute (the arms' action space); policy: {...}, demos: {...} and base: {...} (overrides of policy:, demos: and base:)
