@@ -329,6 +329,16 @@ class TrainingReplayBuffer(ReplayBuffer):
     with a bank, ``"teacher"`` (the :class:`TeacherChunkTransform`'s: which bank
     chunk). :meth:`rng_state` / :meth:`set_rng_state` save and restore them for a
     checkpoint (the storage, the demonstrations, is not part of it).
+
+    Example (a restored state gives the same next batch):
+        >>> acts = torch.arange(6.0)[:, None]
+        >>> demos = Demonstrations.from_episodes([TensorDict({"observation": 10 + acts, "action": acts}, [6])])
+        >>> rb = make_training_buffer(demos, horizon=3, delays=DelayDistribution.uniform(2), batch_size=4, seed=0)
+        >>> state = rb.rng_state()
+        >>> first = rb.sample()
+        >>> rb.set_rng_state(state)
+        >>> list(state), bool((rb.sample() == first).all())
+        (['sampler'], True)
     """
 
     @property

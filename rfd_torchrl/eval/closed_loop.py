@@ -47,7 +47,19 @@ SEAM, SEAM_VIOLATION = ("info", "seam"), ("info", "seam_violation")
 
 @dataclass
 class EvalResult:
-    """Summary of :func:`evaluate` (per-episode tensors in ``per_episode``)."""
+    """Summary of :func:`evaluate` (per-episode tensors in ``per_episode``).
+
+    ``success_ci`` is the 95% Wilson interval of ``success_rate``; two methods evaluated
+    with the same ``seed`` share their episodes, so compare their ``per_episode["success"]``
+    pairwise (:func:`~rfd_torchrl.eval.stats.compare_success`).
+
+    Example:
+        >>> r = EvalResult(episodes=2, delay="3", success_rate=0.5, success_ci=(0.09, 0.91), mean_return=1.0,
+        ...                mean_length=40.0, seam_mean=0.1, seam_max=0.2, seam_violation_rate=0.0, event_counts={},
+        ...                unfinished=0, per_episode={"success": torch.tensor([True, False])})
+        >>> r.as_dict()["per_episode"]
+        {'success': [True, False]}
+    """
 
     episodes: int
     delay: str

@@ -44,7 +44,14 @@ STUDENTS = ("ttrtc", "tss", "rfd")
 
 @dataclass
 class JobFutures:
-    """The futures of one job's stages (:meth:`~.lanes.StageFuture.result` gives each :class:`~.store.Stage`)."""
+    """The futures of one job's stages (:meth:`~.lanes.StageFuture.result` gives each :class:`~.store.Stage`).
+
+    :func:`submit_job` returns it; ``closed_loop`` is keyed by :func:`closed_loop_conditions`.
+    Example (the embedded env's run, ``recipes/rfd_pr.py``)::
+
+        futures = submit_job(lanes, store, task, cfg)
+        sync = futures.closed_loop["sync", 0, 1].result().summary["success_rate"]
+    """
 
     demos: StageFuture
     vla: StageFuture

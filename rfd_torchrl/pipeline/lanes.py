@@ -47,7 +47,14 @@ _PENDING, _RUNNING, _DONE = "pending", "running", "done"
 
 @dataclass(eq=False)
 class StageFuture:
-    """A stage submitted to :class:`StageLanes`; :meth:`result` returns what its thunk returns."""
+    """A stage submitted to :class:`StageLanes`; :meth:`result` returns what its thunk returns.
+
+    Example (one lane: the thunk runs at submission):
+        >>> lanes = StageLanes(workers=1, log=lambda msg: None)
+        >>> future = lanes.submit("answer", lambda: 42)
+        >>> future.done, future.result()
+        (True, 42)
+    """
 
     name: str
     thunk: Callable[[], Any]
