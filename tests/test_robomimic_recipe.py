@@ -108,6 +108,9 @@ def test_default_configuration_is_the_issue_protocol():
     # Square: absolute goal poses and one token per action (docs/robomimic.md); Lift as robosuite gives it
     assert cfg.robomimic.NutAssemblySquare.control == "absolute" and cfg.robomimic.NutAssemblySquare.policy.patch == 1
     assert "control" not in cfg.robomimic.Lift and cfg.policy.patch == 5
+    # Square's VLA: 128 demonstrations and chunks cut at events; Lift: the shared 64, uncut
+    assert cfg.robomimic.NutAssemblySquare.demos.episodes == 128 and cfg.robomimic.NutAssemblySquare.base.event_cut
+    assert cfg.demos.episodes == 64 and "demos" not in cfg.robomimic.Lift and "base" not in cfg.robomimic.Lift
 
 
 def test_task_settings_are_checked_and_recorded():
