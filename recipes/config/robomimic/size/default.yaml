@@ -1,5 +1,5 @@
 # @package _global_
-# Sizes of the default run: Lift and Square in 40.3 min measured on this 2-core machine, where a
+# Sizes of the default run: Lift and Square in 52.5 min measured on this 2-core machine, where a
 # robosuite control step costs about 25 ms (docs/robomimic.md, "Results of the default run").
 demos: {episodes: 64, num_envs: 16}
 base: {steps: 3000, batch_size: 256, lr: 1.0e-3, warmup_steps: 200}
