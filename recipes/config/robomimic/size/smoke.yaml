@@ -1,6 +1,6 @@
 # @package _global_
-# Reduced sizes: every kind of stage runs end to end through the real simulator in about three
-# minutes (CI, tests/test_robomimic_recipe.py). The numbers mean nothing at this size.
+# Reduced sizes: every kind of stage runs end to end through the real simulator in 75 s (measured;
+# under three minutes in CI, tests/test_robomimic_recipe.py). The numbers mean nothing at this size.
 tasks: [Lift]
 robomimic:   # per-task demos and base overrides here (5 demos, chunks cut at events), to run them through the recipe
   Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03, demos: {episodes: 5}, base: {event_cut: true}}
