@@ -1,6 +1,6 @@
 # The main job on RoboMimic tasks in robosuite (MuJoCo), low-dimensional observations, CPU.
 #   python recipes/rfd_pr_robomimic.py                       # default run: Lift and Square (52 min measured, 2 cores)
-#   python recipes/rfd_pr_robomimic.py size=smoke            # reduced sizes (CI, ~3 min)
+#   python recipes/rfd_pr_robomimic.py size=smoke            # reduced sizes (CI; 75 s measured)
 #   python recipes/rfd_pr_robomimic.py tasks=[Lift]          # one task
 #   python recipes/rfd_pr_robomimic.py env.events=false      # control: no handoff-time events
 #   python recipes/rfd_pr_robomimic.py env.non_markovian=false   # control: demonstrator without its route latent
