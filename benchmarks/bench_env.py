@@ -16,8 +16,8 @@ import time
 import torch
 from torchrl.envs.utils import step_mdp
 
-from rfd_torchrl.envs.demonstrator import ScriptedDemonstrator
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
+from rfd_torchrl.tasks.embedded.demonstrator import ScriptedDemonstrator
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
 
 
 def step_loop(n: int, steps: int) -> float:

@@ -39,9 +39,9 @@ from rfd_torchrl.objectives import FlowMatchingLoss
 from rfd_torchrl.pipeline.methods import make_actor
 from rfd_torchrl.pipeline.stages import load_demonstrations, stage_demonstrations
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.pipeline.task import embedded_task
-from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
-from rfd_torchrl.utils.training import OptimConfig
+from rfd_torchrl.tasks.embedded import embedded_task
+from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
+from rfd_torchrl.training.loop import OptimConfig
 
 H, S = 50, 10
 POLICY = {"width": 64, "depth": 3, "patch": 5, "time_dim": 16}

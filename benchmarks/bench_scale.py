@@ -3,7 +3,7 @@
 1. **Evaluation** on robosuite Lift: :func:`~rfd_torchrl.eval.closed_loop.evaluate` of a
    fixed chunk policy (:func:`~rfd_torchrl.envs.testing.lift_servo`, ``d = 2``, ``s = 5``)
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
-   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`, shared-memory
+   ``ParallelEnv`` workers (:meth:`~rfd_torchrl.tasks.Task.eval_env`, shared-memory
    buffers; the delay transform inside the workers, the default, and in this process,
    which steps the workers once per control step), rounds interleaved;
    throughput in simulated control steps per second, and a check that all gave the same
@@ -43,7 +43,7 @@ from tensordict import TensorDict
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss
 from rfd_torchrl.utils.distributed import init_distributed, is_main
-from rfd_torchrl.utils.trainer import make_trainer
+from rfd_torchrl.training.trainer import make_trainer
 init_distributed("gloo")
 steps, B = int(sys.argv[1]), int(sys.argv[2])
 torch.manual_seed(0)
@@ -79,7 +79,7 @@ import dataclasses, functools, sys, time, torch
 torch.set_num_threads(1)
 from rfd_torchrl.envs.testing import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
-from rfd_torchrl.pipeline.task import robosuite_task
+from rfd_torchrl.tasks.robomimic import robosuite_task
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 seed = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 mode = sys.argv[6] if len(sys.argv) > 6 else "inside"

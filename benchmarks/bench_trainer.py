@@ -6,8 +6,8 @@
 The same loss, batches, optimiser settings and seed for every candidate; each timed call
 builds a fresh copy of the initial loss module and trains it from scratch:
 
-* ``train``: :func:`rfd_torchrl.utils.training.train`;
-* ``trainer``: :func:`rfd_torchrl.utils.trainer.make_trainer` ``(...).train()``, no checkpoints;
+* ``train``: :func:`rfd_torchrl.training.loop.train`;
+* ``trainer``: :func:`rfd_torchrl.training.trainer.make_trainer` ``(...).train()``, no checkpoints;
 * ``trainer+ckpt``: the same, writing ``--ckpt-saves`` checkpoints per call into a fresh
   directory (``checkpoint_every = ceil(steps / saves)``: far more often than a real run
   would); the cost of one save is printed under the table.
@@ -35,8 +35,8 @@ from torchrl.objectives import LossModule
 
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss
-from rfd_torchrl.utils.trainer import make_trainer
-from rfd_torchrl.utils.training import OptimConfig, train
+from rfd_torchrl.training.trainer import make_trainer
+from rfd_torchrl.training.loop import OptimConfig, train
 from timing import interleaved
 
 CONFIG = OptimConfig(lr=1e-3, warmup_steps=4)

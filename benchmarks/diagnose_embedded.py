@@ -6,7 +6,7 @@
 Trains (or reuses, cached under ``--out``) the base policy with the main job's stage
 functions and default sizes, then measures, synchronously (``d = 0``):
 
-1. closed-loop success and per-event numbers (:mod:`rfd_torchrl.eval.hazards`) for the
+1. closed-loop success and per-event numbers (:mod:`rfd_torchrl.tasks.embedded.diagnostics`) for the
    demonstrator and the VLA, executing ``s = 10`` actions per chunk and replanning every
    step (``s = 1``): blind steps, reaction lag (steps from the hazard's appearance to
    the first command whose ray misses it), hit rate, where hits fall relative to the
@@ -32,15 +32,15 @@ from pathlib import Path
 
 import torch
 
-from rfd_torchrl.envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
-from rfd_torchrl.eval.hazards import (HAZARD, POSITION, chunked_rollout, demonstrator_success, event_table, probe_r2,
+from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, ScriptedDemonstrator
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
+from rfd_torchrl.tasks.embedded.diagnostics import (HAZARD, POSITION, chunked_rollout, demonstrator_success, event_table, probe_r2,
                                      signed_angle, summarize_events)
 from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.modules.sampler import sample_chunks
 from rfd_torchrl.pipeline.stages import load_demonstrations, load_policy, stage_base_policy, stage_demonstrations
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.pipeline.task import embedded_task
+from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.utils.io import atomic_write_json
 
 

@@ -40,7 +40,7 @@ from rfd_torchrl.pipeline.stages import (
     stage_student,
 )
 from rfd_torchrl.pipeline.store import StageStore, derive_seed
-from rfd_torchrl.pipeline.task import embedded_task
+from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.utils.io import atomic_write_json
 
 

@@ -53,9 +53,9 @@ def run_condition(task: str, d: int | None, episodes: int, batch: int, s: int, e
                   seed: int, max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
                   control: str = "delta") -> dict:
     torch.set_num_threads(1)
-    from rfd_torchrl.envs.robosuite import RobosuiteEnv
-    from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
-    from rfd_torchrl.eval.hazards import demonstrator_success
+    from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
+    from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS
+    from rfd_torchrl.tasks.embedded.diagnostics import demonstrator_success
 
     demo_cls, default_event = DEMONSTRATORS[task]
     event = default_event if event_prob is None else (lambda: replace(default_event(), prob=event_prob))

@@ -24,7 +24,7 @@ from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.report import finish_job
 from rfd_torchrl.pipeline.results import load_control_results, variant_name
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.pipeline.task import embedded_task
+from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.utils.distributed import init_distributed
 
 

@@ -6,7 +6,7 @@
     python recipes/rfd_pr_libero.py libero.suites=[libero_goal] closed_loop.episodes=500
 
 The same stages as ``recipes/rfd_pr.py`` (:func:`rfd_torchrl.pipeline.job.submit_job`) on
-:func:`~rfd_torchrl.pipeline.libero_task.libero_task`: the demonstrations are the
+:func:`~rfd_torchrl.tasks.libero.task.libero_task`: the demonstrations are the
 ``LeRobotDataset`` the checkpoint was trained on; the base-policy stage records the
 checkpoint instead of training one; TT-RTC, TSS and RFD fine-tune its action expert; the
 resolver reads its features at ``o+``; alignment, closed loop over the suites' tasks x
@@ -28,7 +28,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from rfd_torchrl.pipeline.job import submit_job
 from rfd_torchrl.pipeline.lanes import StageLanes
-from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task, suite_table
+from rfd_torchrl.tasks.libero.task import check_chunking, libero_task, suite_table
 from rfd_torchrl.pipeline.report import finish_job
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.utils.distributed import init_distributed
@@ -84,7 +84,7 @@ def main(cfg: DictConfig) -> dict:
 
 def _recorded_dataset(store: StageStore, cfg: dict):
     """Stage: a LeRobotDataset of scripted rollouts in LIBERO (the smoke size's stand-in for the hub's data)."""
-    from rfd_torchrl.envs.libero_demos import record_libero_dataset
+    from rfd_torchrl.tasks.libero.demos import record_libero_dataset
 
     lib, rec = cfg["libero"], cfg["dataset"]["record"]
     if len(lib["suites"]) != 1:

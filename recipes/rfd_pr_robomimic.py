@@ -8,7 +8,7 @@
     python recipes/rfd_pr_robomimic.py dataset=path/to/low_dim.hdf5  # a downloaded RoboMimic dataset
 
 The same stages as ``recipes/rfd_pr.py`` (:func:`rfd_torchrl.pipeline.job.submit_job`) on
-:func:`~rfd_torchrl.pipeline.task.robosuite_task`: scripted demonstrations, the built-in
+:func:`~rfd_torchrl.tasks.robomimic.robosuite_task`: scripted demonstrations, the built-in
 flow backbone on the low-dimensional observation as the VLA, students, resolver,
 alignment, closed loop and latency. Every task's stages go to one set of ``workers``
 processes, so the simulation of one task overlaps the other's training. Each task is cached
@@ -31,9 +31,9 @@ from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.report import finish_job
 from rfd_torchrl.pipeline.results import variant_name
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.data.robomimic import read_env_args
-from rfd_torchrl.envs.robosuite import TASKS
-from rfd_torchrl.pipeline.task import robomimic_dataset_task, robosuite_task
+from rfd_torchrl.tasks.robomimic.dataset import read_env_args
+from rfd_torchrl.tasks.robomimic.env import TASKS
+from rfd_torchrl.tasks.robomimic import robomimic_dataset_task, robosuite_task
 from rfd_torchrl.pipeline.tasks_report import write_tasks_report
 from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.versions import library_versions

@@ -29,7 +29,8 @@ from rfd_torchrl.data.toy import mode_of, two_mode_chunks  # noqa: E402
 from rfd_torchrl.models import MixerFlowPolicy  # noqa: E402
 from rfd_torchrl.modules import ChunkSampler  # noqa: E402
 from rfd_torchrl.objectives import FlowMatchingLoss  # noqa: E402
-from rfd_torchrl.utils import OptimConfig, atomic_write_json, train  # noqa: E402
+from rfd_torchrl.training import OptimConfig, train  # noqa: E402
+from rfd_torchrl.utils import atomic_write_json  # noqa: E402
 
 
 @hydra.main(version_base=None, config_path="config", config_name="toy_flow")

@@ -3,7 +3,7 @@
     python -m torch.distributed.run --standalone --nproc_per_node 2 tests/ddp_job.py OUT [KILL_AT]
 
 On every rank: (1) the base policy trained directly with
-:func:`~rfd_torchrl.pipeline.training.fit_base_policy`, its weights saved per rank
+:func:`~rfd_torchrl.training.fit.fit_base_policy`, its weights saved per rank
 (``OUT/direct_rank{r}.pt``); (2) the cached stages of the main job that train or build
 banks (demonstrations, base policy, teacher banks, RFD student, resolver) in
 ``OUT/stages``; rank 1 starts 3 s late (it must still take part in every stage rank 0
@@ -23,9 +23,9 @@ import torch
 from rfd_torchrl.pipeline.stages import (stage_banks, stage_base_policy, stage_demonstrations, stage_resolver,
                                          stage_student, load_demonstrations)
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.pipeline.task import embedded_task
-from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
-from rfd_torchrl.utils import trainer as trainer_module
+from rfd_torchrl.tasks.embedded import embedded_task
+from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
+from rfd_torchrl.training import trainer as trainer_module
 from rfd_torchrl.utils.distributed import init_distributed, world
 from rfd_torchrl.utils.io import atomic_save
 

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform, window_key
-from rfd_torchrl.envs.latency import FixedDelay, RandomDelay, TraceDelay
+from rfd_torchrl.envs.delay_strategies import FixedDelay, RandomDelay, TraceDelay
 from rfd_torchrl.envs.testing import IntegratorEnv
 
 N, A = 4, 2

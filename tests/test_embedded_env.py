@@ -9,9 +9,9 @@ from tensordict import TensorDict
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from rfd_torchrl.envs.demonstrator import DemonstratorConfig, ScriptedDemonstrator
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step
-from rfd_torchrl.eval.hazards import demonstrator_success
+from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, ScriptedDemonstrator
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig, controller_step
+from rfd_torchrl.tasks.embedded.diagnostics import demonstrator_success
 
 
 def _run(env, demo, *, d=None, s=10, horizon=20):
@@ -311,7 +311,7 @@ def test_latent_redrawn_after_reseeding():
 
 
 def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reaction():
-    from rfd_torchrl.envs.demonstrator import LABEL_KEY, LateReactionRecorder
+    from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, LateReactionRecorder
 
     n = 64
     env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=5)

@@ -11,7 +11,7 @@ from rfd_torchrl.data.toy import mode_of, two_mode_chunks
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules import ChunkSampler
 from rfd_torchrl.objectives import FlowMatchingLoss
-from rfd_torchrl.utils import OptimConfig, train
+from rfd_torchrl.training import OptimConfig, train
 
 
 def _policy(**kw):

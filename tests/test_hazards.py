@@ -1,4 +1,4 @@
-"""Tests of the event diagnostics (rfd_torchrl/eval/hazards.py) against hand-built scenarios."""
+"""Tests of the event diagnostics (rfd_torchrl/tasks/embedded/diagnostics.py) against hand-built scenarios."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
-from rfd_torchrl.eval.hazards import (
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
+from rfd_torchrl.tasks.embedded.diagnostics import (
     chunked_rollout,
     event_table,
     probe_r2,

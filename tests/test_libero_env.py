@@ -22,7 +22,7 @@ from torchrl.envs.utils import check_env_specs
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.envs.parallel import sharded_env
-from rfd_torchrl.envs.libero import (LIBERO_SUITES, MASK_KEY, TOKENS_KEY, check_libero_tasks,
+from rfd_torchrl.tasks.libero.env import (LIBERO_SUITES, MASK_KEY, TOKENS_KEY, check_libero_tasks,
                                      libero_env, libero_instruction, libero_schedule, libero_still_action)
 from rfd_torchrl.utils.versions import library_versions
 

@@ -128,7 +128,7 @@ def test_tiny_checkpoint_ships_a_longer_n_action_steps_than_s(smoke_run):
 
 
 def test_bad_input_is_named(tmp_path):
-    from rfd_torchrl.pipeline.libero_task import check_chunking, libero_task
+    from rfd_torchrl.tasks.libero.task import check_chunking, libero_task
     from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_smolvla
 
     with pytest.raises(ValueError, match="s \\+ d = 25 \\+ 30 = 55"):
@@ -151,7 +151,7 @@ def test_bad_input_is_named(tmp_path):
 def test_dataset_whose_features_do_not_match_the_policy_is_rejected(tmp_path):
     from rfd_torchrl.data.lerobot import write_lerobot_dataset
     from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_smolvla
-    from rfd_torchrl.pipeline.libero_task import libero_task
+    from rfd_torchrl.tasks.libero.task import libero_task
 
     path = str(save_smolvla(tmp_path / "ckpt", *tiny_smolvla(tmp_path / "vlm", state_dim=8, action_dim=7)))
     episode = {"observation.state": torch.zeros(3, 9), "action": torch.zeros(3, 7),
@@ -173,7 +173,7 @@ def test_dataset_whose_features_do_not_match_the_policy_is_rejected(tmp_path):
 
 def test_unreachable_hub_names_the_id_and_how_to_download(tmp_path, monkeypatch):
     from rfd_torchrl.data.lerobot import open_lerobot_dataset
-    from rfd_torchrl.pipeline.libero_task import policy_inputs
+    from rfd_torchrl.tasks.libero.task import policy_inputs
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HOME", str(tmp_path / "hf"))  # an empty cache

@@ -94,7 +94,7 @@ def test_validation_quotes_bad_values():
 def test_relative_features_are_the_robot_frame_geometry_and_feed_the_encoder():
     import math
 
-    from rfd_torchrl.envs.embedded import RelativeFeatures
+    from rfd_torchrl.tasks.embedded.env import RelativeFeatures
 
     g = torch.Generator().manual_seed(0)
     obs = torch.rand(64, 7, generator=g) * 2 - 1

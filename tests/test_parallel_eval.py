@@ -19,13 +19,14 @@ from torchrl.envs.utils import check_env_specs
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl import keys
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
-from rfd_torchrl.envs.latency import RandomDelay
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
+from rfd_torchrl.envs.delay_strategies import RandomDelay
 from rfd_torchrl.envs.parallel import sharded_env, worker_count
 from rfd_torchrl.envs.testing import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.methods import make_actor
-from rfd_torchrl.pipeline.task import embedded_task, robosuite_task
+from rfd_torchrl.tasks.embedded import embedded_task
+from rfd_torchrl.tasks.robomimic import robosuite_task
 
 
 def _outcomes(task, actor_factory, *, workers: int, inside: bool = False, **kwargs) -> dict[str, torch.Tensor]:

@@ -54,7 +54,7 @@ def assert_same_batch(a: TensorDict, b: TensorDict) -> None:
 
 
 def fit_student_batches(demos, bank, *, delays, batch_size, seed, weights=None, bank_samples=None):
-    """fit_student's batch function, verbatim (rfd_torchrl/pipeline/training.py)."""
+    """fit_student's batch function, verbatim (rfd_torchrl/training/fit.py)."""
     sampler = HandoffSampler(demos, horizon=H, delays=delays, batch_size=batch_size, seed=seed, weights=weights)
     gen = torch.Generator().manual_seed(seed + 1)
 
@@ -348,7 +348,7 @@ def test_cut_key_errors_name_the_problem():
 
 
 def test_event_cut_trains_the_base_policy_as_on_episodes_split_after_their_events():
-    from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy
+    from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
 
     demos = demos_with_events()
     split = split_after_events(demos)

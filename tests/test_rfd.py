@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from rfd_torchrl import keys
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives.rfd import RFDLoss
-from rfd_torchrl.utils import OptimConfig, train
+from rfd_torchrl.training import OptimConfig, train
 
 
 def _pair(H=8, A=2, obs_dim=3):

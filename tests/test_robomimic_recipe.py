@@ -117,7 +117,7 @@ def test_task_settings_are_checked_and_recorded():
     from rfd_torchrl.pipeline.job import submit_job
     from rfd_torchrl.pipeline.lanes import StageLanes
     from rfd_torchrl.pipeline.store import StageStore
-    from rfd_torchrl.pipeline.task import robosuite_task
+    from rfd_torchrl.tasks.robomimic import robosuite_task
 
     small = {"width": 8, "depth": 1, "patch": 5}
     with pytest.raises(ValueError, match="'ToolHang'"):

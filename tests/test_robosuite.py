@@ -9,11 +9,11 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from rfd_torchrl import keys
-from rfd_torchrl.data.robomimic import env_from_robomimic, load_robomimic, write_robomimic
+from rfd_torchrl.tasks.robomimic.dataset import env_from_robomimic, load_robomimic, write_robomimic
 from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.robosuite import TASKS, RobosuiteEnv, make_robosuite
-from rfd_torchrl.envs.demonstrator import LABEL_KEY
-from rfd_torchrl.envs.robosuite_demos import DisplaceObject, LateReactionRecorder, LiftDemonstrator, SimSnapshot
+from rfd_torchrl.tasks.robomimic.env import TASKS, RobosuiteEnv, make_robosuite
+from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY
+from rfd_torchrl.tasks.robomimic.demonstrators import DisplaceObject, LateReactionRecorder, LiftDemonstrator, SimSnapshot
 from rfd_torchrl.envs.testing import lateral_offset
 from rfd_torchrl.eval import evaluate
 
@@ -72,7 +72,7 @@ def test_reset_observation_holds_the_nut_in_the_gripper_frame():
     filled after them). The env's first observation holds the nut's position in the gripper's frame,
     R_eef^T (p_nut - p_eef), from the same observation's nut and gripper poses (the arm is at rest at a reset; later
     observations carry robosuite's own values, sampled within the control step)."""
-    from rfd_torchrl.envs.robosuite_demos import _rotation
+    from rfd_torchrl.tasks.robomimic.demonstrators import _rotation
 
     env = RobosuiteEnv("NutAssemblySquare", 2, seed=3)
     for o in env.reset()["observation"].numpy().astype(np.float64):
@@ -317,7 +317,7 @@ def test_robomimic_hdf5_round_trip_and_mismatches(tmp_path):
     # the recipe's `dataset=` task: its demonstrations stage loads the file, its env is the file's
     from rfd_torchrl.pipeline.stages import load_demonstrations, stage_demonstrations
     from rfd_torchrl.pipeline.store import StageStore
-    from rfd_torchrl.pipeline.task import robomimic_dataset_task
+    from rfd_torchrl.tasks.robomimic import robomimic_dataset_task
 
     small = {"width": 8, "depth": 1, "patch": 5}
     task = robomimic_dataset_task(str(path), small, horizon=10, max_steps=30)

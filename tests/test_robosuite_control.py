@@ -12,9 +12,9 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.robosuite import RobosuiteEnv
-from rfd_torchrl.envs.robosuite_control import absolute_to_robosuite, delta_to_absolute, rotation_6d, rotation_from_6d
-from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS
+from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
+from rfd_torchrl.tasks.robomimic.control import absolute_to_robosuite, delta_to_absolute, rotation_6d, rotation_from_6d
+from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS
 
 
 def test_check_env_specs_alone_and_under_delay():

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from rfd_torchrl.envs.robosuite import RobosuiteEnv
-from rfd_torchrl.envs.robosuite_demos import DEMONSTRATORS, DisplaceObject, SquareDemonstrator
+from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
+from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS, DisplaceObject, SquareDemonstrator
 from rfd_torchrl.envs.testing import lateral_offset
 
 HANDLE = "SquareNut_handle_site"
@@ -128,7 +128,7 @@ def test_square_features_are_the_simulator_geometry():
     """``SquareFeatures`` on real observations: the grasp point is the point ``grasp_offset`` along the nut's x axis
     as MuJoCo places it (the body frame read from the simulator, not the quaternion in the observation), minus the
     eef site; the nut's offset from the peg is the simulator's peg body; the opening is the finger joints'."""
-    from rfd_torchrl.envs.robosuite_features import SquareFeatures
+    from rfd_torchrl.tasks.robomimic.features import SquareFeatures
 
     env = RobosuiteEnv("NutAssemblySquare", 3, seed=1)
     td = env.reset()

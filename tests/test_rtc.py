@@ -11,7 +11,7 @@ from torchrl.envs import TransformedEnv
 from policies import ConstantFieldPolicy, MixturePolicy, generic_mixer, random_mixer
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.latency import TraceDelay
+from rfd_torchrl.envs.delay_strategies import TraceDelay
 from rfd_torchrl.envs.testing import IntegratorEnv
 from rfd_torchrl.modules import ProposeResolveActor
 from rfd_torchrl.flow import (

@@ -367,7 +367,7 @@ def test_students_fine_tune_the_expert_only_and_read_uint8_frames(parts):
     """
     from rfd_torchrl.data import Demonstrations
     from rfd_torchrl.delays import DelayDistribution
-    from rfd_torchrl.pipeline.training import TrainSettings, fit_student
+    from rfd_torchrl.training.fit import TrainSettings, fit_student
 
     vla = SmolVLAFlowPolicy(*parts, horizon=H, trainable="none", task="open the drawer")
     obs = tiny_observation(vla, 12, seed=3)

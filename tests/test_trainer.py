@@ -1,4 +1,4 @@
-"""``rfd_torchrl.utils.trainer``: TorchRL's Trainer doing exactly ``utils.training.train``, checkpointed and resumable.
+"""``rfd_torchrl.training.trainer``: TorchRL's Trainer doing exactly ``utils.training.train``, checkpointed and resumable.
 
 * same seed, batches and config: the trainer's final weights and history equal ``train``'s
   bit for bit (callable, sampler and replay-buffer sources; FlowMatchingLoss and RFDLoss;
@@ -30,8 +30,8 @@ from rfd_torchrl import keys
 from rfd_torchrl.data import BaseBatchSampler, Demonstrations
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss, RFDLoss
-from rfd_torchrl.utils.trainer import StepTrainer, make_trainer, train_with_trainer
-from rfd_torchrl.utils.training import OptimConfig, make_optimizer, train
+from rfd_torchrl.training.trainer import StepTrainer, make_trainer, train_with_trainer
+from rfd_torchrl.training.loop import OptimConfig, make_optimizer, train
 
 CFG = OptimConfig(lr=1e-2, warmup_steps=3, grad_clip=0.5, final_lr_fraction=0.1)
 STEPS = 20

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from rfd_torchrl.data import Demonstrations, TeacherBank
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.models import MixerFlowPolicy
-from rfd_torchrl.pipeline.training import TrainSettings, fit_base_policy, fit_resolver, fit_student
+from rfd_torchrl.training.fit import TrainSettings, fit_base_policy, fit_resolver, fit_student
 
 SETTINGS = TrainSettings(steps=12, batch_size=8, lr=1e-3, warmup_steps=2, checkpoint_every=4)
 
@@ -43,7 +43,7 @@ def setup(tmp_path_factory):
 
 def _count_draws(monkeypatch, kill_at: int | None = None) -> list[int]:
     """Counts the training batches drawn (through the stages' ``_train``); the ``kill_at``-th raises :class:`_Kill`."""
-    import rfd_torchrl.pipeline.training as training
+    import rfd_torchrl.training.fit as training
 
     real_train, count = training._train, [0]
 

@@ -12,7 +12,7 @@ from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules.proposers import TTRTCProposer
 from rfd_torchrl.objectives import FlowMatchingLoss
 from rfd_torchrl.objectives.ttrtc import TTRTCLoss
-from rfd_torchrl.utils.training import OptimConfig, train
+from rfd_torchrl.training.loop import OptimConfig, train
 
 H, A = 6, 2
 

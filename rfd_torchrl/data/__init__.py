@@ -1,10 +1,10 @@
 """Data: demonstrations (memmap replay buffer), handoff tuples and base-policy batches, teacher banks, toy data."""
-from .demos import EPISODE, STEP, Demonstrations, record_demonstrations
-from .handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer
-from .weights import event_window_weights
-from .replay import DemoWindowStorage, TeacherChunkTransform, TrainingReplayBuffer, make_training_buffer
-from .teacher_bank import TeacherBank, teacher_fingerprint
-from .toy import mode_of, two_mode_chunks
+from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations, record_demonstrations
+from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer
+from rfd_torchrl.data.weights import event_window_weights
+from rfd_torchrl.data.replay import DemoWindowStorage, TeacherChunkTransform, TrainingReplayBuffer, make_training_buffer
+from rfd_torchrl.data.teacher_bank import TeacherBank, teacher_fingerprint
+from rfd_torchrl.data.toy import mode_of, two_mode_chunks
 
 __all__ = [
     "EPISODE",

@@ -30,8 +30,8 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer, Ten
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
-from .. import keys
-from ..utils.io import atomic_save, atomic_write_json
+from rfd_torchrl import keys
+from rfd_torchrl.utils.io import atomic_save, atomic_write_json
 
 __all__ = ["EPISODE", "STEP", "Demonstrations", "record_demonstrations"]
 

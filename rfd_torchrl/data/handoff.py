@@ -44,10 +44,10 @@ from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.envs.transforms import Transform
 
-from .. import keys
-from ..delays import DelayDistribution
-from ..utils.checks import check_int
-from .demos import EPISODE, STEP, Demonstrations
+from rfd_torchrl import keys
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations
 
 __all__ = ["HandoffIndexSampler", "HandoffWindowTransform", "HandoffSampler", "BaseBatchSampler",
            "make_handoff_buffer"]

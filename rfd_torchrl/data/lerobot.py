@@ -19,8 +19,8 @@ from typing import Callable, Mapping, Sequence
 import torch
 from tensordict import TensorDict
 
-from .. import keys
-from .demos import EPISODE, STEP, Demonstrations, _make_buffer
+from rfd_torchrl import keys
+from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations, _make_buffer
 
 __all__ = ["write_lerobot_dataset", "load_lerobot_demos", "open_lerobot_dataset", "check_features"]
 

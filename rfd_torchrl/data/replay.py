@@ -49,12 +49,12 @@ from torch import Tensor
 from torchrl.data import ReplayBuffer, TensorStorage
 from torchrl.envs.transforms import Compose, Transform
 
-from .. import keys
-from ..delays import DelayDistribution
-from ..utils.checks import check_int
-from .demos import EPISODE, STEP, Demonstrations
-from .handoff import HandoffIndexSampler, _make_generator
-from .teacher_bank import TeacherBank
+from rfd_torchrl import keys
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations
+from rfd_torchrl.data.handoff import HandoffIndexSampler, _make_generator
+from rfd_torchrl.data.teacher_bank import TeacherBank
 
 __all__ = ["DemoWindowStorage", "TeacherChunkTransform", "TrainingReplayBuffer", "make_training_buffer"]
 

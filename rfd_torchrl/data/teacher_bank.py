@@ -21,10 +21,10 @@ from tensordict import MemoryMappedTensor
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from ..models.interface import FlowPolicy
-from ..modules.sampler import sample_chunks
-from ..utils.distributed import barrier, world
-from ..utils.io import atomic_write_json
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.sampler import sample_chunks
+from rfd_torchrl.utils.distributed import barrier, world
+from rfd_torchrl.utils.io import atomic_write_json
 
 __all__ = ["TeacherBank", "teacher_fingerprint"]
 

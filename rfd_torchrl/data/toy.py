@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict
 
-from .. import keys
+from rfd_torchrl import keys
 
 __all__ = ["two_mode_chunks", "mode_of"]
 

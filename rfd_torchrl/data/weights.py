@@ -6,8 +6,8 @@ from tensordict import TensorDict  # noqa: F401  (doctest)
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from ..utils.checks import check_int
-from .demos import Demonstrations
+from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.data.demos import Demonstrations
 
 __all__ = ["event_window_weights"]
 def event_window_weights(demos: Demonstrations, key: NestedKey, *, window: int, boost: float) -> Tensor:

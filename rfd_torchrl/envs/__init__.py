@@ -1,9 +1,10 @@
-"""Envs: the delay transform and its latency strategies, the embedded benchmark env, a test env."""
-from .delay import AGGREGATIONS, EXECUTED_STEPS, DelayTransform, default_aggregation, window_key
-from .demonstrator import DemonstratorConfig, ScriptedDemonstrator
-from .embedded import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig
-from .latency import DelayStrategy, FixedDelay, RandomDelay, TraceDelay
-from .testing import IntegratorEnv
+"""Generic env pieces every tier shares: the delay transform, delay strategies, parallel sharding.
+
+Benchmark envs live in :mod:`rfd_torchrl.tasks` (one package per tier).
+"""
+from rfd_torchrl.envs.delay import AGGREGATIONS, EXECUTED_STEPS, DelayTransform, default_aggregation, window_key
+from rfd_torchrl.envs.delay_strategies import DelayStrategy, FixedDelay, RandomDelay, TraceDelay
+from rfd_torchrl.envs.testing import IntegratorEnv
 
 __all__ = [
     "DelayTransform",
@@ -15,10 +16,5 @@ __all__ = [
     "FixedDelay",
     "RandomDelay",
     "TraceDelay",
-    "EmbeddedEnv",
-    "EmbeddedEnvConfig",
-    "OBS_DIM",
-    "ScriptedDemonstrator",
-    "DemonstratorConfig",
     "IntegratorEnv",
 ]

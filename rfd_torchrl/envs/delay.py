@@ -45,7 +45,7 @@ from torchrl.data import Binary, Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from rfd_torchrl import keys
-from rfd_torchrl.envs.latency import DelayStrategy, FixedDelay
+from rfd_torchrl.envs.delay_strategies import DelayStrategy, FixedDelay
 
 __all__ = ["DelayTransform", "default_aggregation", "window_key", "EXECUTED_STEPS", "AGGREGATIONS"]
 
@@ -99,8 +99,8 @@ class DelayTransform(Transform):
     """Turns a control-rate env into the handoff-level env of method.md's execution timeline.
 
     Args:
-        delay: a :class:`~rfd_torchrl.envs.latency.DelayStrategy`, or an int for
-            :class:`~rfd_torchrl.envs.latency.FixedDelay` (``0`` = synchronous).
+        delay: a :class:`~rfd_torchrl.envs.delay_strategies.DelayStrategy`, or an int for
+            :class:`~rfd_torchrl.envs.delay_strategies.FixedDelay` (``0`` = synchronous).
 
     Keyword Args:
         s: control steps per handoff (execution horizon), ``>= 1``.

@@ -11,14 +11,14 @@ flattens the workers' ``[W, N / W]``), so :class:`~rfd_torchrl.envs.delay.DelayT
 as with one process.
 
 Pairing: the library's envs draw each episode from ``(seed, global env index, episode
-number)`` (:class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`,
-:meth:`~rfd_torchrl.envs.robosuite.RobosuiteEnv.episode_seed`), and every worker is
+number)`` (:class:`~rfd_torchrl.tasks.embedded.env.EmbeddedEnv`,
+:meth:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv.episode_seed`), and every worker is
 seeded with the *same* seed (TorchRL's ``ParallelEnv.set_seed`` would give each worker
 its own seed: :class:`SameSeedParallelEnv` does not), so the episodes, and the outcomes
 of a policy, are the same with 1, 2 or 4 workers.
 
 Example:
-    >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+    >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
     >>> env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=0, first_index=first_index), 4,
     ...                   workers=2)
     >>> tuple(env.batch_size), env.reset()["observation"].shape
@@ -36,7 +36,7 @@ from torchrl.data import Categorical
 from torchrl.envs import EnvBase, ParallelEnv, TransformedEnv
 from torchrl.envs.transforms import BatchSizeTransform, Transform
 
-from ..utils.checks import check_int
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["SameSeedParallelEnv", "FlattenWorkers", "EntryStepMask", "sharded_env", "worker_count"]
 
@@ -165,7 +165,7 @@ def sharded_env(make_slice: Callable[..., EnvBase], num_envs: int, *, workers: i
 
     Example:
         >>> from rfd_torchrl.envs.delay import DelayTransform
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = sharded_env(lambda n, first_index: EmbeddedEnv(num_envs=n, seed=0, first_index=first_index), 4,
         ...                   workers=2, slice_transform=lambda first, total: DelayTransform(
         ...                       1, s=2, H=4, shard=(first, total)))
@@ -233,7 +233,7 @@ class EntryStepMask(Transform):
     from the env's users again.
 
     Example:
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = TransformedEnv(EmbeddedEnv(num_envs=3, seed=0), EntryStepMask())
         >>> env.full_state_spec["_step"].shape, env.full_state_spec["_step"].dtype
         (torch.Size([3]), torch.bool)

@@ -218,7 +218,7 @@ def lift_servo(td: TensorDictBase, horizon: int = 10) -> TensorDictBase:
         >>> td["vla_action", "chunk"].shape
         torch.Size([2, 4, 7])
     """
-    from .. import keys
+    from rfd_torchrl import keys
 
     obs = td["observation"]
     rel = obs[:, 7:10]  # object-state: cube position, quaternion, cube - eef

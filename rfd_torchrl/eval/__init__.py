@@ -7,7 +7,7 @@
 * :mod:`.stats`: every interval and paired test (Wilson, mean CIs, McNemar, Newcombe,
   Bonett-Price, paired bootstrap).
 """
-from .alignment import (
+from rfd_torchrl.eval.alignment import (
     HANDOFF_KEYS,
     VLAPlanActor,
     demonstration_states,
@@ -15,9 +15,9 @@ from .alignment import (
     summarize_support,
     support_alignment,
 )
-from .closed_loop import DelayedRollout, EvalResult, evaluate
-from .latency import LatencyStats, host_read, measure_latency
-from .stats import (
+from rfd_torchrl.eval.closed_loop import DelayedRollout, EvalResult, evaluate
+from rfd_torchrl.eval.latency import LatencyStats, host_read, measure_latency
+from rfd_torchrl.eval.stats import (
     Interval,
     McNemarResult,
     SuccessComparison,

@@ -27,16 +27,16 @@ from torch import Tensor
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
-from .. import keys
-from ..data.demos import Demonstrations
-from ..data.handoff import HandoffSampler
-from ..delays import DelayDistribution
-from ..flow import behind_prefix
-from ..metrics import SUPPORT_METRICS, executed_segments, support_precision_recall
-from ..models.interface import FlowPolicy
-from ..modules.proposers import Proposer, SynchronousProposer
-from .closed_loop import DelayedRollout
-from .stats import mean_confidence_interval
+from rfd_torchrl import keys
+from rfd_torchrl.data.demos import Demonstrations
+from rfd_torchrl.data.handoff import HandoffSampler
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.flow import behind_prefix
+from rfd_torchrl.metrics import SUPPORT_METRICS, executed_segments, support_precision_recall
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.proposers import Proposer, SynchronousProposer
+from rfd_torchrl.eval.closed_loop import DelayedRollout
+from rfd_torchrl.eval.stats import mean_confidence_interval
 
 __all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment", "summarize_support"]
 

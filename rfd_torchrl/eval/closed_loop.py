@@ -36,7 +36,7 @@ from tqdm.auto import tqdm
 
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
-from rfd_torchrl.envs.latency import DelayStrategy
+from rfd_torchrl.envs.delay_strategies import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.utils.checks import check_int
 
@@ -100,7 +100,7 @@ class DelayedRollout:
     Args:
         env: a control-rate env with ``batch_size [num_envs]``, or a factory
             ``num_envs -> env``. A factory that takes a ``slice_transform`` keyword
-            (:meth:`~rfd_torchrl.pipeline.task.Task.eval_env`, e.g.
+            (:meth:`~rfd_torchrl.tasks.Task.eval_env`, e.g.
             ``functools.partial(task.eval_env, seed=seed)``) gets the delay transform
             that way and returns the env with it inside: with
             :func:`~rfd_torchrl.envs.parallel.sharded_env` each worker then runs the ``s``
@@ -111,7 +111,7 @@ class DelayedRollout:
     Keyword Args:
         num_envs: ``E``.
         delay, s, H: passed to the :class:`DelayTransform` (a constant ``d`` or a
-            :class:`~rfd_torchrl.envs.latency.DelayStrategy`).
+            :class:`~rfd_torchrl.envs.delay_strategies.DelayStrategy`).
         seed: seeds the env and the transform's delay generator.
         transform_kwargs: extra :class:`DelayTransform` keyword arguments.
         reset_finished: ``True`` (default): the collector resets an env whose episode
@@ -257,7 +257,7 @@ def live_only(actor: Callable[[TensorDictBase], TensorDictBase], live: Callable[
     ``freeze=True`` also writes the mask as TorchRL's partial-step entry ``"_step"``, so
     the next ``env.step`` leaves the other rows alone: the
     :class:`~rfd_torchrl.envs.delay.DelayTransform` executes no action there, and envs that
-    honour ``"_step"`` (:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`) do not simulate
+    honour ``"_step"`` (:class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv`) do not simulate
     them, which is where a simulator's time goes once most episodes of a batch have ended.
 
     Example:

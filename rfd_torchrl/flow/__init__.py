@@ -6,12 +6,12 @@ RTC's guided sampling (:mod:`.guidance`) and PAINT's inversion and repainting
 (:mod:`.repaint`); the proposer modules in :mod:`rfd_torchrl.modules.proposers` are thin
 wrappers around them.
 """
-from .guidance import RTC_SCHEDULES, rtc_guidance_weight, rtc_guided_velocity, rtc_prefix_weights, rtc_sample
-from .path import expand_time, interpolate, predicted_endpoint, velocity_target
-from .repaint import paint_sample
-from .prefix import behind_prefix, segment_at, shift_right
-from .solver import VelocityFn, align_prefix, euler_integrate, euler_invert, time_grid
-from .times import (
+from rfd_torchrl.flow.guidance import RTC_SCHEDULES, rtc_guidance_weight, rtc_guided_velocity, rtc_prefix_weights, rtc_sample
+from rfd_torchrl.flow.path import expand_time, interpolate, predicted_endpoint, velocity_target
+from rfd_torchrl.flow.repaint import paint_sample
+from rfd_torchrl.flow.prefix import behind_prefix, segment_at, shift_right
+from rfd_torchrl.flow.solver import VelocityFn, align_prefix, euler_integrate, euler_invert, time_grid
+from rfd_torchrl.flow.times import (
     BetaTime,
     TimeSampler,
     UniformTime,

@@ -25,9 +25,9 @@ import math
 import torch
 from torch import Tensor
 
-from .path import predicted_endpoint
-from .solver import VelocityFn, time_grid
-from .times import as_delay
+from rfd_torchrl.flow.path import predicted_endpoint
+from rfd_torchrl.flow.solver import VelocityFn, time_grid
+from rfd_torchrl.flow.times import as_delay
 
 __all__ = ["RTC_SCHEDULES", "rtc_prefix_weights", "rtc_guidance_weight", "rtc_guided_velocity", "rtc_sample"]
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .solver import align_prefix
-from .times import prefix_mask
+from rfd_torchrl.flow.solver import align_prefix
+from rfd_torchrl.flow.times import prefix_mask
 
 __all__ = ["shift_right", "behind_prefix", "segment_at"]
 

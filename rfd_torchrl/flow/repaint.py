@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .solver import VelocityFn, euler_integrate, euler_invert
+from rfd_torchrl.flow.solver import VelocityFn, euler_integrate, euler_invert
 
 __all__ = ["paint_sample"]
 

@@ -3,7 +3,7 @@
 Intervals and tests over states or episodes live in :mod:`rfd_torchrl.eval.stats`; this
 package imports nothing from :mod:`rfd_torchrl.eval`.
 """
-from .support import (
+from rfd_torchrl.metrics.support import (
     SUPPORT_METRICS,
     executed_segments,
     knn_radii,

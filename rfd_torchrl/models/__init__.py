@@ -2,10 +2,10 @@
 
 :class:`SmolVLAFlowPolicy` imports LeRobot only when one is built.
 """
-from .interface import FlowPolicy, expand_context
-from .layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
-from .mixer import MixerBlock, MixerFlowPolicy
-from .smolvla import SmolVLAFlowPolicy
+from rfd_torchrl.models.interface import FlowPolicy, expand_context
+from rfd_torchrl.models.layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
+from rfd_torchrl.models.mixer import MixerBlock, MixerFlowPolicy
+from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
 
 __all__ = [
     "FlowPolicy",

@@ -13,8 +13,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from .interface import FlowPolicy
-from .layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.models.layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
 
 __all__ = ["MixerBlock", "MixerFlowPolicy"]
 
@@ -68,7 +68,7 @@ class MixerFlowPolicy(FlowPolicy):
         obs_hidden: hidden size of the observation encoder.
         obs_features: an optional module computed on the observation before the
             encoder's standardisation and MLP (a fixed, parameter-free feature map such
-            as :class:`~rfd_torchrl.envs.embedded.RelativeFeatures`, the same for the VLA
+            as :class:`~rfd_torchrl.tasks.embedded.env.RelativeFeatures`, the same for the VLA
             and every student copied from it); it must have an ``out_dim`` attribute.
         patch: consecutive positions grouped into one token (``H % patch == 0``).
             ``1`` is one token per action; larger patches divide the cost of every

@@ -52,7 +52,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from .interface import FlowPolicy
+from rfd_torchrl.models.interface import FlowPolicy
 
 __all__ = ["SmolVLAFlowPolicy", "TRAINABLE", "load_tokenizer"]
 

@@ -4,9 +4,9 @@ The pure samplers the proposers wrap (RTC's guidance, PAINT's repainting) live i
 :mod:`rfd_torchrl.flow`. Every module here configures its keys the same way: a frozen
 keys dataclass passed as ``tensor_keys=`` or renamed with ``set_keys`` (:class:`KeyedModule`).
 """
-from .keyed import KeyedModule
-from .propose_resolve import ActorKeys, ProposeResolveActor, TakeProposal, select_proposals
-from .proposers import (
+from rfd_torchrl.modules.keyed import KeyedModule
+from rfd_torchrl.modules.propose_resolve import ActorKeys, ProposeResolveActor, TakeProposal, select_proposals
+from rfd_torchrl.modules.proposers import (
     Conditioning,
     NaiveAsyncProposer,
     PAINTProposer,
@@ -18,8 +18,8 @@ from .proposers import (
     SynchronousProposer,
     TTRTCProposer,
 )
-from .resolver import GaussianHead, Resolver, ResolverKeys, gaussian_log_density, standardized_distance
-from .sampler import ChunkSampler, ChunkSamplerKeys, sample_chunks
+from rfd_torchrl.modules.resolver import GaussianHead, Resolver, ResolverKeys, gaussian_log_density, standardized_distance
+from rfd_torchrl.modules.sampler import ChunkSampler, ChunkSamplerKeys, sample_chunks
 
 __all__ = [
     "ChunkSampler",

@@ -21,10 +21,10 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..flow import segment_at
-from .keyed import KeyedModule
-from .resolver import Resolver, gaussian_log_density
+from rfd_torchrl import keys
+from rfd_torchrl.flow import segment_at
+from rfd_torchrl.modules.keyed import KeyedModule
+from rfd_torchrl.modules.resolver import Resolver, gaussian_log_density
 
 __all__ = ["ActorKeys", "ProposeResolveActor", "TakeProposal", "select_proposals"]
 

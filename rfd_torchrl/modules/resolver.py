@@ -18,10 +18,10 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
-from .. import keys
-from ..models.interface import FlowPolicy
-from ..models.layers import ObservationEncoder
-from .keyed import KeyedModule
+from rfd_torchrl import keys
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.models.layers import ObservationEncoder
+from rfd_torchrl.modules.keyed import KeyedModule
 
 __all__ = ["GaussianHead", "Resolver", "ResolverKeys", "gaussian_log_density", "standardized_distance"]
 

@@ -14,10 +14,10 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..flow import euler_integrate, time_grid
-from ..models.interface import FlowPolicy
-from .keyed import KeyedModule
+from rfd_torchrl import keys
+from rfd_torchrl.flow import euler_integrate, time_grid
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.keyed import KeyedModule
 
 __all__ = ["sample_chunks", "ChunkSampler", "ChunkSamplerKeys"]
 

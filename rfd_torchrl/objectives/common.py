@@ -14,7 +14,7 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 
-from ..models.interface import FlowPolicy
+from rfd_torchrl.models.interface import FlowPolicy
 
 __all__ = ["KeyedLoss", "normalized_chunk", "find_handoff_entry"]
 

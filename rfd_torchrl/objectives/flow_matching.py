@@ -19,11 +19,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..flow import TimeSampler, interpolate, make_time_sampler, velocity_target
-from ..models.interface import FlowPolicy
-from ..utils.distributed import mean_denominator
-from .common import KeyedLoss, find_handoff_entry, normalized_chunk
+from rfd_torchrl import keys
+from rfd_torchrl.flow import TimeSampler, interpolate, make_time_sampler, velocity_target
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.utils.distributed import mean_denominator
+from rfd_torchrl.objectives.common import KeyedLoss, find_handoff_entry, normalized_chunk
 
 __all__ = ["FlowMatchingLoss", "masked_mean", "draw_noise_and_time"]
 

@@ -15,9 +15,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..modules.resolver import Resolver, gaussian_log_density
-from .common import KeyedLoss
+from rfd_torchrl import keys
+from rfd_torchrl.modules.resolver import Resolver, gaussian_log_density
+from rfd_torchrl.objectives.common import KeyedLoss
 
 __all__ = ["ResolverLoss", "segment_moments", "resolver_nll"]
 

@@ -22,12 +22,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
-from ..models.interface import FlowPolicy
-from ..modules.sampler import sample_chunks
-from .common import KeyedLoss, normalized_chunk
-from .flow_matching import draw_noise_and_time, masked_mean
+from rfd_torchrl import keys
+from rfd_torchrl.flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.sampler import sample_chunks
+from rfd_torchrl.objectives.common import KeyedLoss, normalized_chunk
+from rfd_torchrl.objectives.flow_matching import draw_noise_and_time, masked_mean
 
 __all__ = ["RFDLoss", "freeze", "check_compatible"]
 

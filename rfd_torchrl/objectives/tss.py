@@ -17,10 +17,10 @@ from dataclasses import dataclass
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from .. import keys
-from ..flow import behind_prefix, shift_right
-from .common import normalized_chunk
-from .ttrtc import TTRTCLoss
+from rfd_torchrl import keys
+from rfd_torchrl.flow import behind_prefix, shift_right
+from rfd_torchrl.objectives.common import normalized_chunk
+from rfd_torchrl.objectives.ttrtc import TTRTCLoss
 
 __all__ = ["TeacherSampleLoss"]
 

@@ -22,12 +22,12 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from .. import keys
-from ..delays import DelayDistribution
-from ..flow import TimeSampler, interpolate, per_position_time, prefix_mask, velocity_target
-from ..models.interface import FlowPolicy
-from .common import normalized_chunk
-from .flow_matching import FlowMatchingLoss, masked_mean
+from rfd_torchrl import keys
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.flow import TimeSampler, interpolate, per_position_time, prefix_mask, velocity_target
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.objectives.common import normalized_chunk
+from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss, masked_mean
 
 __all__ = ["TTRTCLoss"]
 

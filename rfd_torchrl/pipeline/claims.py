@@ -51,8 +51,8 @@ from rfd_torchrl.eval.stats import (
 )
 from rfd_torchrl.metrics.support import SUPPORT_METRICS
 
-from .methods import METHODS
-from .schema import SPLITS, VARIANTS, ClosedLoopRecord, Results, method_label, ordered_methods
+from rfd_torchrl.pipeline.methods import METHODS
+from rfd_torchrl.pipeline.schema import SPLITS, VARIANTS, ClosedLoopRecord, Results, method_label, ordered_methods
 
 __all__ = [
     "LEVEL", "INTERVAL", "REPRODUCED", "NOT_REPRODUCED", "NOT_MEASURED",

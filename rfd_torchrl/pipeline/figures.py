@@ -26,7 +26,7 @@ from matplotlib.figure import Figure
 
 from rfd_torchrl.utils.io import _atomic  # temp file, fsync, usual permissions, rename
 
-from .schema import ClosedLoopRecord, ReportArrays, Results, method_label, ordered_methods
+from rfd_torchrl.pipeline.schema import ClosedLoopRecord, ReportArrays, Results, method_label, ordered_methods
 
 __all__ = ["METHOD_COLORS", "FigureSpec", "FIGURES", "plot_success_vs_delay", "plot_ablation",
            "plot_precision_recall_hist", "plot_handoff_pca"]

@@ -21,8 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
-from .lanes import StageFuture, StageLanes
-from .stages import (
+from rfd_torchrl.pipeline.lanes import StageFuture, StageLanes
+from rfd_torchrl.pipeline.stages import (
     load_policy,
     load_resolver,
     stage_alignment,
@@ -34,8 +34,8 @@ from .stages import (
     stage_resolver,
     stage_student,
 )
-from .store import StageStore
-from .task import Task
+from rfd_torchrl.pipeline.store import StageStore
+from rfd_torchrl.tasks.base import Task
 
 __all__ = ["JobFutures", "submit_job", "closed_loop_conditions"]
 
@@ -114,7 +114,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
 
     Example:
         >>> import tempfile
-        >>> from rfd_torchrl.pipeline.task import embedded_task
+        >>> from rfd_torchrl.tasks.embedded import embedded_task
         >>> from rfd_torchrl.pipeline.lanes import StageLanes
         >>> cfg = {"seed": 0, "progress": False, "chunk": {"H": 10, "s": 5, "N": 2}, "sampling": {},
         ...        "demos": {"episodes": 4, "num_envs": 4}, "base": {"steps": 2, "batch_size": 8},

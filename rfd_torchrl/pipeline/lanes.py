@@ -245,7 +245,7 @@ class StageLanes:
         """Whether ``fut``'s stages are all finished: then its value is taken here, without a worker."""
         if self.store is None or fut.probed:
             return False
-        from .store import NotCached
+        from rfd_torchrl.pipeline.store import NotCached
 
         fut.probed = True  # an unfinished stage only finishes by running: probe once
         try:

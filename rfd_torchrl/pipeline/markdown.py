@@ -15,8 +15,8 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.stats import compare_success
 
-from .claims import NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
-from .schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
+from rfd_torchrl.pipeline.claims import NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
+from rfd_torchrl.pipeline.schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
 __all__ = ["render_markdown", "table", "format_state", "format_record", "CONTROL_COMMANDS"]
 

@@ -21,8 +21,8 @@ from typing import Mapping
 
 import torch
 
-from ..models.interface import FlowPolicy
-from ..modules import (
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules import (
     NaiveAsyncProposer,
     PAINTProposer,
     ProposeResolveActor,

@@ -15,10 +15,10 @@ from typing import Any, Mapping
 
 from rfd_torchrl.utils.io import atomic_write_json, atomic_write_text
 
-from .claims import evaluate_claims
-from .figures import FIGURES
-from .markdown import render_markdown
-from .schema import ReportArrays, Results
+from rfd_torchrl.pipeline.claims import evaluate_claims
+from rfd_torchrl.pipeline.figures import FIGURES
+from rfd_torchrl.pipeline.markdown import render_markdown
+from rfd_torchrl.pipeline.schema import ReportArrays, Results
 
 __all__ = ["write_report", "finish_job"]
 
@@ -79,7 +79,7 @@ def finish_job(out_dir: str | os.PathLike, outputs: Mapping[str, Any], *, cfg: d
         results, report = finish_job(out_dir, job.results(), cfg=cfg, variant="default", store=store,
                                      lanes=lanes, start=start)
     """
-    from .results import assemble_results
+    from rfd_torchrl.pipeline.results import assemble_results
 
     peak_mb = max(store.peak_memory_mb() or 0.0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   lanes.peak_rss_mb)

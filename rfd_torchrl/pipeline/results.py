@@ -13,9 +13,9 @@ from typing import Mapping
 
 import torch
 
-from ..utils.versions import library_versions
-from .schema import VARIANTS, ReportArrays, Results, SchemaError
-from .store import Stage, StageStore
+from rfd_torchrl.utils.versions import library_versions
+from rfd_torchrl.pipeline.schema import VARIANTS, ReportArrays, Results, SchemaError
+from rfd_torchrl.pipeline.store import Stage, StageStore
 
 __all__ = ["figure_state", "variant_name", "assemble_results", "load_control_results", "VARIANTS"]
 

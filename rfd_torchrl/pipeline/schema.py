@@ -28,7 +28,7 @@ import numpy as np
 
 from rfd_torchrl.metrics.support import SUPPORT_METRICS
 
-from .methods import METHODS
+from rfd_torchrl.pipeline.methods import METHODS
 
 __all__ = [
     "SchemaError",

@@ -32,21 +32,21 @@ from typing import Mapping, Sequence
 import torch
 from tensordict import TensorDict
 
-from .. import keys
-from ..data.demos import Demonstrations, record_demonstrations
-from ..data.teacher_bank import TeacherBank
-from ..delays import DelayDistribution
-from ..eval.alignment import demonstration_states, rollout_states, summarize_support, support_alignment
-from ..eval.closed_loop import evaluate
-from ..eval.latency import measure_latency
-from ..models.interface import FlowPolicy
-from ..modules import Resolver
-from ..utils.distributed import is_main, world
-from ..utils.io import atomic_save
-from .methods import make_actor, make_proposer
-from .store import Stage, StageStore, derive_seed
-from .task import Task
-from .training import TrainSettings, fit_base_policy, fit_resolver, fit_student
+from rfd_torchrl import keys
+from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
+from rfd_torchrl.data.teacher_bank import TeacherBank
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.eval.alignment import demonstration_states, rollout_states, summarize_support, support_alignment
+from rfd_torchrl.eval.closed_loop import evaluate
+from rfd_torchrl.eval.latency import measure_latency
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules import Resolver
+from rfd_torchrl.utils.distributed import is_main, world
+from rfd_torchrl.utils.io import atomic_save
+from rfd_torchrl.pipeline.methods import make_actor, make_proposer
+from rfd_torchrl.pipeline.store import Stage, StageStore, derive_seed
+from rfd_torchrl.tasks.base import Task
+from rfd_torchrl.training.fit import TrainSettings, fit_base_policy, fit_resolver, fit_student
 
 __all__ = [
     "stage_demonstrations", "load_demonstrations",

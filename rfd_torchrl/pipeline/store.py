@@ -29,8 +29,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
-from ..utils.distributed import barrier, rank0_value, world
-from ..utils.io import atomic_write_json
+from rfd_torchrl.utils.distributed import barrier, rank0_value, world
+from rfd_torchrl.utils.io import atomic_write_json
 
 __all__ = ["Stage", "StageStore", "NotCached", "derive_seed", "seeded", "CACHE_VERSION"]
 

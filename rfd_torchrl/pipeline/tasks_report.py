@@ -13,8 +13,8 @@ from typing import Mapping
 
 from rfd_torchrl.utils.io import atomic_write_text
 
-from .markdown import table
-from .schema import Results, method_label, ordered_methods
+from rfd_torchrl.pipeline.markdown import table
+from rfd_torchrl.pipeline.schema import Results, method_label, ordered_methods
 
 __all__ = ["write_tasks_report"]
 

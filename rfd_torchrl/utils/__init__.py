@@ -1,7 +1,4 @@
-"""Small utilities: atomic writes, the plain training loop and its TorchRL-trainer equivalent."""
-from .io import atomic_save, atomic_write_json, atomic_write_text
-from .trainer import make_trainer, train_with_trainer
-from .training import OptimConfig, train
+"""Small utilities: atomic writes, integer checks, library versions, process groups."""
+from rfd_torchrl.utils.io import atomic_save, atomic_write_json, atomic_write_text
 
-__all__ = ["atomic_save", "atomic_write_json", "atomic_write_text", "OptimConfig", "train", "make_trainer",
-           "train_with_trainer"]
+__all__ = ["atomic_save", "atomic_write_json", "atomic_write_text"]

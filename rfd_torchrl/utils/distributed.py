@@ -1,6 +1,6 @@
 """Data-parallel training under ``torchrun``: process group, DDP forward boundary, batch shards, one writer.
 
-The library's trainers (:func:`~rfd_torchrl.utils.trainer.make_trainer`, hence every
+The library's trainers (:func:`~rfd_torchrl.training.trainer.make_trainer`, hence every
 training stage: base policy, students, resolver) become DDP trainers when a
 ``torch.distributed`` process group of more than one rank is initialised
 (:func:`init_distributed` does it from ``torchrun``'s environment). Their scheme:
@@ -197,7 +197,7 @@ def presample_flow_randomness(loss_module: nn.Module, batch: TensorDictBase) -> 
         >>> td[loss.tensor_keys.noise].shape, td[loss.tensor_keys.flow_time].shape
         (torch.Size([3, 4, 2]), torch.Size([3]))
     """
-    from ..objectives.flow_matching import draw_noise_and_time
+    from rfd_torchrl.objectives.flow_matching import draw_noise_and_time
 
     sampler, tkeys = getattr(loss_module, "time_sampler", None), getattr(loss_module, "tensor_keys", None)
     if sampler is None or not hasattr(tkeys, "noise") or not hasattr(tkeys, "flow_time"):

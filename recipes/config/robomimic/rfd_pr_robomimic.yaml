@@ -27,7 +27,7 @@ env:                                # the control switches (shared by the tasks)
 
 robomimic:                          # per-task env settings (fixed from the demonstrator, see above)
   Lift: {max_steps: 200, event_prob: 1.0, miss_width: 0.03}
-  NutAssemblySquare: {max_steps: 250, event_prob: 0.75, features: square,   # policy features: envs/robosuite_features.py
+  NutAssemblySquare: {max_steps: 250, event_prob: 0.75, features: square,   # policy features: tasks/robomimic/features.py
                       control: absolute, policy: {patch: 1},   # goal-pose actions, one token per action (docs/robomimic.md)
                       demos: {episodes: 128},  # twice Lift's demonstrations (docs/robomimic.md)
                       base: {event_cut: true}}   # the VLA's chunks end at the demonstrations' events (docs/robomimic.md)

@@ -15,11 +15,11 @@ module                      proposers               what they sample
 A new method (for example bidirectional decoding) is a new file here: a subclass of
 :class:`Proposer` that declares what it ``reads`` and implements ``_propose``.
 """
-from .base import Conditioning, Proposer, ProposerKeys
-from .paint import PAINTProposer
-from .prefix_clamp import RFDProposer, TTRTCProposer
-from .reference import NaiveAsyncProposer, SynchronousProposer
-from .rtc import RTCConfig, RTCProposer
+from rfd_torchrl.modules.proposers.base import Conditioning, Proposer, ProposerKeys
+from rfd_torchrl.modules.proposers.paint import PAINTProposer
+from rfd_torchrl.modules.proposers.prefix_clamp import RFDProposer, TTRTCProposer
+from rfd_torchrl.modules.proposers.reference import NaiveAsyncProposer, SynchronousProposer
+from rfd_torchrl.modules.proposers.rtc import RTCConfig, RTCProposer
 
 __all__ = [
     "Conditioning",

@@ -25,10 +25,10 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 
-from ... import keys
-from ...flow import align_prefix, as_delay, prefix_mask, time_grid
-from ...models.interface import FlowPolicy
-from ..keyed import KeyedModule
+from rfd_torchrl import keys
+from rfd_torchrl.flow import align_prefix, as_delay, prefix_mask, time_grid
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.keyed import KeyedModule
 
 __all__ = ["ProposerKeys", "Conditioning", "Proposer", "positive_int"]
 

@@ -1,8 +1,8 @@
 """PAINT (inversion and repainting of the frozen VLA) as a proposer; the sampler is :func:`~rfd_torchrl.flow.paint_sample`."""
 from __future__ import annotations
 
-from ...flow import paint_sample
-from .base import Proposer
+from rfd_torchrl.flow import paint_sample
+from rfd_torchrl.modules.proposers.base import Proposer
 
 __all__ = ["PAINTProposer"]
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import torch
 
-from ..sampler import sample_chunks
-from .base import Proposer
+from rfd_torchrl.modules.sampler import sample_chunks
+from rfd_torchrl.modules.proposers.base import Proposer
 
 __all__ = ["TTRTCProposer", "RFDProposer"]
 

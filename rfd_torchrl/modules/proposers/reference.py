@@ -7,9 +7,9 @@ differ only in the observation they read (method.md, "Execution timeline" and
 """
 from __future__ import annotations
 
-from ... import keys
-from ..sampler import sample_chunks
-from .base import Proposer, ProposerKeys
+from rfd_torchrl import keys
+from rfd_torchrl.modules.sampler import sample_chunks
+from rfd_torchrl.modules.proposers.base import Proposer, ProposerKeys
 
 __all__ = ["SynchronousProposer", "NaiveAsyncProposer"]
 

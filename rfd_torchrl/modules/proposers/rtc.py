@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from ...flow import RTC_SCHEDULES, rtc_prefix_weights, rtc_sample
-from .base import Proposer
+from rfd_torchrl.flow import RTC_SCHEDULES, rtc_prefix_weights, rtc_sample
+from rfd_torchrl.modules.proposers.base import Proposer
 
 __all__ = ["RTCConfig", "RTCProposer"]
 

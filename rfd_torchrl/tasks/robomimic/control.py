@@ -30,7 +30,7 @@ import numpy as np
 __all__ = ["CONTROLS", "DELTA_OUTPUT", "ARM_ACTION_DIM", "check_control", "controller_config", "action_bounds", "rotation_6d",
            "rotation_from_6d", "absolute_to_robosuite", "delta_to_absolute"]
 
-#: The action spaces of :class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`.
+#: The action spaces of :class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv`.
 CONTROLS = ("delta", "absolute")
 #: What one unit of a delta command moves the goal by (robosuite's default OSC_POSE ``output_max``).
 DELTA_OUTPUT = np.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5])
@@ -158,7 +158,7 @@ def delta_to_absolute(sim, delta: np.ndarray) -> np.ndarray:
     command will be executed from.
 
     Example:
-        >>> from rfd_torchrl.envs.robosuite import make_robosuite
+        >>> from rfd_torchrl.tasks.robomimic.env import make_robosuite
         >>> sim = make_robosuite("Lift"); _ = sim.reset()
         >>> a = delta_to_absolute(sim, np.zeros(7))   # hold still: the current pose
         >>> a.shape, bool(np.cross(a[3:6], a[6:9])[2] < -0.9)   # its z axis points down

@@ -38,7 +38,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from .robosuite_control import absolute_to_robosuite, action_bounds, check_control, controller_config
+from rfd_torchrl.tasks.robomimic.control import absolute_to_robosuite, action_bounds, check_control, controller_config
 
 __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
 
@@ -122,8 +122,8 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
     is built, e.g. Lift's cube size (2.0-2.2 cm half-width, drawn per episode otherwise),
     so it changes the initial-state distribution.
     ``control``: the arms' action space, ``"delta"`` (robosuite's default) or ``"absolute"``
-    (:mod:`~rfd_torchrl.envs.robosuite_control`; robosuite then reads its own absolute
-    poses: step it with :func:`~rfd_torchrl.envs.robosuite_control.absolute_to_robosuite`).
+    (:mod:`~rfd_torchrl.tasks.robomimic.control`; robosuite then reads its own absolute
+    poses: step it with :func:`~rfd_torchrl.tasks.robomimic.control.absolute_to_robosuite`).
     ``kwargs`` go to ``robosuite.make`` (e.g. ``env_configuration`` for Transport).
 
     Example:
@@ -213,7 +213,7 @@ class RobosuiteEnv(EnvBase):
         horizon: episode length (default the task's).
         terminate_on_success: end the episode at success (RoboMimic's evaluation).
         events: optional factory of per-env event models (e.g.
-            :class:`~rfd_torchrl.envs.robosuite_demos.DisplaceObject`): ``reset(rng)`` at each
+            :class:`~rfd_torchrl.tasks.robomimic.demonstrators.DisplaceObject`): ``reset(rng)`` at each
             reset, then ``event(sim_env, rng) -> bool`` before every step; it may perturb the
             scene and says whether it did (``("info", "event")``). ``rng`` is seeded by the
             episode's seed.
@@ -222,7 +222,7 @@ class RobosuiteEnv(EnvBase):
         control: the arms' action space: ``"delta"`` (robosuite's default: pose changes,
             ``[-1, 1]`` for 5 cm and 0.5 rad; 7 entries per arm) or ``"absolute"`` (goal poses in
             the robot's base frame, the rotation in 6D; 10 entries per arm:
-            :mod:`~rfd_torchrl.envs.robosuite_control`).
+            :mod:`~rfd_torchrl.tasks.robomimic.control`).
         seed: seeds the episode seeds (:meth:`episode_seed`).
         first_index: the global index of this batch's first env (a slice of a larger
             batch in another process, :func:`~rfd_torchrl.envs.parallel.sharded_env`).

@@ -1,7 +1,7 @@
 """The batch source of the library's TorchRL trainer: draws each step's batch and checkpoints its randomness.
 
-:class:`BatchSourceHook` is :class:`~rfd_torchrl.utils.trainer.StepTrainer`'s
-``process_optim_batch`` hook (re-exported by :mod:`rfd_torchrl.utils.trainer`).
+:class:`BatchSourceHook` is :class:`~rfd_torchrl.training.trainer.StepTrainer`'s
+``process_optim_batch`` hook (re-exported by :mod:`rfd_torchrl.training.trainer`).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from tensordict import TensorDict, TensorDictBase  # noqa: F401  (doctest namesp
 from torchrl.data import ReplayBuffer
 from torchrl.trainers import ReplayBufferTrainer, Trainer, TrainerHookBase
 
-from .checks import check_int
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["BatchSourceHook"]
 
@@ -42,7 +42,7 @@ class BatchSourceHook(TrainerHookBase):
     ``source`` is one of:
 
     * a callable ``batches(step) -> TensorDict`` (``step`` counts from 0, as in
-      :func:`~rfd_torchrl.utils.training.train`);
+      :func:`~rfd_torchrl.training.loop.train`);
     * a TorchRL :class:`~torchrl.data.ReplayBuffer`, sampled through TorchRL's
       :meth:`ReplayBufferTrainer.sample <torchrl.trainers.ReplayBufferTrainer.sample>`
       (``batch_size`` or the buffer's own);

@@ -1,6 +1,6 @@
 """A minimal training loop for any TorchRL ``LossModule``: AdamW, warm-up + cosine, clipping.
 
-The library's stages train with TorchRL's trainer (:func:`rfd_torchrl.utils.trainer.make_trainer`),
+The library's stages train with TorchRL's trainer (:func:`rfd_torchrl.training.trainer.make_trainer`),
 which reproduces this loop bit for bit and adds checkpoints; :func:`train` stays as the
 reference it is tested against and for users' own loops. Its settings are
 an :class:`OptimConfig`: the defaults suit the embedded backbone (measured, see

@@ -1,6 +1,6 @@
 """TorchRL checkpoints made durable: staged files flushed to disk before they are published.
 
-Used by :func:`rfd_torchrl.utils.trainer.make_trainer`; split from it because it is about
+Used by :func:`rfd_torchrl.training.trainer.make_trainer`; split from it because it is about
 files, not training.
 """
 from __future__ import annotations

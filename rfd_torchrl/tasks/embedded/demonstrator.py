@@ -1,4 +1,4 @@
-"""The scripted demonstrator of :class:`~rfd_torchrl.envs.embedded.EmbeddedEnv`.
+"""The scripted demonstrator of :class:`~rfd_torchrl.tasks.embedded.env.EmbeddedEnv`.
 
 It commands a velocity toward the goal, rotated by a *route curvature* ``c * theta``
 that it keeps, hidden, for the whole episode (``c in {-1, +1}`` drawn at the episode's
@@ -29,7 +29,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
+from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
 
 __all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY", "check_late_reaction"]
 
@@ -110,7 +110,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         seed: seed of its generator (latents and noise).
 
     Example:
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = EmbeddedEnv(num_envs=4, seed=0)
         >>> demo = ScriptedDemonstrator(env, seed=0)
         >>> traj = env.rollout(20, policy=demo, break_when_any_done=False)
@@ -286,7 +286,7 @@ class LateReactionRecorder(TensorDictModuleBase):
         seed: seed of the lag draws.
 
     Example:
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = EmbeddedEnv(num_envs=8, seed=0)
         >>> rec = LateReactionRecorder(ScriptedDemonstrator(env, seed=0), max_lag=9, prob=1.0, seed=0)
         >>> traj = env.rollout(60, policy=rec, break_when_any_done=False)

@@ -1,9 +1,9 @@
 """The library's training loop on TorchRL's own :class:`~torchrl.trainers.Trainer`, with checkpoints and resume.
 
 :func:`make_trainer` builds a :class:`StepTrainer` (a thin :class:`torchrl.trainers.Trainer`
-subclass) that does exactly what :func:`rfd_torchrl.utils.training.train` does, step for
+subclass) that does exactly what :func:`rfd_torchrl.training.loop.train` does, step for
 step and bit for bit on CPU: AdamW and the warm-up / cosine ``LambdaLR`` of
-:func:`~rfd_torchrl.utils.training.make_optimizer`, the sum of the ``loss_*`` entries,
+:func:`~rfd_torchrl.training.loop.make_optimizer`, the sum of the ``loss_*`` entries,
 gradient-norm clipping, the same history rows and logger scalars, the same callback
 steps. On top, it checkpoints with TorchRL's unified checkpointing
 (:class:`torchrl.checkpoint.Checkpoint` in a :class:`torchrl.checkpoint.CheckpointRotation`
@@ -41,7 +41,7 @@ How it sits on TorchRL 0.15's Trainer:
   steps and at the end, restored with ``Trainer.load_from_file`` (newest checkpoint of
   the directory; global RNG last). ``Checkpoint.save`` writes into a hidden staging
   directory and publishes it with ``os.replace``, so a killed run leaves either a whole
-  checkpoint or none; the staged files are ``fsync``-ed before (:class:`~rfd_torchrl.utils.checkpointing.DurableCheckpoint`,
+  checkpoint or none; the staged files are ``fsync``-ed before (:class:`~rfd_torchrl.training.checkpointing.DurableCheckpoint`,
   as :mod:`rfd_torchrl.utils.io` does), and stale staging directories of killed saves
   are removed at the next start.
 """
@@ -61,11 +61,11 @@ from torchrl.checkpoint import Checkpoint, CheckpointRotation
 from torchrl.trainers import LRSchedulerHook, OptimizationStepper, Trainer, TrainerHookBase
 from tqdm.auto import tqdm
 
-from .batch_source import BatchSourceHook
-from .checkpointing import CHECKPOINT_PREFIX, DurableCheckpoint, remove_stale_staging
-from .checks import check_int
-from .distributed import all_reduce_mean, global_masked_means, presample_flow_randomness, shard, wrap_ddp, world
-from .training import OptimConfig, make_optimizer
+from rfd_torchrl.training.batch_source import BatchSourceHook
+from rfd_torchrl.training.checkpointing import CHECKPOINT_PREFIX, DurableCheckpoint, remove_stale_staging
+from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.distributed import all_reduce_mean, global_masked_means, presample_flow_randomness, shard, wrap_ddp, world
+from rfd_torchrl.training.loop import OptimConfig, make_optimizer
 
 __all__ = ["StepTrainer", "StepClock", "BatchSourceHook", "LossSumStepper", "make_trainer", "train_with_trainer"]
 
@@ -124,7 +124,7 @@ class StepClock:
 class LossSumStepper(OptimizationStepper):
     """One update: the sum of the ``loss_*`` entries, backward, gradient-norm clipping, ``optimizer.step()``.
 
-    The update of :func:`~rfd_torchrl.utils.training.train` on ``trainer.optimizer``,
+    The update of :func:`~rfd_torchrl.training.loop.train` on ``trainer.optimizer``,
     clipping to ``trainer.clip_norm`` (``None``: no clipping). Returns the loss module's
     output, detached, without extra entries and without a host sync (unlike
     :class:`~torchrl.trainers.DefaultOptimizationStepper`, which adds ``grad_norm``).
@@ -266,7 +266,7 @@ class StepTrainer(Trainer):
     Built by :func:`make_trainer` (use that). Adds to TorchRL's Trainer: :meth:`train`
     resumes from the newest checkpoint of ``checkpoint_dir`` (when there is one and
     ``resume``), puts the loss module in training mode, runs TorchRL's loop and returns
-    the history rows (then eval mode, as :func:`~rfd_torchrl.utils.training.train`);
+    the history rows (then eval mode, as :func:`~rfd_torchrl.training.loop.train`);
     ``stop_after`` requests a clean stop (TorchRL's :meth:`request_stop`, which writes a
     checkpoint) once that many steps are done; :attr:`step` is the number of updates done.
 
@@ -378,7 +378,7 @@ def make_trainer(
 ) -> StepTrainer:
     """A TorchRL trainer that minimises the sum of the ``loss_*`` entries of ``loss_module`` for ``steps`` steps.
 
-    Same optimisation as :func:`~rfd_torchrl.utils.training.train` (``config``: AdamW,
+    Same optimisation as :func:`~rfd_torchrl.training.loop.train` (``config``: AdamW,
     warm-up + cosine ``LambdaLR`` over ``steps``, clipping to ``config.grad_clip``); same
     ``desc``, ``log_every``, ``logger``, ``progress``, ``callback`` / ``callback_every``
     semantics; :meth:`StepTrainer.train` returns the same history. ``batches``: a
@@ -484,7 +484,7 @@ def make_trainer(
 
 
 def train_with_trainer(loss_module, batches, **kwargs) -> list[dict[str, float]]:
-    """Drop-in replacement of :func:`~rfd_torchrl.utils.training.train` on TorchRL's Trainer; returns the history.
+    """Drop-in replacement of :func:`~rfd_torchrl.training.loop.train` on TorchRL's Trainer; returns the history.
 
     ``make_trainer(loss_module, batches, **kwargs).train()``: ``kwargs`` are
     :func:`make_trainer`'s (``train``'s ``steps``, ``config``, ``desc``, ``log_every``,

@@ -8,7 +8,7 @@ and RFD students start from a copy of it and train on handoff tuples with delays
 per example; the resolver regresses the moments of ``M`` VLA samples at ``o+``.
 
 Every stage trains with TorchRL's :class:`~torchrl.trainers.Trainer`
-(:func:`~rfd_torchrl.utils.trainer.train_with_trainer`) from a TorchRL replay buffer
+(:func:`~rfd_torchrl.training.trainer.train_with_trainer`) from a TorchRL replay buffer
 (:func:`~rfd_torchrl.data.replay.make_training_buffer`: base batches, handoff tuples,
 teacher chunks from the bank at ``o+``). With ``checkpoint_dir`` the trainer checkpoints
 every ``settings.checkpoint_every`` steps (weights, optimiser, schedule, RNG and the
@@ -22,17 +22,17 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
-from .. import keys
-from ..data.demos import Demonstrations
-from ..data.replay import make_training_buffer
-from ..data.weights import event_window_weights
-from ..data.teacher_bank import TeacherBank
-from ..delays import DelayDistribution
-from ..models.interface import FlowPolicy
-from ..modules.resolver import Resolver
-from ..objectives import FlowMatchingLoss, ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss, segment_moments
-from ..utils.trainer import train_with_trainer
-from ..utils.training import OptimConfig
+from rfd_torchrl import keys
+from rfd_torchrl.data.demos import Demonstrations
+from rfd_torchrl.data.replay import make_training_buffer
+from rfd_torchrl.data.weights import event_window_weights
+from rfd_torchrl.data.teacher_bank import TeacherBank
+from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.modules.resolver import Resolver
+from rfd_torchrl.objectives import FlowMatchingLoss, ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss, segment_moments
+from rfd_torchrl.training.trainer import train_with_trainer
+from rfd_torchrl.training.loop import OptimConfig
 
 __all__ = ["TrainSettings", "set_normalization", "fit_base_policy", "fit_student", "fit_resolver", "STUDENT_KINDS"]
 
@@ -44,10 +44,10 @@ STUDENT_KINDS = ("ttrtc", "tss", "rfd")
 class TrainSettings:
     """Steps, batch size and optimiser of one training stage.
 
-    The optimiser fields are :class:`~rfd_torchrl.utils.training.OptimConfig`'s (AdamW
+    The optimiser fields are :class:`~rfd_torchrl.training.loop.OptimConfig`'s (AdamW
     (0.9, 0.95), warm-up, cosine decay to ``final_lr_fraction * lr``); the defaults are
     the embedded backbone's, compared with the paper's SmolVLA settings in
-    :class:`~rfd_torchrl.utils.training.OptimConfig` (``benchmarks/bench_optim.py``).
+    :class:`~rfd_torchrl.training.loop.OptimConfig` (``benchmarks/bench_optim.py``).
     ``event_window`` / ``event_boost``: the steps within ``event_window`` after an event
     are drawn ``1 + event_boost`` times as often
     (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
@@ -55,7 +55,7 @@ class TrainSettings:
     ``event_cut`` (base policy): its chunks end at the demonstrations' events, so that no
     chunk ``a_{t:t+H}`` holds a reaction to an event ``o_t`` does not show
     (:class:`~rfd_torchrl.data.replay.DemoWindowStorage`'s ``cut_key``; ``docs/robomimic.md``).
-    ``fused``: PyTorch's fused AdamW (:class:`~rfd_torchrl.utils.training.OptimConfig`).
+    ``fused``: PyTorch's fused AdamW (:class:`~rfd_torchrl.training.loop.OptimConfig`).
     ``checkpoint_every``: steps between the trainer's checkpoints (when a stage gives a
     ``checkpoint_dir``; one save costs about 0.25 s here).
 
@@ -80,7 +80,7 @@ class TrainSettings:
 
     @property
     def optim(self) -> OptimConfig:
-        """The stage's :class:`~rfd_torchrl.utils.training.OptimConfig`."""
+        """The stage's :class:`~rfd_torchrl.training.loop.OptimConfig`."""
         return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay,
                            grad_clip=self.grad_clip, final_lr_fraction=self.final_lr_fraction, fused=self.fused)
 
@@ -130,7 +130,7 @@ def fit_base_policy(
 
     Batches: :func:`~rfd_torchrl.data.replay.make_training_buffer` with ``delays=None``
     (``o_t`` drawn with the event-window weights of ``settings``); training:
-    :func:`~rfd_torchrl.utils.trainer.train_with_trainer`, checkpointed into
+    :func:`~rfd_torchrl.training.trainer.train_with_trainer`, checkpointed into
     ``checkpoint_dir`` when given (and resumed from it).
 
     Example:
@@ -296,7 +296,7 @@ class _BestHead:
         self.val_nll, self.step, self.state = float("inf"), 0, None
 
     def __call__(self, step: int) -> None:
-        from ..objectives.resolver import resolver_nll
+        from rfd_torchrl.objectives.resolver import resolver_nll
 
         with torch.no_grad():
             mu, log_sigma = self.resolver.head(self.features)

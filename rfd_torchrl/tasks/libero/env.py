@@ -55,7 +55,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, LiberoEnv
 
-from ..utils.checks import check_int
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["LIBERO_SUITES", "LIBERO_FEATURES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
            "libero_schedule", "libero_env", "suites_env", "libero_state", "quat2axisangle", "libero_still_action",
@@ -516,7 +516,7 @@ class LiberoBatchEnv(EnvBase):
         return self._stack(reward=True)
 
     def close(self, *, raise_if_closed: bool = True):
-        from .robosuite import one_collection
+        from rfd_torchrl.tasks.robomimic.env import one_collection
 
         with one_collection():  # LIBERO's simulators are robosuite's: one garbage collection for all
             for env in getattr(self, "envs", []):

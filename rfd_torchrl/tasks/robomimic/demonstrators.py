@@ -15,7 +15,7 @@ for the control experiments (as in the embedded env, ``docs/robomimic.md``):
 :meth:`ScriptedDemonstrator.plan` gives the next actions the demonstrator would take if
 nothing new happened, by running it in the real simulator from the current state and
 restoring the state afterwards, so stale plans (chunked execution at delay ``d``,
-:func:`~rfd_torchrl.eval.hazards.demonstrator_success`) are exact.
+:func:`~rfd_torchrl.tasks.embedded.diagnostics.demonstrator_success`) are exact.
 """
 from __future__ import annotations
 
@@ -26,8 +26,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from .demonstrator import LABEL_KEY, check_late_reaction
-from .robosuite_control import delta_to_absolute
+from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, check_late_reaction
+from rfd_torchrl.tasks.robomimic.control import delta_to_absolute
 
 __all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
            "LateReactionRecorder", "DEMONSTRATORS"]
@@ -44,7 +44,7 @@ class SimSnapshot:
     env before the plan (MuJoCo itself is deterministic).
 
     Example:
-        >>> from rfd_torchrl.envs.robosuite import make_robosuite
+        >>> from rfd_torchrl.tasks.robomimic.env import make_robosuite
         >>> env = make_robosuite("Lift"); o = env.reset()
         >>> snap = SimSnapshot(env)
         >>> _ = env.step(np.ones(7)); snap.restore()
@@ -86,7 +86,7 @@ class DisplaceObject:
     ``bounds`` around the table centre).
 
     Example:
-        >>> from rfd_torchrl.envs.robosuite import make_robosuite
+        >>> from rfd_torchrl.tasks.robomimic.env import make_robosuite
         >>> env = make_robosuite("Lift"); _ = env.reset()
         >>> ev = DisplaceObject(body="cube_main", joint="cube_joint0", prob=1.0, trigger_distance=10.0, max_height=10.0,
         ...                     max_delay=0)
@@ -263,7 +263,7 @@ class LiftDemonstrator(ScriptedDemonstrator):
     plans stay valid under chunked execution.
 
     Example:
-        >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
+        >>> from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
         >>> env = RobosuiteEnv("Lift", 2, seed=0)
         >>> demo = LiftDemonstrator(env)
         >>> td = env.rollout(120, demo, break_when_any_done=False, break_when_all_done=True)
@@ -350,7 +350,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
       on nothing within 11 steps: a missed grasp (``RobosuiteEnv(miss_fails=True)``) at delay ``d = 10``.
 
     Example:
-        >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
+        >>> from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
         >>> env = RobosuiteEnv("NutAssemblySquare", 1, seed=0)
         >>> demo = SquareDemonstrator(env)
         >>> td = env.reset()
@@ -461,7 +461,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
 class LateReactionRecorder(TensorDictModuleBase):
     """Records a robosuite demonstrator's labels along trajectories that react late to events (DART-style coverage).
 
-    The robosuite counterpart of :class:`rfd_torchrl.envs.demonstrator.LateReactionRecorder`.
+    The robosuite counterpart of :class:`rfd_torchrl.tasks.embedded.demonstrator.LateReactionRecorder`.
     A chunking policy sees an event only at its next chunk boundary, up to ``s - 1`` steps
     after it: meanwhile it follows the plan it made for the object where it was, and then it
     acts from states the synchronous demonstrator never visits (the gripper lower and nearer
@@ -470,7 +470,7 @@ class LateReactionRecorder(TensorDictModuleBase):
     that stale route: the demonstrator's action for the observation with the object put back
     at its pose before the event (``demo.object_pose``), while it writes the demonstrator's
     own reaction at every visited state as the label
-    :data:`~rfd_torchrl.envs.demonstrator.LABEL_KEY`. Recording the labels
+    :data:`~rfd_torchrl.tasks.embedded.demonstrator.LABEL_KEY`. Recording the labels
     (``record_demonstrations(..., action_key=LABEL_KEY)``) trains policies to recover from
     late reactions; the executed ``"action"`` is what moved the robot. Outside those steps
     both are equal. Both draw the demonstrator's noise.
@@ -480,8 +480,8 @@ class LateReactionRecorder(TensorDictModuleBase):
     embedded env's recorder.
 
     Example:
-        >>> from rfd_torchrl.envs.demonstrator import LABEL_KEY
-        >>> from rfd_torchrl.envs.robosuite import RobosuiteEnv
+        >>> from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY
+        >>> from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
         >>> env = RobosuiteEnv("Lift", 1, seed=0, events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0",
         ...                                                              prob=1.0))
         >>> rec = LateReactionRecorder(LiftDemonstrator(env), max_lag=9, prob=1.0, seed=0)

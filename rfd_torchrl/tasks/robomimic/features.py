@@ -3,7 +3,7 @@
 A feature map is a parameter-free function of the observation that the policy's encoder
 reads instead of the raw vector (:class:`~rfd_torchrl.models.MixerFlowPolicy`'s
 ``obs_features``), like the embedded env's
-:class:`~rfd_torchrl.envs.embedded.RelativeFeatures`. It adds what the raw vector holds
+:class:`~rfd_torchrl.tasks.embedded.env.RelativeFeatures`. It adds what the raw vector holds
 only through a rotation: where the part to grasp is relative to the gripper, and the
 angle between them. Every policy of a task (the VLA, its students, the resolver's
 features) reads the same map, so none sees more than the observation.
@@ -13,8 +13,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from .robosuite import TASKS
-from .robosuite_demos import SquareDemonstrator
+from rfd_torchrl.tasks.robomimic.env import TASKS
+from rfd_torchrl.tasks.robomimic.demonstrators import SquareDemonstrator
 
 __all__ = ["SquareFeatures", "FEATURES", "make_features"]
 
@@ -32,7 +32,7 @@ class SquareFeatures(nn.Module):
     ``[*B, 23] -> [*B, 33]``: the observation (RoboMimic's low-dim keys: object state, eef
     position, eef quaternion, finger joints), then the handle's grasp point minus the eef
     position (3; the point ``grasp_offset`` along the nut's x axis, where
-    :class:`~rfd_torchrl.envs.robosuite_demos.SquareDemonstrator` grasps), the cosine and
+    :class:`~rfd_torchrl.tasks.robomimic.demonstrators.SquareDemonstrator` grasps), the cosine and
     sine of twice the nut's yaw relative to the gripper's (2; the fingers are symmetric
     under a half turn), the cosine and sine of the nut's yaw (2), the nut's horizontal
     offset from the peg (2) and the finger opening (1).

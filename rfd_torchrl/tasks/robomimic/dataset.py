@@ -11,7 +11,7 @@ The layout users download (robomimic's ``*.hdf5``, e.g. ``lift/ph/low_dim_v15.hd
 :func:`load_robomimic` concatenates the chosen observation keys (in the env's order) into
 ``"observation"``, keeps the actions, and memory-maps everything when given a storage
 directory. :func:`env_from_robomimic` builds the matching
-:class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv` from ``env_args`` and
+:class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv` from ``env_args`` and
 :func:`check_robomimic_env` verifies that the dataset's keys and sizes are the env's,
 naming the first mismatch (robomimic's ``object`` is robosuite's ``object-state``).
 """
@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from .demos import Demonstrations
+from rfd_torchrl.data.demos import Demonstrations
 
 __all__ = ["read_env_args", "load_robomimic", "env_from_robomimic", "check_robomimic_env", "write_robomimic",
            "ENV_KEY_OF"]
@@ -85,7 +85,7 @@ def _dataset_obs_sizes(path) -> dict[str, int]:
 def check_robomimic_env(path: str | os.PathLike, env, obs_keys: Sequence[str]) -> None:
     """Raises ``KeyError``/``ValueError`` naming the first dataset key missing from, or sized unlike, ``env``.
 
-    ``env`` is a :class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv`; ``obs_keys`` are the
+    ``env`` is a :class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv`; ``obs_keys`` are the
     dataset's keys to use.
     """
     sizes = _dataset_obs_sizes(path)
@@ -119,12 +119,12 @@ def _absolute_controller(config: dict) -> str:
 
 
 def env_from_robomimic(path: str | os.PathLike, num_envs: int = 1, *, obs_keys: Sequence[str] | None = None, **kwargs):
-    """The :class:`~rfd_torchrl.envs.robosuite.RobosuiteEnv` a RoboMimic file was recorded in, checked against it.
+    """The :class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv` a RoboMimic file was recorded in, checked against it.
 
     ``obs_keys`` (dataset names; default RoboMimic's low-dim keys of the task) fix the
     env's observation order; ``kwargs`` go to the env.
     """
-    from ..envs.robosuite import TASKS, RobosuiteEnv
+    from rfd_torchrl.tasks.robomimic.env import TASKS, RobosuiteEnv
 
     args = read_env_args(path)
     name = args.get("env_name")
@@ -163,7 +163,7 @@ def load_robomimic(path: str | os.PathLike, *, obs_keys: Sequence[str] | None = 
         >>> demos.num_episodes, tuple(demos.data["observation"].shape)
         (2, (8, 19))
     """
-    from ..envs.robosuite import TASKS
+    from rfd_torchrl.tasks.robomimic.env import TASKS
 
     args = read_env_args(path)
     name = args.get("env_name")

@@ -4,7 +4,7 @@ These are the measurements behind ``docs/embedded_env.md`` ("Why the learned VLA
 failed"): they explain a closed-loop success rate by what happens between a hazard's
 appearance and the policy's first avoiding command. They work on any env whose
 observation and ``("info", "event" | "failure")`` entries are those of
-:class:`~rfd_torchrl.envs.embedded.EmbeddedEnv` (position at ``obs[..., 0:2]``, hazard
+:class:`~rfd_torchrl.tasks.embedded.env.EmbeddedEnv` (position at ``obs[..., 0:2]``, hazard
 centre at ``obs[..., 4:6]``), for any chunk source: a :class:`~rfd_torchrl.models.FlowPolicy`
 sampled from the current observation, or the scripted demonstrator's plan.
 
@@ -45,7 +45,7 @@ def chunked_rollout(env, chunk_fn: Callable[[Tensor], Tensor], *, s: int, max_st
     are recorded with ``alive = False``.
 
     Example:
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = EmbeddedEnv(num_envs=2, seed=0)
         >>> traj = chunked_rollout(env, lambda o: torch.zeros(2, 4, 2), s=2, max_steps=5)
         >>> traj["phase"][0].tolist(), traj.batch_size
@@ -130,7 +130,7 @@ def event_table(traj: TensorDict, *, hazard_radius: float, s: int) -> dict[str, 
       saw the hazard started executing.
 
     Example:
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = EmbeddedEnv(num_envs=4, seed=0)
         >>> traj = chunked_rollout(env, lambda o: torch.zeros(4, 10, 2), s=10, max_steps=60)
         >>> table = event_table(traj, hazard_radius=0.15, s=10)  # a robot that stands still
@@ -237,8 +237,8 @@ def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int 
     writes it.
 
     Example:
-        >>> from rfd_torchrl.envs.demonstrator import ScriptedDemonstrator
-        >>> from rfd_torchrl.envs.embedded import EmbeddedEnv, EmbeddedEnvConfig
+        >>> from rfd_torchrl.tasks.embedded.demonstrator import ScriptedDemonstrator
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
         >>> env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=16, seed=0)
         >>> ok, failed = demonstrator_success(env, ScriptedDemonstrator(env, seed=0), d=10)
         >>> bool(ok.all()), bool(failed.any())

@@ -6,7 +6,7 @@ batch-locked with ``batch_size [N]``, and has the two properties under which the
 paper's analysis says asynchronous execution fails, each switchable off:
 
 * *non-Markovian, multimodal demonstrations* (``config.non_markovian``): the scripted
-  demonstrator (:mod:`rfd_torchrl.envs.demonstrator`) keeps a hidden route curvature
+  demonstrator (:mod:`rfd_torchrl.tasks.embedded.demonstrator`) keeps a hidden route curvature
   ``c in {-1, +1}`` for a whole episode; the observation does not show it, the
   committed prefix ``P`` does. Then ``U`` is not independent of ``(o-, P)`` given
   ``o+`` and Proposition 1 (Sec. 3) predicts a continuation mismatch between TT-RTC

@@ -3,7 +3,7 @@
 The VLA is a released SmolVLA checkpoint (``task.pretrained``: no base training); the
 demonstrations are the ``LeRobotDataset`` it was trained on (images included,
 memory-mapped); the env is TorchRL's ``LiberoEnv`` through
-:func:`~rfd_torchrl.envs.libero.libero_env`, whose episode ``g`` of a batch is task
+:func:`~rfd_torchrl.tasks.libero.env.libero_env`, whose episode ``g`` of a batch is task
 ``g // episodes_per_task`` from initial state ``g % episodes_per_task``, so every method
 and delay sees the same tasks and initial states (the paper: 40 tasks x 50 episodes).
 """
@@ -15,9 +15,9 @@ from typing import Mapping, Sequence
 
 from torchrl.envs import EnvBase
 
-from ..envs.libero import LIBERO_FEATURES, LIBERO_SUITES, check_libero_tasks, suites_env
-from ..models.interface import FlowPolicy
-from .task import Task
+from rfd_torchrl.tasks.libero.env import LIBERO_FEATURES, LIBERO_SUITES, check_libero_tasks, suites_env
+from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.tasks.base import Task
 
 __all__ = ["libero_task", "policy_inputs", "check_chunking", "suite_success", "suite_table"]
 
@@ -130,7 +130,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
 
     def tokenize(texts):
         if "fn" not in tokenizers:  # loaded once per process, without the weights
-            from ..models.smolvla import load_tokenizer
+            from rfd_torchrl.models.smolvla import load_tokenizer
 
             tokenizers["fn"] = load_tokenizer(checkpoint)
         return tokenizers["fn"](texts)
@@ -144,12 +144,12 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         raise RuntimeError(f"LIBERO's demonstrations are the LeRobot dataset {dataset['repo_id']!r}, not a demonstrator")
 
     def make_policy() -> FlowPolicy:
-        from ..models.smolvla import SmolVLAFlowPolicy
+        from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
 
         return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=features, horizon=horizon, trainable="none")
 
     def load_demos(episodes: int | None):
-        from ..data.lerobot import load_lerobot_demos
+        from rfd_torchrl.data.lerobot import load_lerobot_demos
 
         return load_lerobot_demos(dataset["repo_id"], root=dataset.get("root"), features=features, expected=inputs,
                                   tokenize=tokenize, max_episodes=episodes, progress=progress)

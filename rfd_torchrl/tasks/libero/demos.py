@@ -3,7 +3,7 @@
 The paper's LIBERO students train on the human demonstrations of LeRobot's LIBERO dataset,
 which needs the hub. Offline (the smoke run, tests) :func:`record_libero_dataset` rolls
 out :class:`WigglePolicy` (smooth random end-effector motions and gripper toggles; a
-scripted, not a competent, policy) in :func:`~rfd_torchrl.envs.libero.libero_env` and
+scripted, not a competent, policy) in :func:`~rfd_torchrl.tasks.libero.env.libero_env` and
 writes the episodes in LeRobot's own format with LeRobot's LIBERO feature names
 (``observation.images.image`` / ``image2``, ``observation.state``, ``action``), so the
 recipe reads them through the same loader as the real dataset.
@@ -17,7 +17,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 
-from .. import keys
+from rfd_torchrl import keys
 
 __all__ = ["WigglePolicy", "record_libero_dataset"]
 
@@ -57,7 +57,7 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
     """Rolls out :class:`WigglePolicy` for ``episodes`` episodes and writes them as a ``LeRobotDataset`` at ``root``.
 
     Env ``i`` of the ``num_envs`` plays task ``task_ids[i % T]`` of ``suite`` from its
-    initial states 0, 1, ... in turn (:func:`~rfd_torchrl.envs.libero.libero_env` with
+    initial states 0, 1, ... in turn (:func:`~rfd_torchrl.tasks.libero.env.libero_env` with
     ``episodes_per_task = 1``); an episode lasts ``max_steps`` control steps unless it
     succeeds first, and its instruction is its task's. Returns ``root``.
 
@@ -70,9 +70,9 @@ def record_libero_dataset(root: str | os.PathLike, repo_id: str, suite: str, tas
         >>> ds.num_episodes, ds.num_frames, ds.meta.features["observation.state"]["shape"]
         (1, 3, (8,))
     """
-    from ..data.demos import record_demonstrations
-    from ..data.lerobot import write_lerobot_dataset
-    from .libero import LIBERO_FEATURES, libero_env, libero_instruction
+    from rfd_torchrl.data.demos import record_demonstrations
+    from rfd_torchrl.data.lerobot import write_lerobot_dataset
+    from rfd_torchrl.tasks.libero.env import LIBERO_FEATURES, libero_env, libero_instruction
 
     env = libero_env(suite, list(task_ids), num_envs, seed=seed, episodes_per_task=1, image_size=image_size,
                      wrist=wrist, max_steps=max_steps)

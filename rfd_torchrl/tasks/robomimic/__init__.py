@@ -1,0 +1,7 @@
+"""RoboMimic tasks in robosuite: env, control modes, scripted demonstrators, features, dataset IO, task factories.
+
+robosuite and MuJoCo are imported only when an env is built.
+"""
+from rfd_torchrl.tasks.robomimic.task import robomimic_dataset_task, robosuite_task
+
+__all__ = ["robosuite_task", "robomimic_dataset_task"]
