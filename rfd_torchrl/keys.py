@@ -38,6 +38,13 @@ __all__ = [
     "RESOLVER_TARGET_LOC",
     "RESOLVER_TARGET_SCALE",
     "RESOLVER_FEATURES",
+    "EXECUTED_STEPS",
+    "EPISODE",
+    "STEP",
+    "EVENT",
+    "LABEL",
+    "LANG_TOKENS",
+    "LANG_MASK",
 ]
 
 #: Control-rate observation (a tensor for low-dimensional envs, a sub-tensordict otherwise).
@@ -98,3 +105,24 @@ RESOLVER_TARGET_SCALE = ("resolver_target", "scale")
 #: Resolver training input: the frozen VLA's features of ``o+`` ``[*B, F]``, computed once per
 #: observation (instead of one VLA encoder pass per draw of the observation).
 RESOLVER_FEATURES = ("resolver_target", "features")
+
+#: How many actions the env executed since the previous handoff ``[*B]`` (long), written by
+#: the delay transform (``s`` in steady state, fewer after a reset or a late chunk).
+EXECUTED_STEPS = (HANDOFF, "executed_steps")
+
+#: Index of a demonstration's episode, per recorded step ``[*B]`` (long).
+EPISODE = "episode"
+#: Index of a recorded step inside its episode ``[*B]`` (long).
+STEP = "step"
+#: A tier's boolean entry that fires on the step an event happens (a hazard appears, an
+#: object is displaced): read by the delay transform's windows, the event-window sampling
+#: weights and the event-cut chunks.
+EVENT = ("info", "event")
+#: The demonstrator's recorded label when it differs from the executed ``"action"``
+#: (late-reaction recording: the reaction is recorded while the stale route is executed).
+LABEL = "expert_action"
+
+#: Language tokens of a VLA's instruction, stored beside the other observation entries
+#: (LeRobot's names): token ids (long) and their attention mask (bool) ``[*B, L]``.
+LANG_TOKENS = "observation.language.tokens"
+LANG_MASK = "observation.language.attention_mask"

@@ -36,9 +36,9 @@ from rfd_torchrl.utils.io import atomic_save, atomic_write_json
 __all__ = ["EPISODE", "STEP", "Demonstrations", "record_demonstrations"]
 
 #: Per-step episode id (long), ``0 .. num_episodes - 1`` in storage order.
-EPISODE = "episode"
+EPISODE = keys.EPISODE
 #: Per-step index within its episode (long), ``0 .. length - 1``.
-STEP = "step"
+STEP = keys.STEP
 
 _FORMAT = "rfd_torchrl.demonstrations/1"
 

@@ -50,7 +50,7 @@ from rfd_torchrl.envs.delay_strategies import DelayStrategy, FixedDelay
 __all__ = ["DelayTransform", "default_aggregation", "window_key", "EXECUTED_STEPS", "AGGREGATIONS"]
 
 #: Number of control steps executed in the macro-step ``[*B]`` (long).
-EXECUTED_STEPS = (keys.HANDOFF, "executed_steps")
+EXECUTED_STEPS = keys.EXECUTED_STEPS
 #: Reductions over the executed inner steps of a macro-step.
 AGGREGATIONS = ("last", "sum", "mean", "any", "all", "max")
 

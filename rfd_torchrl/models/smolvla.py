@@ -52,12 +52,13 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
 
 __all__ = ["SmolVLAFlowPolicy", "TRAINABLE", "load_tokenizer"]
 
-LANG_TOKENS = "observation.language.tokens"
-LANG_MASK = "observation.language.attention_mask"
+LANG_TOKENS = keys.LANG_TOKENS
+LANG_MASK = keys.LANG_MASK
 TRAINABLE = ("expert", "all", "none")
 # the modules of VLAFlowMatching that train with the expert (paper: the projections)
 _PROJECTIONS = ("state_proj", "action_in_proj", "action_out_proj", "action_time_mlp_in", "action_time_mlp_out")

@@ -29,12 +29,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
+from rfd_torchrl import keys
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
 
 __all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY", "check_late_reaction"]
 
 #: Where :class:`LateReactionRecorder` writes the demonstrator's label (the recorded action).
-LABEL_KEY = "expert_action"
+LABEL_KEY = keys.LABEL
 
 
 @dataclass(frozen=True)

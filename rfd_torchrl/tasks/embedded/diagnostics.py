@@ -27,6 +27,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDict
 from torch import Tensor
+from rfd_torchrl import keys
 
 __all__ = ["chunked_rollout", "ray_misses", "event_table", "signed_angle", "probe_r2", "summarize_events",
            "demonstrator_success"]
@@ -69,7 +70,7 @@ def chunked_rollout(env, chunk_fn: Callable[[Tensor], Tensor], *, s: int, max_st
         rows.append(TensorDict({
             "observation": obs, "action": action, "alive": alive.clone(),
             "phase": torch.full((n,), t % s, dtype=torch.long),
-            "event": nxt["info", "event"].reshape(n) & alive,
+            "event": nxt[keys.EVENT].reshape(n) & alive,
             "failure": nxt["info", "failure"].reshape(n) & alive,
             "success": nxt["success"].reshape(n) & alive,
         }, [n]))

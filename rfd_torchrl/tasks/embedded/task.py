@@ -6,6 +6,7 @@ from typing import Any, Mapping
 
 from torchrl.envs import EnvBase
 
+from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.models.mixer import MixerFlowPolicy
 from rfd_torchrl.tasks.base import Task, plain_settings, recording_settings, with_late_reactions
@@ -58,6 +59,6 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         max_steps=env_config.max_steps,
         settings={"env": plain_settings(asdict(env_config)), "demonstrator": asdict(demo_config), "recording": recording,
                   "policy": dict(policy), "horizon": horizon},
-        event_key=("info", "event"),
+        event_key=keys.EVENT,
         action_key=LABEL_KEY if late else "action",
     )

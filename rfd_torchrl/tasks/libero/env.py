@@ -55,6 +55,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, LiberoEnv
 
+from rfd_torchrl import keys
 from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["LIBERO_SUITES", "LIBERO_FEATURES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
@@ -69,8 +70,8 @@ WRIST_CAMERA = "robot0_eye_in_hand"
 #: LeRobot's LIBERO feature names (its datasets' and SmolVLA LIBERO checkpoints') -> this env's observation keys.
 LIBERO_FEATURES = {"observation.images.image": "image", "observation.images.image2": "wrist_image",
                    "observation.state": "state"}
-TOKENS_KEY = ("observation", "observation.language.tokens")
-MASK_KEY = ("observation", "observation.language.attention_mask")
+TOKENS_KEY = (keys.OBSERVATION, keys.LANG_TOKENS)
+MASK_KEY = (keys.OBSERVATION, keys.LANG_MASK)
 
 _prepared = False
 _rendering_pid: int | None = None  # the process whose EGL contexts this module created

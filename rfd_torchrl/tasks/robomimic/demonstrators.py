@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from rfd_torchrl import keys
 from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, check_late_reaction
 from rfd_torchrl.tasks.robomimic.control import delta_to_absolute
 
@@ -520,7 +521,7 @@ class LateReactionRecorder(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = tensordict.get("observation").numpy()
-        event = tensordict.get(("info", "event"), None)
+        event = tensordict.get(keys.EVENT, None)
         fired = np.zeros(obs.shape[0], dtype=bool) if event is None else event.reshape(-1).numpy()
         labels, executed = [], []
         for i in range(obs.shape[0]):

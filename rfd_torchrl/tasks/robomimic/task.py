@@ -7,6 +7,7 @@ import numpy as np  # noqa: F401  (doctest namespace)
 
 from torchrl.envs import EnvBase
 
+from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.models.mixer import MixerFlowPolicy
 from rfd_torchrl.tasks.base import Task, plain_settings, recording_settings, with_late_reactions
@@ -95,7 +96,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                   "policy": dict(policy), "horizon": horizon, **({"features": features} if features != "raw" else {}),
                   **({"control": control} if control != "delta" else {}),
                   **({"recording": recording} if late else {})},
-        event_key=("info", "event"),
+        event_key=keys.EVENT,
         max_envs=max_envs,
         action_key=LABEL_KEY if late else "action",
     )
