@@ -16,14 +16,14 @@ import time
 import torch
 from torchrl.envs.utils import step_mdp
 
-from rfd_torchrl.tasks.embedded.demonstrator import ScriptedDemonstrator
+from rfd_torchrl.tasks.embedded.demonstrator import EmbeddedDemonstrator
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
 
 
 def step_loop(n: int, steps: int) -> float:
     """Steps/s of ``demonstrator -> env.step -> step_mdp`` (no resets; episodes truncate at max_steps)."""
     env = EmbeddedEnv(EmbeddedEnvConfig(), n, seed=0)
-    demo = ScriptedDemonstrator(env, seed=0)
+    demo = EmbeddedDemonstrator(env, seed=0)
     td = env.reset()
     for _ in range(10):  # warm-up
         td = step_mdp(env.step(demo(td)))
@@ -36,7 +36,7 @@ def step_loop(n: int, steps: int) -> float:
 def rollout(n: int, steps: int) -> float:
     """Steps/s of ``env.rollout`` with the demonstrator and automatic partial resets."""
     env = EmbeddedEnv(EmbeddedEnvConfig(), n, seed=0)
-    demo = ScriptedDemonstrator(env, seed=0)
+    demo = EmbeddedDemonstrator(env, seed=0)
     env.rollout(10, policy=demo, break_when_any_done=False)  # warm-up
     start = time.perf_counter()
     env.rollout(steps, policy=demo, break_when_any_done=False)

@@ -28,7 +28,7 @@ import sys, time, torch
 torch.set_num_threads(int(sys.argv[1]))
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss
-from rfd_torchrl.training.loop import OptimConfig, make_optimizer
+from rfd_torchrl.training import OptimConfig, make_optimizer
 torch.manual_seed(0)
 policy = MixerFlowPolicy(obs_dim=7, action_dim=2, horizon=50, width=64, depth=3, patch=5, time_dim=16)
 loss = FlowMatchingLoss(policy)

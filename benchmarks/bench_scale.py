@@ -1,7 +1,7 @@
 """Scaling past one process, measured side by side in one run: evaluation workers and data-parallel ranks.
 
 1. **Evaluation** on robosuite Lift: :func:`~rfd_torchrl.eval.closed_loop.evaluate` of a
-   fixed chunk policy (:func:`~rfd_torchrl.envs.testing.lift_servo`, ``d = 2``, ``s = 5``)
+   fixed chunk policy (``lift_servo`` of ``tests/envs.py``, ``d = 2``, ``s = 5``)
    over ``--episodes`` episodes with the envs simulated by 1 and by 2 TorchRL
    ``ParallelEnv`` workers (:meth:`~rfd_torchrl.tasks.Task.eval_env`, shared-memory
    buffers; the delay transform inside the workers, the default, and in this process,
@@ -77,7 +77,8 @@ def _train_seconds(steps: int, ranks: int, batch: int) -> float:
 EVAL = r"""
 import dataclasses, functools, sys, time, torch
 torch.set_num_threads(1)
-from rfd_torchrl.envs.testing import lift_servo
+sys.path.insert(0, "tests")  # the fixed policy is a test helper (tests/envs.py); cwd is the repository root
+from envs import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.tasks.robomimic import robosuite_task
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]

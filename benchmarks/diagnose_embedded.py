@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, ScriptedDemonstrator
+from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, EmbeddedDemonstrator
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.tasks.embedded.diagnostics import (HAZARD, POSITION, chunked_rollout, demonstrator_success, event_table, probe_r2,
                                      signed_angle, summarize_events)
@@ -74,7 +74,7 @@ def stale_table(env_cfg: EmbeddedEnvConfig, delays, *, episodes: int, H: int, s:
     out = {}
     for d in [None, *delays]:
         env = EmbeddedEnv(env_cfg, num_envs=episodes, seed=seed)
-        ok, _ = demonstrator_success(env, ScriptedDemonstrator(env, demo_cfg, seed=seed), d=d, s=s, horizon=H)
+        ok, _ = demonstrator_success(env, EmbeddedDemonstrator(env, demo_cfg, seed=seed), d=d, s=s, horizon=H)
         k = int(ok.sum())
         out["sync" if d is None else f"d={d}"] = {"success": k / episodes, "ci": wilson_interval(k, episodes)}
     return out
@@ -134,7 +134,7 @@ def main():
     for who in ("demonstrator", "vla"):
         for s_exec in (s,) if args.quick else (s, 1):
             env = EmbeddedEnv(env_cfg, num_envs=args.episodes, seed=seed)
-            fn = demo_chunks(ScriptedDemonstrator(env, demo_cfg, seed=seed), H) if who == "demonstrator" else vla_chunks(vla, gen)
+            fn = demo_chunks(EmbeddedDemonstrator(env, demo_cfg, seed=seed), H) if who == "demonstrator" else vla_chunks(vla, gen)
             traj = chunked_rollout(env, fn, s=s_exec, max_steps=env_cfg.max_steps)
             table = event_table(traj, hazard_radius=env_cfg.hazard_radius, s=s_exec)
             rows[f"{who} s={s_exec}"] = summ = summarize_events(table, traj)
@@ -150,7 +150,7 @@ def main():
 
     # 2. swerves at the same states: the first visible state of each hazard in demonstrator rollouts
     env = EmbeddedEnv(env_cfg, num_envs=args.episodes, seed=seed + 1)
-    demo = ScriptedDemonstrator(env, demo_cfg, seed=seed + 1)
+    demo = EmbeddedDemonstrator(env, demo_cfg, seed=seed + 1)
     td = env.reset()
     alive = torch.ones(args.episodes, dtype=torch.bool)
     states, demo_dirs = [], []

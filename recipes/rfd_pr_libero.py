@@ -4,8 +4,10 @@
     python recipes/rfd_pr_libero.py size=smoke       # offline on a CPU: tiny SmolVLA, recorded data (CI)
     python recipes/rfd_pr_libero.py vla.checkpoint=/data/smolvla_libero dataset.root=/data/libero
     python recipes/rfd_pr_libero.py libero.suites=[libero_goal] closed_loop.episodes=500
+    python recipes/rfd_pr_libero.py --help           # the sizes and every setting
 
-The same stages as ``recipes/rfd_pr.py`` (:func:`rfd_torchrl.pipeline.job.submit_job`) on
+The same stages as ``recipes/rfd_pr.py`` (:func:`rfd_torchrl.pipeline.job.submit_job`, run
+by :func:`rfd_torchrl.pipeline.recipe.run_recipe`) on
 :func:`~rfd_torchrl.tasks.libero.task.libero_task`: the demonstrations are the
 ``LeRobotDataset`` the checkpoint was trained on; the base-policy stage records the
 checkpoint instead of training one; TT-RTC, TSS and RFD fine-tune its action expert; the
@@ -13,73 +15,57 @@ resolver reads its features at ``o+``; alignment, closed loop over the suites' t
 initial states (the same for every method and delay) and latency follow. The size
 ``smoke`` first writes a tiny random-weight SmolVLA and records a small dataset in LeRobot's
 format from the real simulator (both cached as stages). Everything is cached under
-``out_root/<variant>/``; the run ends with ``results.json`` and ``report.md`` (versions of
-torch, MuJoCo, robosuite, LIBERO and LeRobot in both).
+``out_root/default/`` (LIBERO has no control variants: its demonstrations are the
+dataset's); the run ends with ``results.json`` and ``report.md`` (versions of torch,
+MuJoCo, robosuite, LIBERO and LeRobot in both) and a success table per LIBERO suite.
 """
 from __future__ import annotations
 
-import dataclasses
-import time
 from pathlib import Path
 
-import hydra
-import torch
-from omegaconf import DictConfig, OmegaConf
-
-from rfd_torchrl.pipeline.job import submit_job
-from rfd_torchrl.pipeline.lanes import StageLanes
-from rfd_torchrl.tasks.libero.task import check_chunking, libero_task, suite_table
-from rfd_torchrl.pipeline.report import finish_job
+from rfd_torchrl.pipeline.config import ANY
+from rfd_torchrl.pipeline.recipe import Plan, TaskRun, Tier, recipe_main
 from rfd_torchrl.pipeline.store import StageStore
-from rfd_torchrl.utils.distributed import init_distributed
 from rfd_torchrl.utils.io import atomic_write_text
-from rfd_torchrl.utils.versions import library_versions
 
 
-@hydra.main(version_base=None, config_path="config/libero", config_name="rfd_pr_libero")
-def main(cfg: DictConfig) -> dict:
-    start = time.perf_counter()
-    torch.set_num_threads(cfg.threads)
-    where = init_distributed()  # torchrun: data-parallel training stages, the rest on rank 0 (docs/scale.md)
-    plain = OmegaConf.to_container(cfg, resolve=True)
-    chunk = plain["chunk"]
-    check_chunking(chunk["H"], chunk["s"], [*plain["closed_loop"]["delays"], *plain["alignment"]["delays"],
-                                            plain["delays"]["train_max"]])
-    variant = "default"  # LIBERO has no control variants: its demonstrations are the dataset's
-    out_dir = Path(cfg.out_root) / variant
-    store = StageStore(out_dir / "stages", log=print if where.main else (lambda message: None))
-    lib = plain["libero"]
-    # With workers the simulating stages run in forked processes; this one never builds a LIBERO
-    # simulator (its EGL context would not survive the fork).
-    lanes = StageLanes(1 if where.distributed else cfg.workers, store=store, log_dir=out_dir / "logs" / "stages")
-    dataset, recorded = dict(plain["dataset"]), []
-    if dataset.get("record"):  # offline: a LeRobotDataset recorded from the simulator stands in for the hub's
-        recorded = [lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, plain)).result()]
-        dataset["root"] = str(recorded[0].path / "dataset")
-    checkpoint = plain["vla"]["checkpoint"]
-    if plain["vla"].get("tiny"):  # offline: a tiny random-weight SmolVLA stands in for the released checkpoint
-        checkpoint = str(_tiny_checkpoint(store, plain, dataset, deps=recorded).path / "checkpoint")
-    task = libero_task(lib["suites"], lib.get("task_ids"), checkpoint=checkpoint, dataset=dataset, horizon=chunk["H"],
-                       max_steps=lib["max_steps"], episodes_per_task=lib["episodes_per_task"],
-                       image_size=lib["image_size"], wrist=lib["wrist"], settle_steps=lib["settle_steps"],
-                       max_envs=cfg.max_envs, progress=cfg.progress)
-    task = dataclasses.replace(task, eval_workers=cfg.eval_workers)  # same episodes for any number
-    episodes = len(task.settings["tasks"]) * lib["episodes_per_task"]
-    if plain["closed_loop"]["episodes"] > episodes:
-        raise ValueError(f"closed_loop.episodes = {plain['closed_loop']['episodes']} exceeds the {episodes} "
-                         f"(task, initial state) pairs of the suites (episodes_per_task = {lib['episodes_per_task']})")
-    job = submit_job(lanes, store, task, plain, logger=_logger(out_dir) if where.main else None)
-    out = job.results()
-    lanes.wait()
-    if not where.main:
-        return {}
-    results, report = finish_job(out_dir, out, cfg=plain, variant=variant, store=store, lanes=lanes, start=start,
-                                 task="libero", versions=library_versions())
-    # LIBERO papers report success per suite: the same episodes, grouped by the suite they played.
-    table = suite_table(results.to_dict()["closed_loop"], task.settings["tasks"], lib["episodes_per_task"])
+def plan(cfg: dict) -> Plan:
+    """One LIBERO task (the suites' tasks x initial states) under ``out_root/default/``."""
+    out_dir = Path(cfg["out_root"]) / "default"
+    lib = cfg["libero"]
+
+    def build(store: StageStore, lanes):
+        from rfd_torchrl.tasks.libero.task import libero_task
+
+        # With workers the simulating stages run in forked processes; this one never builds a LIBERO
+        # simulator (its EGL context would not survive the fork).
+        dataset, recorded = dict(cfg["dataset"]), []
+        if dataset.get("record"):  # offline: a LeRobotDataset recorded from the simulator stands in for the hub's
+            recorded = [lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, cfg)).result()]
+            dataset["root"] = str(recorded[0].path / "dataset")
+        checkpoint = cfg["vla"]["checkpoint"]
+        if cfg["vla"].get("tiny"):  # offline: a tiny random-weight SmolVLA stands in for the released checkpoint
+            checkpoint = str(_tiny_checkpoint(store, cfg, dataset, deps=recorded).path / "checkpoint")
+        task = libero_task(lib["suites"], lib.get("task_ids"), checkpoint=checkpoint, dataset=dataset,
+                           horizon=cfg["chunk"]["H"], max_steps=lib["max_steps"],
+                           episodes_per_task=lib["episodes_per_task"], image_size=lib["image_size"], wrist=lib["wrist"],
+                           settle_steps=lib["settle_steps"], max_envs=cfg["max_envs"], progress=cfg["progress"])
+        episodes = len(task.settings["tasks"]) * lib["episodes_per_task"]
+        if cfg["closed_loop"]["episodes"] > episodes:
+            raise ValueError(f"closed_loop.episodes = {cfg['closed_loop']['episodes']} exceeds the {episodes} "
+                             f"(task, initial state) pairs of the suites (episodes_per_task = "
+                             f"{lib['episodes_per_task']}); lower it or add suites / initial states")
+        return task, cfg
+
+    return Plan("default", out_dir, [TaskRun("libero", out_dir, build, finish=_suite_section)])
+
+
+def _suite_section(results, report: Path, task, cfg: dict) -> None:
+    """LIBERO papers report success per suite: the same episodes, grouped by the suite they played."""
+    from rfd_torchrl.tasks.libero.task import suite_table
+
+    table = suite_table(results.to_dict()["closed_loop"], task.settings["tasks"], cfg["libero"]["episodes_per_task"])
     atomic_write_text(report, report.read_text() + "\n## Closed-loop success per LIBERO suite\n\n" + table + "\n")
-    print(f"report: {report}  ({results.wall_seconds:.0f} s, peak {results.peak_memory_mb:.0f} MiB)")
-    return results.to_dict()
 
 
 def _recorded_dataset(store: StageStore, cfg: dict):
@@ -126,12 +112,16 @@ def _tiny_checkpoint(store: StageStore, cfg: dict, dataset: dict, deps=()):
                      deps=list(deps))
 
 
-def _logger(out_dir: Path):
-    """TorchRL's CSV logger (the default); wandb/tensorboard loggers plug into the same calls."""
-    from torchrl.record.loggers import CSVLogger
+#: The LIBERO tier: the VLA checkpoint, its dataset, the suites; no control switches.
+LIBERO = Tier("libero", "recipes/rfd_pr_libero.py", {
+    "vla": {"checkpoint": ANY, "tiny": {"image_size", "n_action_steps"}},
+    "dataset": {"repo_id": ANY, "root": ANY, "record": {"episodes", "max_steps", "num_envs"}},
+    "libero": {"suites": ANY, "task_ids": ANY, "episodes_per_task": ANY, "image_size": ANY, "wrist": ANY,
+               "settle_steps": ANY, "max_steps": ANY},
+    "max_envs": ANY,
+}, plan)
 
-    return CSVLogger(exp_name="libero", log_dir=str(out_dir / "logs"))
-
+main = recipe_main(LIBERO, Path(__file__).resolve().parent / "config" / "libero", "rfd_pr_libero")
 
 if __name__ == "__main__":
     main()

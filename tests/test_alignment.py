@@ -10,7 +10,7 @@ from torchrl.envs import TransformedEnv
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations
 from rfd_torchrl.envs.delay import DelayTransform
-from rfd_torchrl.envs.testing import IntegratorEnv
+from envs import IntegratorEnv
 from rfd_torchrl.eval.alignment import (
     HANDOFF_KEYS,
     VLAPlanActor,
@@ -57,6 +57,24 @@ def test_demonstration_states_previous_plan_is_the_demonstrated_chunk():
     assert not bool(td[keys.PREV_VALID].all())  # some chunks run past an episode's end
     again = demonstration_states(demos, delay=d, horizon=H, num_states=40, seed=1)
     assert torch.equal(again[keys.PREV_CHUNK], td[keys.PREV_CHUNK])
+
+
+def test_demonstration_states_are_the_former_samplers_states():
+    """The states (hence the alignment numbers) are those of the former HandoffSampler route, seed for seed."""
+    from handoff_reference import HandoffSampler
+    from rfd_torchrl.delays import DelayDistribution
+
+    g = gen(0)
+    eps = [TensorDict({"observation": torch.randn(n, OBS, generator=g), "action": torch.randn(n, A, generator=g)}, [n])
+           for n in (5, 14, 9)]
+    demos = Demonstrations.from_episodes(eps)
+    for d, seed in ((0, 0), (2, 3)):
+        td = demonstration_states(demos, delay=d, horizon=H, num_states=32, seed=seed)
+        ref = HandoffSampler(demos, horizon=H, delays=DelayDistribution.fixed(d), batch_size=32, seed=seed).sample()
+        assert set(td.keys(True, True)) == set(ref.keys(True, True)) | {keys.PREV_CHUNK, keys.PREV_VALID}
+        for k in ref.keys(True, True):
+            assert torch.equal(td[k], ref[k]), k
+        assert torch.equal(td[keys.PREV_CHUNK], ref[keys.DEMO_CHUNK])
 
 
 # -- the VLA's own plan through the delay transform -------------------------------------------

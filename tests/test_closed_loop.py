@@ -9,7 +9,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl.envs.delay_strategies import RandomDelay
-from rfd_torchrl.envs.testing import IntegratorEnv
+from envs import IntegratorEnv
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.eval.stats import mean_sem, wilson_interval
 

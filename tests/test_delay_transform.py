@@ -11,7 +11,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform, window_key
 from rfd_torchrl.envs.delay_strategies import FixedDelay, RandomDelay, TraceDelay
-from rfd_torchrl.envs.testing import IntegratorEnv
+from envs import IntegratorEnv
 
 N, A = 4, 2
 ENV_KW = dict(max_steps=11, init_scale=1.0, fail_bound=2.5, success_tol=0.02, event_kick=0.3, seed=3)

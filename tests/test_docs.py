@@ -6,7 +6,11 @@ from pathlib import Path
 
 import torch
 
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = ROOT / "docs"
+# The guides whose paths and module names are checked against the tree (docs/results.md is history).
+GUIDES = [ROOT / "README.md"] + [DOCS / f"{name}.md" for name in
+                                 ("method", "main_job", "embedded_env", "robomimic", "libero", "smolvla", "baselines")]
 
 
 def _python_blocks(path: Path) -> list[str]:
@@ -40,10 +44,11 @@ def test_rfd_loss_example_runs(tmp_path, monkeypatch, capsys):
 
 def test_delay_transform_extension_example_runs(tmp_path, monkeypatch, capsys):
     blocks = _python_blocks(DOCS / "delay_transform.md")
-    assert len(blocks) == 1
+    assert len(blocks) == 2  # a latency model and a lagged prefix; a Markov-chain strategy with on_reset
     monkeypatch.chdir(tmp_path)
     namespace: dict = {}
-    exec(compile(blocks[0], "docs/delay_transform.md", "exec"), namespace)
+    for i, block in enumerate(blocks):
+        exec(compile(block, f"docs/delay_transform.md[{i}]", "exec"), namespace)
     assert "delays of the next handoff:" in capsys.readouterr().out
     # The custom strategy really is what the transform draws from.
     strategy = namespace["env"].transform.strategy
@@ -75,3 +80,73 @@ def test_scale_example_runs(capsys):
     exec(compile(blocks[1], "docs/scale.md", "exec"), namespace)
     assert "same outcomes: True" in capsys.readouterr().out
     assert len(set(namespace["outcomes"][2]["length"].tolist())) > 1  # the episodes differ
+
+
+def test_readme_examples_run(tmp_path, monkeypatch, capsys):
+    blocks = _python_blocks(ROOT / "README.md")
+    assert len(blocks) == 2  # RFDLoss in TorchRL's trainer, then a delay strategy of one's own
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md[0]", "exec"), namespace)
+    assert "executed chunk: (2, 20, 2)" in capsys.readouterr().out
+    from torchrl.objectives import LossModule
+
+    assert isinstance(namespace["loss"], LossModule)
+    namespace = {}
+    exec(compile(blocks[1], "README.md[1]", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "delay of the next handoff:" in out
+    draws = namespace["SometimesSlow"](slow=0.5).sample((2000,), torch.Generator().manual_seed(0))
+    assert set(draws.unique().tolist()) == {2, 6} and abs(float((draws == 6).float().mean()) - 0.5) < 0.05
+
+
+def test_docs_are_guides_not_changelogs():
+    """No issue numbers and nothing "in progress" in the README or any guide; the ledger is linked."""
+    pattern = re.compile(r"issue [0-9]+|in progress")
+    hits = [f"{path.name}:{i + 1}: {line.strip()}" for path in [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]
+            for i, line in enumerate(path.read_text().splitlines()) if pattern.search(line)]
+    assert not hits, "changelog wording in the docs (move it to docs/results.md):\n" + "\n".join(hits)
+    readme = (ROOT / "README.md").read_text()
+    assert "docs/results.md" in readme and "docs/method.md" in readme and "../shared" not in readme
+
+
+def _named_paths(text: str) -> set[str]:
+    return set(re.findall(r"`((?:rfd_torchrl|recipes|benchmarks|tests|requirements)/[\w/.]*\w)", text))
+
+
+def _named_modules(text: str) -> set[str]:
+    return set(re.findall(r"`(rfd_torchrl(?:\.\w+)+)", text))
+
+
+def test_guides_name_files_and_modules_that_exist():
+    import importlib
+
+    missing = []
+    for guide in GUIDES:
+        text = guide.read_text()
+        for rel in _named_paths(text):
+            if not (ROOT / rel.split("::")[0]).exists():
+                missing.append(f"{guide.name}: {rel}")
+        for dotted in _named_modules(text):
+            parts = dotted.split(".")
+            for cut in range(len(parts), 0, -1):  # the longest importable module, then attributes
+                try:
+                    obj = importlib.import_module(".".join(parts[:cut]))
+                except ImportError:
+                    continue
+                try:
+                    for attr in parts[cut:]:
+                        obj = getattr(obj, attr)
+                except AttributeError:
+                    missing.append(f"{guide.name}: {dotted}")
+                break
+            else:
+                missing.append(f"{guide.name}: {dotted}")
+    assert not missing, "the docs name what does not exist:\n" + "\n".join(sorted(missing))
+
+
+def test_named_paths_check_can_fail():
+    assert _named_paths("see `rfd_torchrl/envs/embedded.py` and `recipes/rfd_pr.py`") == {
+        "rfd_torchrl/envs/embedded.py", "recipes/rfd_pr.py"}
+    assert not (ROOT / "rfd_torchrl/envs/embedded.py").exists()
+    assert _named_modules("`rfd_torchrl.pipeline.task.make_task`") == {"rfd_torchrl.pipeline.task.make_task"}

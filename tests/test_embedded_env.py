@@ -9,7 +9,8 @@ from tensordict import TensorDict
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, ScriptedDemonstrator
+from rfd_torchrl import keys
+from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, EmbeddedDemonstrator
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig, controller_step
 from rfd_torchrl.tasks.embedded.diagnostics import demonstrator_success
 
@@ -49,9 +50,9 @@ def test_constructor_validation():
         EmbeddedEnv({"events": False})
     env = EmbeddedEnv(num_envs=2, seed=0)
     with pytest.raises(ValueError, match="exceeds the env's action_bound"):
-        ScriptedDemonstrator(env, DemonstratorConfig(speed=2.0))
+        EmbeddedDemonstrator(env, DemonstratorConfig(speed=2.0))
     with pytest.raises(ValueError, match=r"prefix must have shape \[2, d <= 5, 2\], got \(2, 6, 2\)"):
-        ScriptedDemonstrator(env).plan(5, torch.zeros(2, 6, 2))
+        EmbeddedDemonstrator(env).plan(5, torch.zeros(2, 6, 2))
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -85,7 +86,7 @@ def test_observation_is_sensor_state_only():
     assert obs.shape == (8, 7)
     assert torch.equal(obs, torch.cat([state["position"], state["goal"], torch.zeros(8, 3)], -1))
     # two demonstrators with different latents see the same observation: it cannot reveal them
-    demo_a, demo_b = ScriptedDemonstrator(env, seed=1), ScriptedDemonstrator(env, seed=2)
+    demo_a, demo_b = EmbeddedDemonstrator(env, seed=1), EmbeddedDemonstrator(env, seed=2)
     demo_a(td.clone())
     demo_b(td.clone())
     assert not torch.equal(demo_a.curvature_sign, demo_b.curvature_sign)
@@ -186,7 +187,7 @@ def test_hazard_appears_on_the_route_at_the_scheduled_step():
 
 def test_events_off_nothing_happens():
     env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=32, seed=0)
-    traj = env.rollout(150, policy=ScriptedDemonstrator(env, seed=0), break_when_any_done=False)
+    traj = env.rollout(150, policy=EmbeddedDemonstrator(env, seed=0), break_when_any_done=False)
     assert not traj["next", "info", "event"].any() and not traj["next", "info", "failure"].any()
     assert (env.event_schedule()["step"] == -1).all()
     assert traj["next", "success"].sum() >= 32  # auto-reset keeps episodes coming
@@ -220,7 +221,7 @@ def test_success_and_failure_terminate():
 # ----------------------------------------------------------------------------- demonstrator
 def test_demonstrator_markovian_switch():
     env = EmbeddedEnv(EmbeddedEnvConfig(non_markovian=False, events=False), num_envs=64, seed=0)
-    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
+    demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
     td = env.reset()
     for _ in range(3):
         td = step_mdp(env.step(demo(td)))
@@ -233,7 +234,7 @@ def test_demonstrator_markovian_switch():
     assert torch.allclose(a, expected, atol=1e-5)
 
     env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=64, seed=0)
-    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
+    demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
     a = demo(env.reset())["action"]
     obs = env.privileged_state()
     to_goal = obs["goal"] - obs["position"]
@@ -247,7 +248,7 @@ def test_demonstrator_markovian_switch():
 
 def test_plan_matches_execution_without_events():
     env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=8, seed=2)
-    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
+    demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
     td = env.reset()
     for _ in range(4):
         td = step_mdp(env.step(demo(td)))
@@ -268,7 +269,7 @@ def test_plan_matches_execution_without_events():
 def test_demonstrator_reacts_and_stale_plans_lose_only_with_events():
     n = 200
     env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=11)
-    demo = ScriptedDemonstrator(env, seed=0)
+    demo = EmbeddedDemonstrator(env, seed=0)
     sync, _ = _run(env, demo)
     chunked, _ = _run(env, demo, d=0)
     stale5, _ = _run(env, demo, d=5)
@@ -277,14 +278,14 @@ def test_demonstrator_reacts_and_stale_plans_lose_only_with_events():
     assert chunked >= 0.85
     assert stale10 < stale5 < chunked - 0.1 and stale10 < 0.5 and fail10 > 0.4
     env_off = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=n, seed=11)
-    demo_off = ScriptedDemonstrator(env_off, seed=0)
+    demo_off = EmbeddedDemonstrator(env_off, seed=0)
     for d in (0, 10):
         assert _run(env_off, demo_off, d=d)[0] >= 0.98
 
 
 def test_rollout_resets_latent_with_env():
     env = EmbeddedEnv(EmbeddedEnvConfig(max_steps=15, events=False), num_envs=64, seed=0)
-    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=3)
+    demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=3)
     traj = env.rollout(31, policy=demo, break_when_any_done=False)
     a, st = traj["action"], traj["step_count"]
     goal_dir = traj["observation"][..., 2:4] - traj["observation"][..., :2]
@@ -298,7 +299,7 @@ def test_rollout_resets_latent_with_env():
 
 def test_latent_redrawn_after_reseeding():
     env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=64, seed=0)
-    demo = ScriptedDemonstrator(env, seed=0)
+    demo = EmbeddedDemonstrator(env, seed=0)
     demo(env.reset())
     first = demo.curvature_sign.clone()
     demo(env.reset())  # same-env plan/forward calls within an episode keep the latent ...
@@ -311,11 +312,13 @@ def test_latent_redrawn_after_reseeding():
 
 
 def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reaction():
-    from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, LateReactionRecorder
+    from rfd_torchrl.tasks.demonstrator import LateReactionRecorder
+
+    LABEL_KEY = keys.LABEL
 
     n = 64
     env = EmbeddedEnv(EmbeddedEnvConfig(), num_envs=n, seed=5)
-    demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
+    demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0), seed=0)
     rec = LateReactionRecorder(demo, max_lag=6, prob=1.0, seed=1)
     td = env.reset()
     late_runs, current = [], torch.zeros(n, dtype=torch.long)

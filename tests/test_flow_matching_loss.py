@@ -11,7 +11,8 @@ from rfd_torchrl.data.toy import mode_of, two_mode_chunks
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules import ChunkSampler
 from rfd_torchrl.objectives import FlowMatchingLoss
-from rfd_torchrl.training import OptimConfig, train
+from rfd_torchrl.training import OptimConfig
+from loop import train
 
 
 def _policy(**kw):
@@ -134,17 +135,17 @@ def test_trained_policy_reproduces_both_modes_in_proportion():
 
 def test_handoff_batch_is_refused_with_the_key_and_the_loss_to_use():
     from rfd_torchrl.data.demos import Demonstrations
-    from rfd_torchrl.data.handoff import HandoffSampler
+    from rfd_torchrl.data.replay import make_training_buffer
     from rfd_torchrl.delays import DelayDistribution
 
     eps = [TensorDict({"observation": torch.randn(n, 3), "action": torch.randn(n, 2)}, [n]) for n in (8, 9)]
-    handoff = HandoffSampler(Demonstrations.from_episodes(eps), horizon=6, delays=DelayDistribution.uniform(3),
-                             batch_size=4, seed=0).sample()
+    handoff = make_training_buffer(Demonstrations.from_episodes(eps), horizon=6, delays=DelayDistribution.uniform(3),
+                                   batch_size=4, seed=0).sample()
     loss_fn = FlowMatchingLoss(_policy())
     # Even with the root keys filled in, the handoff entries mark a batch whose chunk starts at t - d.
     handoff[keys.OBSERVATION] = handoff[keys.OBS_PLUS]
     handoff[keys.ACTION_CHUNK] = handoff[keys.DEMO_CHUNK]
-    with pytest.raises(ValueError, match=r"\('handoff', '\w+'\).*TTRTCLoss.*BaseBatchSampler"):
+    with pytest.raises(ValueError, match=r"\('handoff', '\w+'\).*TTRTCLoss.*make_training_buffer"):
         loss_fn(handoff)
     with pytest.raises(ValueError, match="'delay'"):
         loss_fn(_batch().update({keys.DELAY: torch.zeros(8, dtype=torch.long)}))

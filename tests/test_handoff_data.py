@@ -1,4 +1,4 @@
-"""Demonstration recording (rfd_torchrl.data.demos) and handoff sampling (rfd_torchrl.data.handoff)."""
+"""Demonstration recording (rfd_torchrl.data.demos) and handoff sampling (data.handoff, via make_training_buffer)."""
 from __future__ import annotations
 
 import math
@@ -14,7 +14,8 @@ from torchrl.envs import EnvBase
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations, record_demonstrations
-from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, make_handoff_buffer
+from rfd_torchrl.data.handoff import HandoffIndexSampler
+from rfd_torchrl.data.replay import make_training_buffer
 from rfd_torchrl.data.weights import event_window_weights
 from rfd_torchrl.delays import DelayDistribution
 
@@ -257,18 +258,21 @@ def reference_handoff(lengths, e, t, d, horizon, d_max):
     return obs[t - d], obs[t], prefix, chunk, pad
 
 
+def handoff_buffer(demos, delays, *, horizon=H, batch_size=4, seed=0, **kw):
+    """The library's one route to handoff batches."""
+    return make_training_buffer(demos, horizon=horizon, delays=delays, batch_size=batch_size, seed=seed, **kw)
+
+
 @pytest.mark.parametrize("memmap", [False, True])
-def test_gather_matches_reference_for_every_handoff(memmap, tmp_path):
+def test_every_handoff_matches_plain_indexing(memmap, tmp_path):
     demos = make_demos(storage_dir=tmp_path / "m" if memmap else None)
     d_max = 3
-    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(d_max), batch_size=4, seed=0)
+    rb = handoff_buffer(demos, DelayDistribution.uniform(d_max))
     for d in range(d_max + 1):
         pairs = [(e, t) for e, n in enumerate(LENGTHS) for t in range(d, n)]
-        e_idx, t_idx = sampler.valid_pairs(d)
+        e_idx, t_idx = rb.sampler.valid_pairs(d)
         assert list(zip(e_idx.tolist(), t_idx.tolist())) == pairs
-        batches = list(sampler.all_handoffs(d, batch_size=4))
-        assert [b.shape[0] for b in batches] == [4] * (len(pairs) // 4) + ([len(pairs) % 4] if len(pairs) % 4 else [])
-        td = torch.cat(batches, 0)
+        td = rb.storage.at(e_idx, t_idx, d)
         # B_D starts at o-'s time: no root observation/chunk a base loss could pair wrongly.
         assert keys.OBSERVATION not in td.keys() and keys.ACTION_CHUNK not in td.keys(True)
         assert td[keys.PREFIX].shape == (len(pairs), d_max, 2)
@@ -281,65 +285,55 @@ def test_gather_matches_reference_for_every_handoff(memmap, tmp_path):
             assert td[keys.PREFIX][row].tolist() == prefix
             assert td[keys.DEMO_CHUNK][row].tolist() == chunk
             assert td[keys.DEMO_IS_PAD][row].tolist() == pad
-            assert (int(td["episode"][row]), int(td["step"][row]), int(td[keys.DELAY][row])) == (e, t, d)
+            assert (int(td[keys.EPISODE][row]), int(td[keys.STEP][row]), int(td[keys.DELAY][row])) == (e, t, d)
         # B_D[0:d] == P and padding repeats the last real action.
         assert torch.equal(td[keys.DEMO_CHUNK][:, :d], td[keys.PREFIX][:, :d])
         assert not (td[keys.DEMO_CHUNK] == 0).any() and not (td[keys.PREFIX] == 0).any()
+    with pytest.raises(ValueError, match=r"d must be an integer in \[0, d_max=3\], got 4"):
+        rb.sampler.valid_pairs(4)
+    with pytest.raises(ValueError, match="d must be an integer >= 0, got 1.5"):
+        rb.sampler.valid_pairs(1.5)
 
 
 def test_padding_at_episode_end_hand_example():
-    demos = make_demos([3])
-    sampler = HandoffSampler(demos, horizon=4, delays=DelayDistribution.fixed(1), batch_size=1, seed=0)
-    td = sampler.gather(torch.tensor([0]), torch.tensor([2]), 1)
+    storage = handoff_buffer(make_demos([3]), DelayDistribution.fixed(1), horizon=4).storage
+    td = storage.at(torch.tensor([0]), torch.tensor([2]), 1)
     assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [2.0, 3.0, 3.0, 3.0]  # a_1, a_2, then a_2 repeated
     assert td[keys.DEMO_IS_PAD][0].tolist() == [False, False, True, True]
     assert td[keys.PREFIX][0, :, 0].tolist() == [2.0]
     # A single-step episode: everything after position 0 is padding with a_0 (not zeros).
-    demos = make_demos([1, 3])
-    sampler = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(0), batch_size=1, seed=0)
-    td = sampler.gather(torch.tensor([0]), torch.tensor([0]), 0)
+    storage = handoff_buffer(make_demos([1, 3]), DelayDistribution.fixed(0), horizon=3).storage
+    td = storage.at(torch.tensor([0]), torch.tensor([0]), 0)
     assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [1.0, 1.0, 1.0]
     assert td[keys.DEMO_IS_PAD][0].tolist() == [False, True, True]
-    td = sampler.gather(torch.tensor([1]), torch.tensor([2]), 0)
+    td = storage.at(torch.tensor([1]), torch.tensor([2]), 0)
     assert td[keys.DEMO_CHUNK][0, :, 0].tolist() == [103.0, 103.0, 103.0]
     assert td[keys.PREFIX].shape == (1, 0, 2)
 
 
-def test_gather_rejects_invalid_pairs():
-    sampler = HandoffSampler(make_demos(), horizon=H, delays=DelayDistribution.uniform(2), batch_size=2, seed=0)
-    with pytest.raises(IndexError, match=r"\(1, 1, 2\)"):
-        sampler.gather(torch.tensor([0, 1]), torch.tensor([3, 1]), 2)  # t < d
-    with pytest.raises(IndexError, match=r"\(2, 1, 0\)"):
-        sampler.gather(torch.tensor([2]), torch.tensor([1]), 0)  # t past the end
-    with pytest.raises(ValueError, match=r"\[3\]"):
-        sampler.gather(torch.tensor([3]), torch.tensor([5]), 3)  # d > d_max
-    with pytest.raises(IndexError, match="episode indices"):
-        sampler.gather(torch.tensor([5]), torch.tensor([0]), 0)
-    with pytest.raises(ValueError, match="got 3"):
-        sampler.valid_pairs(3)
-
-
-def test_sample_is_valid_and_matches_gather():
+def test_sample_is_valid_and_matches_indexed_access():
     demos = make_demos()
-    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(3), batch_size=256, seed=3)
-    td = sampler.sample()
-    e, t, d = td["episode"], td["step"], td[keys.DELAY]
+    rb = handoff_buffer(demos, DelayDistribution.uniform(3), batch_size=256, seed=3)
+    td = rb.sample()
+    e, t, d = td[keys.EPISODE], td[keys.STEP], td[keys.DELAY]
     lengths = torch.tensor(LENGTHS)
     assert td.batch_size == torch.Size([256])
     assert ((t >= d) & (t < lengths[e])).all()
     assert (td[keys.OBS_PLUS][:, 0] == e).all() and (td[keys.OBS_PLUS][:, 1] == t).all()
     assert (td[keys.OBS_MINUS][:, 1] == t - d).all()
     assert torch.equal(td[keys.DEMO_CHUNK][:, 0, 0], 100.0 * e + (t - d) + 1)
-    again = sampler.gather(e, t, d)
-    assert (again == td).all()
+    assert (rb.storage.at(e, t, d) == td).all()
+
+
+def _draws(rb, batches=10):
+    return torch.cat([torch.stack([b[keys.DELAY], b[keys.EPISODE], b[keys.STEP]], -1)
+                      for b in (rb.sample() for _ in range(batches))])
 
 
 def test_sampling_law_is_uniform_over_valid_pairs_given_d():
     demos = make_demos()
     probs = [0.1, 0.2, 0.3, 0.4]
-    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4096, seed=11)
-    batches = [sampler.sample() for _ in range(10)]
-    draws = torch.cat([torch.stack([b[keys.DELAY], b["episode"], b["step"]], -1) for b in batches])
+    draws = _draws(handoff_buffer(demos, DelayDistribution(probs), batch_size=4096, seed=11))
     n = draws.shape[0]
     # delays follow the law
     freq_d = torch.bincount(draws[:, 0], minlength=4).double() / n
@@ -362,10 +356,7 @@ def test_weighted_sampling_law_given_d():
     g = torch.Generator().manual_seed(3)
     weights = torch.rand(demos.num_steps, generator=g, dtype=torch.float64) * 4
     weights[::5] = 0.0  # some steps are never drawn as o+
-    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4096, seed=11,
-                             weights=weights)
-    batches = [sampler.sample() for _ in range(10)]
-    draws = torch.cat([torch.stack([b[keys.DELAY], b["episode"], b["step"]], -1) for b in batches])
+    draws = _draws(handoff_buffer(demos, DelayDistribution(probs), batch_size=4096, seed=11, weights=weights))
     starts = demos.starts
     for d in range(4):
         rows = draws[draws[:, 0] == d]
@@ -378,11 +369,10 @@ def test_weighted_sampling_law_given_d():
         chi2 = float(((counts[w > 0] - expected) ** 2 / expected).sum())
         dof = int((w > 0).sum()) - 1
         assert chi2 < dof + 5 * math.sqrt(2 * dof), (d, chi2, dof)
-    with pytest.raises(ValueError, match="one per stored step"):
-        HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4, weights=torch.ones(3))
-    with pytest.raises(ValueError, match="zero total weight"):
-        HandoffSampler(demos, horizon=H, delays=DelayDistribution(probs), batch_size=4,
-                       weights=torch.zeros(demos.num_steps))
+    with pytest.raises(ValueError, match="22 finite non-negative values .* got 3 values"):
+        handoff_buffer(demos, DelayDistribution(probs), weights=torch.ones(3))
+    with pytest.raises(ValueError, match="d=0 has probability 0.25 but zero total weight"):
+        handoff_buffer(demos, DelayDistribution(probs), weights=torch.zeros(demos.num_steps))
 
 
 def test_event_window_weights_mark_the_steps_after_each_event():
@@ -394,35 +384,43 @@ def test_event_window_weights_mark_the_steps_after_each_event():
         eps.append(TensorDict({"observation": torch.zeros(L, 1), "action": torch.zeros(L, 1),
                                "info": {"event": flag[:, None]}}, [L]))
     demos = Demonstrations.from_episodes(eps)
-    w = event_window_weights(demos, ("info", "event"), window=2, boost=2.0)
+    w = event_window_weights(demos, keys.EVENT, window=2, boost=2.0)
     # episode 0: events at 1 and 4 -> steps 2, 3 and 5; episode 1: event at its last step -> nothing (no spill-over)
     assert w.tolist() == [1, 1, 3, 3, 1, 3] + [1, 1, 1, 1]
-    assert torch.equal(event_window_weights(demos, ("info", "event"), window=0, boost=2.0), torch.ones(10).double())
+    assert torch.equal(event_window_weights(demos, keys.EVENT, window=0, boost=2.0), torch.ones(10).double())
     with pytest.raises(KeyError, match="extra_keys"):
         event_window_weights(demos, "missing", window=2, boost=1.0)
-    base = BaseBatchSampler(demos, horizon=2, batch_size=2000, seed=0, weights=w)
-    td = base.sample()
-    flat = demos.starts[td["episode"]] + td["step"]
+    with pytest.raises(ValueError, match="boost must be a number >= 0, got -1.0"):
+        event_window_weights(demos, keys.EVENT, window=2, boost=-1.0)
+    with pytest.raises(ValueError, match="window must be an integer >= 0, got -1"):
+        event_window_weights(demos, keys.EVENT, window=-1, boost=1.0)
+    td = make_training_buffer(demos, horizon=2, batch_size=2000, seed=0, weights=w).sample()
+    flat = demos.starts[td[keys.EPISODE]] + td[keys.STEP]
     share = float(torch.isin(flat, torch.tensor([2, 3, 5])).double().mean())
     assert abs(share - 9 / 16) < 0.05  # 3 boosted steps of weight 3 out of a total weight of 16
 
 
 def test_fixed_seed_determinism():
     demos = make_demos()
-    kw = dict(horizon=H, delays=DelayDistribution.uniform(3), batch_size=64)
-    a = HandoffSampler(demos, seed=5, **kw)
-    b = HandoffSampler(demos, seed=5, **kw)
-    c = HandoffSampler(demos, generator=torch.Generator().manual_seed(5), **kw)
-    other = HandoffSampler(demos, seed=6, **kw)
+    delays = DelayDistribution.uniform(3)
+    a, b = handoff_buffer(demos, delays, batch_size=64, seed=5), handoff_buffer(demos, delays, batch_size=64, seed=5)
+    other = handoff_buffer(demos, delays, batch_size=64, seed=6)
     for _ in range(3):
-        ta, tb, tc, to = a.sample(), b.sample(), c.sample(), other.sample()
-        assert (ta == tb).all() and (ta == tc).all()
-    assert not torch.equal(ta["step"], to["step"]) or not torch.equal(ta["episode"], to["episode"])
+        ta, tb, to = a.sample(), b.sample(), other.sample()
+        assert (ta == tb).all()
+    assert not torch.equal(ta[keys.STEP], to[keys.STEP]) or not torch.equal(ta[keys.EPISODE], to[keys.EPISODE])
+    # The sampler: a generator seeded alike draws alike; without either it seeds a private one from the global RNG.
+    kw = dict(horizon=H, delays=delays)
+    x = HandoffIndexSampler(demos.starts, demos.lengths, seed=5, **kw).draw(64)
+    y = HandoffIndexSampler(demos.starts, demos.lengths, generator=torch.Generator().manual_seed(5), **kw).draw(64)
+    assert all(torch.equal(u, v) for u, v in zip(x, y))
     torch.manual_seed(0)
-    x = HandoffSampler(demos, **kw).sample()
+    x = HandoffIndexSampler(demos.starts, demos.lengths, **kw).draw(64)
     torch.manual_seed(0)
-    y = HandoffSampler(demos, **kw).sample()
-    assert (x == y).all()
+    y = HandoffIndexSampler(demos.starts, demos.lengths, **kw).draw(64)
+    assert all(torch.equal(u, v) for u, v in zip(x, y))
+    with pytest.raises(ValueError, match="pass seed or generator, not both"):
+        HandoffIndexSampler(demos.starts, demos.lengths, seed=0, generator=torch.Generator(), **kw)
 
 
 def test_base_policy_batches_are_aligned_and_feed_flow_matching_loss():
@@ -430,9 +428,9 @@ def test_base_policy_batches_are_aligned_and_feed_flow_matching_loss():
     from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss
 
     demos = make_demos()
-    td = BaseBatchSampler(demos, horizon=H, batch_size=64, seed=0).sample()
+    td = make_training_buffer(demos, horizon=H, batch_size=64, seed=0).sample()
     assert keys.HANDOFF not in td.keys()
-    e, t = td["episode"], td["step"]
+    e, t = td[keys.EPISODE], td[keys.STEP]
     # o_t = [e, t, 1] and the chunk starts at a_t (code 100 e + t + 1), padding past the end.
     assert torch.equal(td[keys.OBSERVATION][:, :2], torch.stack([e, t], -1).float())
     lengths = torch.tensor(LENGTHS)[e]
@@ -440,28 +438,11 @@ def test_base_policy_batches_are_aligned_and_feed_flow_matching_loss():
         step = torch.minimum(t + i, lengths - 1)
         assert torch.equal(td[keys.ACTION_CHUNK][:, i, 0], 100.0 * e + step + 1)
         assert torch.equal(td[keys.ACTION_IS_PAD][:, i], t + i >= lengths)
-    # The d = 0 law: uniform over every stored step, and the same draws as a d = 0 handoff sampler.
-    again = HandoffSampler(demos, horizon=H, delays=DelayDistribution.fixed(0), batch_size=64, seed=0).sample()
-    assert torch.equal(again["step"], t) and torch.equal(again[keys.DEMO_CHUNK], td[keys.ACTION_CHUNK])
+    # The d = 0 law: uniform over every stored step, and the same draws as a d = 0 handoff buffer.
+    again = handoff_buffer(demos, DelayDistribution.fixed(0), batch_size=64, seed=0).sample()
+    assert torch.equal(again[keys.STEP], t) and torch.equal(again[keys.DEMO_CHUNK], td[keys.ACTION_CHUNK])
     policy = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=H, width=16, depth=1)
     assert torch.isfinite(FlowMatchingLoss(policy)(td)["loss_flow"])
-
-
-@pytest.mark.parametrize("memmap", [False, True])
-def test_replay_buffer_route_gives_the_same_batches(memmap, tmp_path):
-    from torchrl.data import ReplayBuffer
-
-    demos = make_demos(storage_dir=tmp_path / "m" if memmap else None)
-    kw = dict(horizon=H, delays=DelayDistribution(torch.tensor([0.1, 0.2, 0.3, 0.4])), batch_size=128)
-    direct = HandoffSampler(demos, seed=4, **kw)
-    buffer = make_handoff_buffer(demos, seed=4, **kw)
-    assert isinstance(buffer, ReplayBuffer) and isinstance(buffer.sampler, HandoffIndexSampler)
-    for _ in range(3):
-        a, b = direct.sample(), buffer.sample()
-        assert set(a.keys(True, True)) == set(b.keys(True, True))
-        assert (a == b).all()
-    # A different seed gives different draws; the buffer's own generator overrides the sampler's.
-    assert not torch.equal(make_handoff_buffer(demos, seed=5, **kw).sample()["step"], a["step"])
 
 
 def test_demonstrated_chunk_equals_torchrl_action_chunk_transform():
@@ -469,14 +450,14 @@ def test_demonstrated_chunk_equals_torchrl_action_chunk_transform():
     from torchrl.envs.transforms import ActionChunkTransform
 
     demos = make_demos()
-    sampler = HandoffSampler(demos, horizon=H, delays=DelayDistribution.uniform(3), batch_size=8, seed=0)
+    storage = handoff_buffer(demos, DelayDistribution.uniform(3)).storage
     chunker = ActionChunkTransform(chunk_size=H)
     for e in range(demos.num_episodes):
         ep = demos.episode(e)
         ref = chunker(TensorDict({"action": ep["action"][None]}, [1, ep.shape[0]]))
         for d in range(min(4, ep.shape[0])):
             t = torch.arange(d, ep.shape[0])
-            td = sampler.gather(torch.full_like(t, e), t, d)
+            td = storage.at(torch.full_like(t, e), t, d)
             assert torch.equal(td[keys.DEMO_CHUNK], ref["vla_action", "chunk"][0, t - d])
             assert torch.equal(td[keys.DEMO_IS_PAD], ref["action_is_pad"][0, t - d])
 
@@ -488,36 +469,32 @@ def test_sub_tensordict_observation_and_obs_key():
         for n in (4, 3)
     ]
     demos = Demonstrations.from_episodes(eps, obs_keys=["observation", "other"])
-    sampler = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0)
-    td = sampler.gather(torch.tensor([1]), torch.tensor([2]), 1)
+    storage = handoff_buffer(demos, DelayDistribution.fixed(1), horizon=3).storage
+    td = storage.at(torch.tensor([1]), torch.tensor([2]), 1)
     assert td[keys.OBS_MINUS, "state"].tolist() == [[1.0]] and td[keys.OBS_PLUS, "pixels"].shape == (1, 2, 2)
-    other = HandoffSampler(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0, obs_key="other")
-    assert other.gather(torch.tensor([1]), torch.tensor([2]), 1)[keys.OBS_MINUS].tolist() == [[51.0]]
-    # The replay-buffer route serves a sub-tensordict observation too, with the same batches.
-    buffer = make_handoff_buffer(demos, horizon=3, delays=DelayDistribution.fixed(1), batch_size=8, seed=0)
-    assert (buffer.sample() == sampler.sample()).all()
+    other = handoff_buffer(demos, DelayDistribution.fixed(1), horizon=3, obs_key="other").storage
+    assert other.at(torch.tensor([1]), torch.tensor([2]), 1)[keys.OBS_MINUS].tolist() == [[51.0]]
 
 
-def test_sampler_rejects_bad_configuration():
+def test_buffer_rejects_bad_configuration():
     demos = make_demos()
-    with pytest.raises(ValueError, match="d_max=5 and horizon=5"):
-        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(5), batch_size=1)
-    with pytest.raises(ValueError, match="s=2"):
-        HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=2)
-    with pytest.raises(ValueError, match="s=6"):
-        HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=6)
-    HandoffSampler(demos, horizon=8, delays=DelayDistribution.uniform(3), batch_size=1, s=5)
-    with pytest.raises(ValueError, match="d=9"):
-        HandoffSampler(demos, horizon=12, delays=DelayDistribution.fixed(9), batch_size=1)
-    with pytest.raises(ValueError, match="batch_size.*0"):
-        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=0)
-    with pytest.raises(ValueError, match="not both"):
-        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=1, seed=0,
-                       generator=torch.Generator())
+    with pytest.raises(ValueError, match=r"d_max=5 and H \(horizon\)=5"):
+        handoff_buffer(demos, DelayDistribution.fixed(5), horizon=5)
+    with pytest.raises(ValueError, match="d_max=3 with s=2"):
+        handoff_buffer(demos, DelayDistribution.uniform(3), horizon=8, s=2)
+    with pytest.raises(ValueError, match="H=8, s=6, d_max=3"):
+        handoff_buffer(demos, DelayDistribution.uniform(3), horizon=8, s=6)
+    handoff_buffer(demos, DelayDistribution.uniform(3), horizon=8, s=5)
+    with pytest.raises(ValueError, match=r"d=9 has probability 1 but no episode is longer than 9 steps"):
+        handoff_buffer(demos, DelayDistribution.fixed(9), horizon=12)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
+        handoff_buffer(demos, DelayDistribution.fixed(1), batch_size=0)
     with pytest.raises(KeyError, match="pixels"):
-        HandoffSampler(demos, horizon=5, delays=DelayDistribution.fixed(1), batch_size=1, obs_key="pixels")
-    with pytest.raises(TypeError, match="DelayDistribution"):
-        HandoffSampler(demos, horizon=5, delays=[0.5, 0.5], batch_size=1)
+        handoff_buffer(demos, DelayDistribution.fixed(1), obs_key="pixels")
+    with pytest.raises(TypeError, match="DelayDistribution or None .* got list"):
+        handoff_buffer(demos, [0.5, 0.5])
+    with pytest.raises(TypeError, match="delays must be a DelayDistribution, got list"):
+        HandoffIndexSampler(demos.starts, demos.lengths, horizon=5, delays=[0.5, 0.5])
 
 
 def test_sampling_is_fast_on_memmap_storage(tmp_path):
@@ -525,17 +502,17 @@ def test_sampling_is_fast_on_memmap_storage(tmp_path):
     eps = [TensorDict({"observation": torch.randn(n, 16), "action": torch.randn(n, 7)}, [n]) for n in lengths]
     demos = Demonstrations.from_episodes(eps, storage_dir=tmp_path / "big")
     assert demos.is_memmap
-    sampler = HandoffSampler(demos, horizon=50, delays=DelayDistribution.uniform(10), batch_size=256, seed=0)
+    rb = handoff_buffer(demos, DelayDistribution.uniform(10), horizon=50, batch_size=256)
     # One intra-op thread: the gathers are tiny, and on a loaded 2-core machine a second
     # thread only adds contention (torch.searchsorted took 8 ms instead of 40 us here).
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         for _ in range(3):
-            sampler.sample()
+            rb.sample()
         start = time.perf_counter()
         for _ in range(20):
-            sampler.sample()
+            rb.sample()
         per_batch = (time.perf_counter() - start) / 20
     finally:
         torch.set_num_threads(before)

@@ -22,7 +22,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.envs.delay_strategies import RandomDelay
 from rfd_torchrl.envs.parallel import sharded_env, worker_count
-from rfd_torchrl.envs.testing import lift_servo
+from envs import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.methods import make_actor
 from rfd_torchrl.tasks.embedded import embedded_task

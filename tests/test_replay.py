@@ -1,4 +1,7 @@
-"""make_training_buffer: the TorchRL replay buffer of every training stage draws today's batches, seed for seed."""
+"""make_training_buffer, the replay buffer of every training stage: the reference routes' batches, seed for seed.
+
+The references (the library's former direct samplers and TensorStorage route) live in ``tests/handoff_reference.py``.
+"""
 from __future__ import annotations
 
 import pytest
@@ -9,9 +12,10 @@ from torchrl.envs.transforms import Compose
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations
-from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffIndexSampler, HandoffSampler, HandoffWindowTransform
-from rfd_torchrl.data.replay import (DemoWindowStorage, TeacherChunkTransform, TrainingReplayBuffer,
-                                     _LeanWindowSampler, make_training_buffer)
+from handoff_reference import (BaseBatchSampler, HandoffSampler, HandoffWindowTransform, make_handoff_buffer,
+                               reference_window)
+from rfd_torchrl.data.handoff import HandoffIndexSampler
+from rfd_torchrl.data.replay import DemoWindowStorage, TeacherChunkTransform, TrainingReplayBuffer, make_training_buffer
 from rfd_torchrl.data.teacher_bank import TeacherBank
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.models import MixerFlowPolicy
@@ -54,7 +58,7 @@ def assert_same_batch(a: TensorDict, b: TensorDict) -> None:
 
 
 def fit_student_batches(demos, bank, *, delays, batch_size, seed, weights=None, bank_samples=None):
-    """fit_student's batch function, verbatim (rfd_torchrl/training/fit.py)."""
+    """fit_student's former batch function: reference handoffs plus ``bank.sample`` at ``o+``."""
     sampler = HandoffSampler(demos, horizon=H, delays=delays, batch_size=batch_size, seed=seed, weights=weights)
     gen = torch.Generator().manual_seed(seed + 1)
 
@@ -74,7 +78,7 @@ def some_weights(demos):
     return w
 
 
-# -- same batches as today's samplers -------------------------------------------------------
+# -- same batches as the reference routes ------------------------------------------------------
 @pytest.mark.parametrize("weighted", [False, True])
 def test_base_batches_equal_base_batch_sampler(demos, weighted):
     w = some_weights(demos) if weighted else None
@@ -143,14 +147,42 @@ def test_memmap_and_sub_tensordict_observations(tmp_path):
     assert torch.equal(base["observation", "state"][:, 0], base["step"].float())
 
 
-def test_lean_window_equals_handoff_index_sampler_window(demos):
-    kw = dict(horizon=H, delays=DelayDistribution.uniform(3), seed=0)
-    lean = _LeanWindowSampler(demos.starts, demos.lengths, **kw)
-    ref = HandoffIndexSampler(demos.starts, demos.lengths, **kw)
+def test_window_equals_the_reference_window(demos):
+    sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=H, delays=DelayDistribution.uniform(3), seed=0)
     for d in range(4):
-        e, t = ref.valid_pairs(d)
+        e, t = sampler.valid_pairs(d)
         dd = torch.full_like(e, d)
-        assert torch.equal(lean.window(e, t, dd), ref.window(e, t, dd))
+        assert torch.equal(sampler.window(e, t, dd), reference_window(sampler, e, t, dd))
+
+
+@pytest.mark.parametrize("delays", [None, DelayDistribution.uniform(3)])
+def test_storage_at_equals_the_sampled_batch_and_the_reference_gather(demos, delays):
+    rb = make_training_buffer(demos, horizon=H, delays=delays, batch_size=32, seed=6)
+    td = rb.sample()
+    d = torch.zeros_like(td["step"]) if delays is None else td[keys.DELAY]
+    assert_same_batch(rb.storage.at(td["episode"], td["step"], d), td)
+    if delays is not None:
+        ref = HandoffSampler(demos, horizon=H, delays=delays, batch_size=1, seed=0)
+        for d in range(4):
+            e, t = ref.valid_pairs(d)
+            assert_same_batch(rb.storage.at(e, t, d), ref.gather(e, t, d))
+
+
+def test_storage_at_rejects_invalid_handoffs(demos):
+    storage = make_training_buffer(demos, horizon=H, delays=DelayDistribution.uniform(2), batch_size=2).storage
+    with pytest.raises(IndexError, match=r"invalid \(episode, t, d\): \[\(1, 1, 2\)\]"):
+        storage.at(torch.tensor([0, 1]), torch.tensor([2, 1]), 2)  # t < d
+    with pytest.raises(IndexError, match=r"\(0, 3, 0\)"):
+        storage.at(torch.tensor([0]), torch.tensor([3]), 0)  # t past the end of a 3-step episode
+    with pytest.raises(ValueError, match=r"d_max=2\], got \[3\]; build the storage with a larger d_max"):
+        storage.at(torch.tensor([1]), torch.tensor([5]), 3)
+    with pytest.raises(IndexError, match=r"\[0, 6\), got \[6\]"):
+        storage.at(torch.tensor([6]), torch.tensor([0]), 0)
+    with pytest.raises(ValueError, match=r"same length, got \(2,\), \(1,\)"):
+        storage.at(torch.tensor([0, 1]), torch.tensor([0]), 0)
+    base = make_training_buffer(demos, horizon=H, batch_size=2).storage
+    with pytest.raises(ValueError, match=r"got \[1\].*base batches have d = 0"):
+        base.at(torch.tensor([1]), torch.tensor([5]), 1)
 
 
 # -- sampling law ---------------------------------------------------------------------------
@@ -182,7 +214,7 @@ def test_teacher_chunks_equal_bank_sample_with_the_same_generator(demos, bank):
 
 
 def test_teacher_chunk_transform_after_handoff_window_transform(demos, bank):
-    """The transform also serves make_handoff_buffer's route (TensorStorage + HandoffWindowTransform in a Compose)."""
+    """The transform also serves a TensorStorage route (the reference HandoffWindowTransform in a Compose)."""
     delays = DelayDistribution.uniform(3)
     sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=H, delays=delays, seed=2)
     view = demos.data.select("observation", "action", "episode", "step")
@@ -224,8 +256,17 @@ def test_bad_arguments_raise(demos, bank, tmp_path):
         make_training_buffer("demos", **kw)
     with pytest.raises(TypeError, match="DelayDistribution"):
         make_training_buffer(demos, delays=3, **kw)
-    with pytest.raises(ValueError, match="d_max=6 and horizon=6"):
+    with pytest.raises(ValueError, match=r"need d_max < H .* got d_max=6 and H \(horizon\)=6; use a longer chunk"):
         make_training_buffer(demos, delays=DelayDistribution.uniform(6), **kw)
+    with pytest.raises(ValueError, match=r"need 0 <= d <= s .* got d_max=3 with s=2 \(make_training_buffer\)"):
+        make_training_buffer(demos, delays=DelayDistribution.uniform(3), s=2, **kw)
+    with pytest.raises(ValueError, match=r"got H=6, s=4, d_max=3 \(make_training_buffer\)"):
+        make_training_buffer(demos, delays=DelayDistribution.uniform(3), s=4, **kw)
+    with pytest.raises(ValueError, match=r"s \(executed actions per chunk\) must be an integer >= 1, got 0"):
+        make_training_buffer(demos, s=0, **kw)
+    make_training_buffer(demos, delays=DelayDistribution.uniform(3), s=3, **kw)  # s + d_max = H
+    with pytest.raises(ValueError, match=r"got d_max=6 and H \(horizon\)=6"):
+        DemoWindowStorage(demos, horizon=H, d_max=6)
     with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 0"):
         make_training_buffer(demos, horizon=H, batch_size=0)
     with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
@@ -263,9 +304,8 @@ def test_bad_arguments_raise(demos, bank, tmp_path):
     assert torch.equal(rb.storage.get(torch.tensor([0, 4]))["action"], demos.actions[[0, 4]])
 
 
-def test_make_handoff_buffer_passes_weights_through(demos):
-    from rfd_torchrl.data.handoff import make_handoff_buffer
-
+def test_reference_routes_agree_with_weights(demos):
+    """The two references agree with each other too (make_handoff_buffer passes the weights through)."""
     w = some_weights(demos)
     delays = DelayDistribution.uniform(3)
     rb = make_handoff_buffer(demos, horizon=H, delays=delays, batch_size=32, seed=4, weights=w)
@@ -299,7 +339,7 @@ def split_after_events(demos: Demonstrations) -> Demonstrations:
 def test_cut_chunks_stop_at_the_next_event_like_a_reference_loop():
     demos = demos_with_events()
     storage = DemoWindowStorage(demos, horizon=H, base=True, cut_key=("info", "event"))
-    sampler = _LeanWindowSampler(demos.starts, demos.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
+    sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
     for e in range(demos.num_episodes):
         ep = demos.episode(e)
         flags = ep["info", "event"].reshape(-1).tolist()
@@ -323,7 +363,7 @@ def test_cut_chunks_equal_the_chunks_of_episodes_split_after_their_events():
     zero = torch.zeros(len(idx), dtype=torch.long)
 
     def windows(d):
-        s = _LeanWindowSampler(d.starts, d.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
+        s = HandoffIndexSampler(d.starts, d.lengths, horizon=H, delays=DelayDistribution.fixed(0), seed=0)
         e = torch.repeat_interleave(torch.arange(d.num_episodes), d.lengths)
         return s.window(e, idx - d.starts[e], zero)
 

@@ -392,7 +392,7 @@ def test_assemble_results_reads_summaries_per_state_values_and_per_episode_succe
     import torch
 
     from rfd_torchrl import keys
-    from rfd_torchrl.envs.testing import IntegratorEnv
+    from envs import IntegratorEnv
     from rfd_torchrl.eval.closed_loop import evaluate
     from rfd_torchrl.eval.alignment import summarize_support
     from rfd_torchrl.pipeline.results import assemble_results

@@ -13,7 +13,8 @@ from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules.propose_resolve import ProposeResolveActor, select_proposals
 from rfd_torchrl.modules.resolver import Resolver, gaussian_log_density, standardized_distance
 from rfd_torchrl.objectives.resolver import ResolverLoss, resolver_nll, segment_moments
-from rfd_torchrl.training import OptimConfig, train
+from rfd_torchrl.training import OptimConfig
+from loop import train
 
 
 def _vla(horizon=4, action_dim=2, obs_dim=3):

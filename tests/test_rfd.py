@@ -10,7 +10,8 @@ from tensordict import TensorDict
 from rfd_torchrl import keys
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives.rfd import RFDLoss
-from rfd_torchrl.training import OptimConfig, train
+from rfd_torchrl.training import OptimConfig
+from loop import train
 
 
 def _pair(H=8, A=2, obs_dim=3):
@@ -128,10 +129,75 @@ def test_padding_and_set_keys():
     torch.testing.assert_close(loss_fn(td_demo_pad)["loss_rfd"], loss_fn(td)["loss_rfd"])
     renamed = td.clone()
     renamed["o_minus"] = renamed.pop(keys.OBS_MINUS)
-    loss_fn.set_keys(obs_minus="o_minus")
+    loss_fn.set_keys(observation="o_minus")  # one field name for o- across RFD, TT-RTC and TSS
     torch.testing.assert_close(loss_fn(renamed)["loss_rfd"], RFDLoss(copy.deepcopy(student), copy.deepcopy(teacher))(td)["loss_rfd"])
     with pytest.raises(ValueError, match="bogus"):
         loss_fn.set_keys(bogus="x")
+    with pytest.raises(ValueError, match=r"'obs_minus' is now called 'observation'.*observation='o_minus'"):
+        loss_fn.set_keys(obs_minus="o_minus")
+
+
+def test_one_field_name_and_one_network_attribute_across_losses():
+    from rfd_torchrl.objectives import FlowMatchingLoss, TeacherSampleLoss, TTRTCLoss
+
+    student, teacher = _pair()
+    losses = [RFDLoss(student, teacher), TTRTCLoss(student), TeacherSampleLoss(student), FlowMatchingLoss(student)]
+    assert all(loss.policy is student for loss in losses)
+    assert all(not hasattr(loss, "student") for loss in losses)
+    assert {loss.tensor_keys.observation for loss in losses[:3]} == {keys.OBS_MINUS}
+
+
+def test_state_dict_names_the_trained_network_policy_and_old_checkpoints_load():
+    student, teacher = _pair()
+    loss_fn = RFDLoss(student, teacher)
+    state = loss_fn.state_dict()
+    assert any(k.startswith("policy.") for k in state) and not any(k.startswith("student.") for k in state)
+    # A state dict saved when the network was registered as ``student`` (a checkpoint of a killed run) still loads.
+    old = {("student." + k[len("policy."):] if k.startswith("policy.") else k): v.clone() + 1.0
+           for k, v in state.items() if v.is_floating_point()}
+    old.update({k: v for k, v in state.items() if not v.is_floating_point()})
+    fresh = RFDLoss(copy.deepcopy(student), copy.deepcopy(teacher))
+    fresh.load_state_dict(old)
+    for k, v in fresh.policy.state_dict().items():
+        if v.is_floating_point():
+            assert torch.equal(v, student.state_dict()[k] + 1.0), k
+
+
+@pytest.mark.parametrize("kind", ["rfd", "ttrtc", "tss"])
+def test_a_base_batch_names_the_missing_handoff_entries(kind):
+    from rfd_torchrl.objectives import TeacherSampleLoss, TTRTCLoss
+
+    student, teacher = _pair()
+    loss_fn = {"rfd": lambda: RFDLoss(student, teacher), "ttrtc": lambda: TTRTCLoss(student),
+               "tss": lambda: TeacherSampleLoss(student)}[kind]()
+    base = TensorDict({keys.OBSERVATION: torch.randn(4, 3), keys.ACTION_CHUNK: torch.randn(4, 8, 2)}, [4])
+    with pytest.raises(KeyError, match=r"needs the entries \[\('handoff', 'obs_minus'\).*make_training_buffer.*delays="):
+        loss_fn(base)
+    if kind == "rfd":  # every missing handoff key is named
+        with pytest.raises(KeyError, match=r"'obs_plus'.*'prefix'.*'delay'"):
+            loss_fn(base)
+
+
+def test_seeded_generator_makes_the_loss_reproducible_whatever_the_global_seed():
+    student, teacher = _pair()
+    td = _handoffs().exclude(keys.FLOW_NOISE, keys.FLOW_TIME, keys.TEACHER_CHUNK)  # noise, time, B_V all drawn
+    values = []
+    for global_seed in (0, 1):
+        torch.manual_seed(global_seed)
+        before = torch.get_rng_state()
+        loss_fn = RFDLoss(student, teacher, teacher_num_steps=2, generator=torch.Generator().manual_seed(7))
+        values.append(loss_fn(td)["loss_rfd"].detach())
+        assert torch.equal(torch.get_rng_state(), before)  # the global RNG was not drawn from
+    assert torch.equal(values[0], values[1])
+    other = RFDLoss(student, teacher, teacher_num_steps=2, generator=torch.Generator().manual_seed(8))(td)["loss_rfd"]
+    assert not torch.equal(other.detach(), values[0])
+    # Without a generator the loss draws from the global RNG, exactly as before.
+    torch.manual_seed(3)
+    a = RFDLoss(student, teacher, teacher_num_steps=2)(td)["loss_rfd"]
+    torch.manual_seed(3)
+    assert torch.equal(a, RFDLoss(student, teacher, teacher_num_steps=2)(td)["loss_rfd"])
+    with pytest.raises(TypeError, match="generator must be a torch.Generator.*got int: 3"):
+        RFDLoss(student, teacher, generator=3)
 
 
 def test_incompatible_student_teacher_raise():

@@ -22,7 +22,8 @@ from rfd_torchrl.objectives.flow_matching import masked_mean
 from rfd_torchrl.objectives.rfd import RFDLoss
 from rfd_torchrl.objectives.tss import TeacherSampleLoss
 from rfd_torchrl.objectives.ttrtc import TTRTCLoss
-from rfd_torchrl.training import OptimConfig, train
+from rfd_torchrl.training import OptimConfig
+from loop import train
 
 
 def _identity_terms(teacher, student, n=40_000, H=6, scale_teacher=1.0):

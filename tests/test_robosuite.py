@@ -12,9 +12,10 @@ from rfd_torchrl import keys
 from rfd_torchrl.tasks.robomimic.dataset import env_from_robomimic, load_robomimic, write_robomimic
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.tasks.robomimic.env import TASKS, RobosuiteEnv, make_robosuite
-from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY
-from rfd_torchrl.tasks.robomimic.demonstrators import DisplaceObject, LateReactionRecorder, LiftDemonstrator, SimSnapshot
-from rfd_torchrl.envs.testing import lateral_offset
+from rfd_torchrl.keys import LABEL as LABEL_KEY
+from rfd_torchrl.tasks.demonstrator import LateReactionRecorder
+from rfd_torchrl.tasks.robomimic.demonstrators import DisplaceObject, LiftDemonstrator, SimSnapshot
+from envs import lateral_offset
 from rfd_torchrl.eval import evaluate
 
 
@@ -213,9 +214,9 @@ def test_late_reaction_recorder_executes_the_stale_route_and_records_the_reactio
         for t in range(t_event, t_event + lag):
             obs = traj["observation"][i, t].numpy().copy()
             obs[pose] = ghost
-            expected = np.clip(demo.act(demo.parse(obs), {"side": sides[i]}), -1.0, 1.0)
+            expected = np.clip(demo.control(demo.parse(obs), {"side": sides[i]}), -1.0, 1.0)
             np.testing.assert_allclose(traj["action"][i, t].numpy(), expected, atol=1e-6)
-            label = np.clip(demo.act(demo.parse(traj["observation"][i, t].numpy()), {"side": sides[i]}), -1.0, 1.0)
+            label = np.clip(demo.control(demo.parse(traj["observation"][i, t].numpy()), {"side": sides[i]}), -1.0, 1.0)
             np.testing.assert_allclose(traj[LABEL_KEY][i, t].numpy(), label, atol=1e-6)
     never, _, _ = _late_reaction_steps(prob=0.0, max_lag=5, steps=70, num_envs=2)
     assert torch.equal(never["action"], never[LABEL_KEY])

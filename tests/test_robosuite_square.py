@@ -8,7 +8,7 @@ import torch
 
 from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
 from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS, DisplaceObject, SquareDemonstrator
-from rfd_torchrl.envs.testing import lateral_offset
+from envs import lateral_offset
 
 HANDLE = "SquareNut_handle_site"
 
@@ -150,3 +150,21 @@ def test_square_features_are_the_simulator_geometry():
         fingers = data.qpos[sim.robots[0]._ref_gripper_joint_pos_indexes["right"]]
         assert abs(float(f[i, 32]) - abs(fingers[0] - fingers[1])) < 1e-5
     env.close()
+
+
+def test_square_features_have_their_own_constants_equal_to_the_experts():
+    """The policy's feature map names the task's geometry itself (no import of the demonstrator's module), with
+    the values the scripted expert uses, so features computed before and after are the same."""
+    import ast
+    from pathlib import Path
+
+    from rfd_torchrl.tasks.robomimic import features
+
+    tree = ast.parse(Path(features.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert "rfd_torchrl.tasks.robomimic.demonstrators" not in imported, imported
+    assert features.SQUARE_GRASP_OFFSET == SquareDemonstrator.grasp_offset
+    assert features.SQUARE_PEG_XY == tuple(SquareDemonstrator.peg)
+    f = features.SquareFeatures()
+    assert f.grasp_offset == SquareDemonstrator.grasp_offset
+    assert f.peg_xy.tolist() == torch.tensor(tuple(SquareDemonstrator.peg), dtype=torch.float32).tolist()

@@ -12,7 +12,7 @@ from policies import ConstantFieldPolicy, MixturePolicy, generic_mixer, random_m
 from rfd_torchrl import keys
 from rfd_torchrl.envs.delay import DelayTransform
 from rfd_torchrl.envs.delay_strategies import TraceDelay
-from rfd_torchrl.envs.testing import IntegratorEnv
+from envs import IntegratorEnv
 from rfd_torchrl.modules import ProposeResolveActor
 from rfd_torchrl.flow import (
     align_prefix,

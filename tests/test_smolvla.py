@@ -14,7 +14,7 @@ from torchrl.envs import Transform, TransformedEnv
 from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks  # noqa: E402
 
 from rfd_torchrl import keys  # noqa: E402
-from rfd_torchrl.envs.testing import IntegratorEnv  # noqa: E402
+from envs import IntegratorEnv  # noqa: E402
 from rfd_torchrl.eval import evaluate  # noqa: E402
 from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy  # noqa: E402
 from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_observation, tiny_smolvla  # noqa: E402

@@ -27,11 +27,13 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.trainers import Trainer
 
 from rfd_torchrl import keys
-from rfd_torchrl.data import BaseBatchSampler, Demonstrations
+from handoff_reference import BaseBatchSampler  # an object with .sample() and its own generator
+from rfd_torchrl.data import Demonstrations
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss, RFDLoss
 from rfd_torchrl.training.trainer import StepTrainer, make_trainer, train_with_trainer
-from rfd_torchrl.training.loop import OptimConfig, make_optimizer, train
+from rfd_torchrl.training import OptimConfig, make_optimizer
+from loop import train
 
 CFG = OptimConfig(lr=1e-2, warmup_steps=3, grad_clip=0.5, final_lr_fraction=0.1)
 STEPS = 20

@@ -12,7 +12,8 @@ from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.modules.proposers import TTRTCProposer
 from rfd_torchrl.objectives import FlowMatchingLoss
 from rfd_torchrl.objectives.ttrtc import TTRTCLoss
-from rfd_torchrl.training.loop import OptimConfig, train
+from rfd_torchrl.training import OptimConfig
+from loop import train
 
 H, A = 6, 2
 
@@ -178,15 +179,15 @@ def test_brief_fit_learns_prefix_conditioned_modes(one_thread):
 
 
 def test_reads_demonstrated_chunk_of_a_sampled_handoff_batch():
-    """On a HandoffSampler batch the loss reads B_D = a_{t-d:t-d+H} at DEMO_CHUNK with o- (the reference's inputs)."""
+    """On a sampled handoff batch the loss reads B_D = a_{t-d:t-d+H} at DEMO_CHUNK with o- (the reference's inputs)."""
     from rfd_torchrl.data.demos import Demonstrations
-    from rfd_torchrl.data.handoff import HandoffSampler
+    from rfd_torchrl.data.replay import make_training_buffer
 
     g = torch.Generator().manual_seed(0)
     eps = [TensorDict({"observation": torch.randn(n, 3, generator=g), "action": torch.randn(n, A, generator=g)}, [n])
            for n in (5, 7)]
-    td = HandoffSampler(Demonstrations.from_episodes(eps), horizon=H, delays=DelayDistribution.uniform(4),
-                        batch_size=32, seed=0).sample()
+    td = make_training_buffer(Demonstrations.from_episodes(eps), horizon=H, delays=DelayDistribution.uniform(4),
+                              batch_size=32, seed=0).sample()
     td[keys.FLOW_NOISE] = torch.randn(32, H, A, generator=g)
     td[keys.FLOW_TIME] = torch.rand(32, generator=g)
     assert td[keys.DEMO_IS_PAD].any()  # some chunks run past their episode's end

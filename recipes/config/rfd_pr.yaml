@@ -1,18 +1,27 @@
-# The main job: the paper's analysis end to end on the embedded env.
+# The main job: the paper's analysis end to end on the embedded env (tier: rfd_torchrl/tasks/embedded).
 #   python recipes/rfd_pr.py                      # default run (~24 min on this 2-core machine)
 #   python recipes/rfd_pr.py size=smoke           # reduced sizes for CI (~2 min)
 #   python recipes/rfd_pr.py env.non_markovian=false   # control: Markovian demonstrator
 #   python recipes/rfd_pr.py env.events=false          # control: no handoff-time events
+# Shared settings (chunk, policy, sampling, delays, methods, latency, the resolver's widths, learning
+# rates) are the groups of common/; this file holds the embedded tier's own, size/ the sizes.
 defaults:
-  - size: default
+  - /common/run@_global_
+  - /common/hydra@hydra
+  - /common/chunk@chunk
+  - /common/policy@policy
+  - /common/sampling@sampling
+  - /common/delays@delays
+  - /common/methods@methods
+  - /common/latency@latency
+  - /common/resolver@resolver
+  - /common/optim@_global_
   - _self_
+  - size: default                 # after _self_: a size file may also shorten the method lists
 
-seed: 0
-out_root: outputs/rfd_pr          # stage cache and reports; one folder per variant
-progress: true
+out_root: outputs/rfd_pr          # stage cache, reports and hydra's run folder; one folder per variant
 threads: 2                        # torch threads of the main process
 workers: 2                        # processes for independent stages (1 thread each; 1 = sequential)
-eval_workers: 1                   # processes simulating each evaluation's envs (docs/scale.md; same episodes)
 
 env:                              # EmbeddedEnvConfig fields (the benchmark's parameters are fixed)
   non_markovian: true
@@ -22,27 +31,25 @@ recording:                        # how demonstrations are recorded (docs/embedd
   late_lag: 9                     # after each event, 1..9 steps of the stale route are executed ...
   late_prob: 1.0                  # ... (for this share of events) while the demonstrator's reaction is recorded
 
-chunk:
-  H: 50                           # chunk length
-  s: 10                           # actions executed per chunk
-  N: 10                           # Euler steps
-
-policy:                           # MixerFlowPolicy (see benchmarks/bench_backbone.py)
+policy:
   features: relative              # the encoder reads RelativeFeatures (goal, hazard in the robot's frame); or raw
-  width: 64
-  depth: 3
-  patch: 5
-  time_dim: 16
 
-sampling:                         # the same for the base policy and every student (docs/embedded_env.md)
-  event_window: 20                # steps after an event drawn 1 + event_boost times as often
-  event_boost: 4.0
+hydra:
+  help:
+    app_name: rfd_pr
+    template: |-
+      recipes/rfd_pr.py: the paper's analysis end to end on the embedded env (rfd_torchrl/tasks/embedded).
+      Stages: demonstrations, base policy ("VLA"), teacher banks, TT-RTC / TSS / RFD students, resolver,
+      alignment at o+, closed loop versus delay (K = 1 and K proposals + PR), latency; then report.md and
+      results.json under out_root/<variant>/ (every stage cached: a rerun skips finished stages).
 
-delays:
-  train_max: 10                   # students train across d in 0..10
-  law: uniform                    # or exponential (p(d) ~ exp(d_max - d))
+      Sizes (size=...):
+        default   the paper's analysis at this library's scale (~24 min on 2 CPU cores)
+        smoke     every stage end to end at reduced sizes (~2 min; CI); the numbers are not evidence
+        tiny      the smallest sizes that run every kind of stage (~1 min; tests); the numbers mean nothing
 
-methods:
-  alignment: [rtc, ttrtc, paint, tss, rfd]
-  closed_loop: [naive, rtc, ttrtc, paint, rfd]
-  latency: rfd
+      Controls: env.non_markovian=false (Markovian demonstrator), env.events=false (no events).
+      Any key below can be overridden (key=value); an unknown or misspelt key is an error.
+
+      == Config ==
+      $CONFIG

@@ -6,11 +6,11 @@ step) kept in a TorchRL :class:`~torchrl.data.ReplayBuffer`, with
 set stays on disk, pages are read on demand) and
 :class:`~torchrl.data.LazyTensorStorage` otherwise. Episodes are stored contiguously:
 episode ``e`` occupies flat indices ``starts[e] .. starts[e] + lengths[e] - 1``, so the
-handoff sampler (:mod:`rfd_torchrl.data.handoff`) locates any ``(episode, t)`` in O(1).
+handoff sampler (:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`) locates any ``(episode, t)`` in O(1).
 
 Each step ``t`` of an episode holds the observation ``o_t`` seen before acting, the
-action ``a_t`` executed from it, the episode id (:data:`EPISODE`) and the step index
-within the episode (:data:`STEP`), plus any extra per-step entries (e.g. ``"success"``).
+action ``a_t`` executed from it, the episode id (:data:`~rfd_torchrl.keys.EPISODE`) and the step index
+within the episode (:data:`~rfd_torchrl.keys.STEP`), plus any extra per-step entries (e.g. ``"success"``).
 """
 from __future__ import annotations
 
@@ -31,13 +31,15 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 from rfd_torchrl import keys
+from rfd_torchrl.utils.checks import check_int
 from rfd_torchrl.utils.io import atomic_save, atomic_write_json
 
 __all__ = ["EPISODE", "STEP", "Demonstrations", "record_demonstrations"]
 
-#: Per-step episode id (long), ``0 .. num_episodes - 1`` in storage order.
+#: Aliases of :data:`rfd_torchrl.keys.EPISODE` (per-step episode id, long, ``0 .. num_episodes - 1`` in storage
+#: order) and :data:`rfd_torchrl.keys.STEP` (per-step index within its episode), kept for
+#: :mod:`rfd_torchrl.data.lerobot`; new code uses ``keys.EPISODE`` / ``keys.STEP``.
 EPISODE = keys.EPISODE
-#: Per-step index within its episode (long), ``0 .. length - 1``.
 STEP = keys.STEP
 
 _FORMAT = "rfd_torchrl.demonstrations/1"
@@ -85,7 +87,7 @@ class Demonstrations:
 
     Episode ``e`` is the flat slice ``data[starts[e] : starts[e] + lengths[e]]``; entry
     ``t`` of it holds ``o_t`` (under each of ``obs_keys``), the executed ``a_t`` (under
-    ``action_key``, ``[A]``), :data:`EPISODE` ``= e`` and :data:`STEP` ``= t``. The set is
+    ``action_key``, ``[A]``), ``keys.EPISODE = e`` and ``keys.STEP = t``. The set is
     read-only once built. Build it with :func:`record_demonstrations`,
     :meth:`from_episodes` or :meth:`load`.
 
@@ -149,7 +151,7 @@ class Demonstrations:
         self.metadata = dict(metadata or {})
         self._data = buffer.storage[:num_steps]
         present = set(self._data.keys(include_nested=True))
-        for key in (*self.obs_keys, self.action_key, EPISODE, STEP):
+        for key in (*self.obs_keys, self.action_key, keys.EPISODE, keys.STEP):
             if key not in present:
                 raise KeyError(f"the stored steps have no entry {key!r}; they hold {sorted(map(str, present))}")
         if self._data.get(self.action_key).dim() != 2:
@@ -226,7 +228,7 @@ class Demonstrations:
         """Builds a set from a list of episodes, each a tensordict of batch ``[T_i]``.
 
         Every episode must hold the same entries, among them ``obs_keys`` and
-        ``action_key`` (``[T_i, A]``); :data:`EPISODE` and :data:`STEP` are (re)written.
+        ``action_key`` (``[T_i, A]``); ``keys.EPISODE`` and ``keys.STEP`` are (re)written.
         With ``storage_dir`` the steps go to memmap files there (the directory must be
         empty or absent), otherwise to RAM.
 
@@ -247,8 +249,8 @@ class Demonstrations:
                 )
             n = ep.shape[0]
             ep = ep.clone(recurse=False)
-            ep.set(EPISODE, torch.full((n,), e, dtype=torch.long))
-            ep.set(STEP, torch.arange(n))
+            ep.set(keys.EPISODE, torch.full((n,), e, dtype=torch.long))
+            ep.set(keys.STEP, torch.arange(n))
             rows.append(ep)
         try:
             flat = torch.cat(rows, 0)
@@ -413,10 +415,7 @@ def record_demonstrations(
         >>> demos.metadata["seed"], demos.episode(2)["step"].tolist()
         (0, [0, 1])
     """
-    if not isinstance(num_episodes, int) or num_episodes < 1:
-        raise ValueError(f"num_episodes must be an integer >= 1, got {num_episodes!r}")
-    if not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+    num_episodes, max_steps = check_int("num_episodes", num_episodes, 1), check_int("max_steps", max_steps, 1)
     if len(env.batch_size) != 1:
         raise ValueError(f"env must have a one-dimensional batch size [N], got {tuple(env.batch_size)}")
     if "_reset" not in env.reset_keys:
@@ -459,8 +458,8 @@ def record_demonstrations(
                 if len(lengths) < num_episodes:
                     ep = torch.stack(pending[i], 0)
                     e = len(lengths)
-                    ep.set(EPISODE, torch.full((ep.shape[0],), e, dtype=torch.long))
-                    ep.set(STEP, torch.arange(ep.shape[0]))
+                    ep.set(keys.EPISODE, torch.full((ep.shape[0],), e, dtype=torch.long))
+                    ep.set(keys.STEP, torch.arange(ep.shape[0]))
                     buffer.extend(ep)
                     lengths.append(ep.shape[0])
                     if bool(capped[i]):

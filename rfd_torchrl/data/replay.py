@@ -1,16 +1,14 @@
 """TorchRL replay buffers for every training stage: base-policy batches, handoff tuples, teacher chunks.
 
 :func:`make_training_buffer` returns a :class:`~torchrl.data.ReplayBuffer` whose
-:meth:`~torchrl.data.ReplayBuffer.sample` draws, for the same seed, exactly the batches
-of today's samplers (a test pins it batch by batch):
+:meth:`~torchrl.data.ReplayBuffer.sample` draws (batch layout and sampling law:
+:mod:`rfd_torchrl.data.handoff`):
 
-* ``delays=None``: base-policy batches at the root keys, as
-  :class:`~rfd_torchrl.data.handoff.BaseBatchSampler` (``fit_base_policy``);
-* ``delays=law``: handoff tuples, as :class:`~rfd_torchrl.data.handoff.HandoffSampler`
-  (TT-RTC students);
+* ``delays=None``: base-policy batches ``(o_t, a_{t:t+H}, action_is_pad)`` at the root
+  keys (``fit_base_policy``);
+* ``delays=law``: handoff tuples ``(o-, P, d, o+, B_D)`` (TT-RTC students);
 * ``bank=...`` as well: plus a teacher chunk ``B_V`` at ``o+``
-  (:data:`~rfd_torchrl.keys.TEACHER_CHUNK`), drawn as ``fit_student``'s batch function
-  does (TSS and RFD students).
+  (:data:`~rfd_torchrl.keys.TEACHER_CHUNK`; TSS and RFD students).
 
 Its parts: the sampler is a :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`
 (one window of ``H + 2`` storage indices per example, with the optional per-step
@@ -18,25 +16,13 @@ Its parts: the sampler is a :class:`~rfd_torchrl.data.handoff.HandoffIndexSample
 demonstrations' tensors (no copy), which turns each window into its batch entry, and,
 with a bank, the buffer transform :class:`TeacherChunkTransform`.
 
-Why a storage of its own rather than :class:`~torchrl.data.TensorStorage` plus
-:class:`~rfd_torchrl.data.handoff.HandoffWindowTransform` (the route of
-:func:`~rfd_torchrl.data.handoff.make_handoff_buffer`, 0.47-0.52x the batches/s of
-:class:`~rfd_torchrl.data.handoff.HandoffSampler` on the main job's sizes,
-``benchmarks/bench_replay.py``), in the order the fixes were measured:
-
-* a tensordict indexed by a ``[B, H + 2]`` window gathers *every* entry at *every*
-  column by advanced indexing (about 4x an ``index_select`` of the same rows), while a
-  batch reads the observation at two columns (``o-``, ``o+``), the actions at ``H + 1``
-  and the episode and step at one: :class:`DemoWindowStorage` gathers only those rows,
-  one row gather per entry, and reads the delay and the padding off the window's
-  indices and a per-step ``(e, t, L_e - 1 - t)`` table (to 0.92-0.99x);
-* assembling the batch in a buffer transform costs TorchRL's transform pipeline
-  (``unlock_``, module dispatch, ``Compose``, an intermediate tensordict): about 8% of a
-  TT-RTC batch; :class:`DemoWindowStorage` returns the batch itself, and the sampler
-  builds its windows with fewer ops (to 1.07-1.12x). A teacher chunk still comes from
-  a buffer transform, which :class:`TeacherChunkTransform`'s faster bank gather (one
-  ``index_select`` instead of :meth:`TeacherBank.sample`'s two-index gather and
-  clone, 2.5x) more than pays for.
+The storage gathers only the rows a batch reads (the observation at two columns, the
+actions at ``H + 1``, one ``(e, t, L_e - 1 - t)`` table row) and returns the batch
+itself, rather than a :class:`~torchrl.data.TensorStorage` gathering every entry at
+every column followed by a transform that assembles the tuple: the library's former
+routes (direct gathers, and that ``TensorStorage`` route) are kept in
+``tests/handoff_reference.py``, which the tests check this buffer against batch by batch
+and ``python benchmarks/bench_replay.py`` times it against.
 """
 from __future__ import annotations
 
@@ -51,9 +37,9 @@ from torchrl.envs.transforms import Compose, Transform
 
 from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
-from rfd_torchrl.utils.checks import check_int
-from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations
-from rfd_torchrl.data.handoff import HandoffIndexSampler, _make_generator
+from rfd_torchrl.utils.checks import check_chunk_geometry, check_int
+from rfd_torchrl.data.demos import Demonstrations
+from rfd_torchrl.data.handoff import HandoffIndexSampler, _check_prefix_fits, _make_generator
 from rfd_torchrl.data.teacher_bank import TeacherBank
 
 __all__ = ["DemoWindowStorage", "TeacherChunkTransform", "TrainingReplayBuffer", "make_training_buffer"]
@@ -84,26 +70,6 @@ def _nested(entries: dict[NestedKey, Any]) -> dict:
     return out
 
 
-class _LeanWindowSampler(HandoffIndexSampler):
-    """:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler` with the same draws and windows, built with fewer ops.
-
-    :meth:`window` reuses ``s_e + t`` and a precomputed last index per episode (10 tensor
-    ops instead of 13; 15% faster on ``[256, 52]`` windows); a test checks it against the
-    parent's.
-    """
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._last = self.starts + self.lengths - 1
-
-    def window(self, e: Tensor, t: Tensor, d: Tensor) -> Tensor:
-        start = self.starts[e]
-        plus = start + t
-        begin = plus - d
-        chunk = torch.minimum(begin[:, None] + self._pos, self._last[e][:, None])
-        return torch.cat([torch.maximum(begin - 1, start)[:, None], chunk, plus[:, None]], 1)
-
-
 class DemoWindowStorage(TensorStorage):
     """A read-only TorchRL storage over a demonstration set that turns sampled windows into training batches.
 
@@ -114,13 +80,11 @@ class DemoWindowStorage(TensorStorage):
     ``0`` the action before ``o-``, columns ``1 .. H`` ``o-`` and ``B_D`` clamped at the
     episode's last step, column ``H + 1`` ``o+``) returns that window's batch entry:
 
-    * handoff tuples (``base=False``), the entries of
-      :class:`~rfd_torchrl.data.handoff.HandoffSampler`: ``o- = obs[w_1]``,
+    * handoff tuples (``base=False``, :mod:`rfd_torchrl.data.handoff`): ``o- = obs[w_1]``,
       ``o+ = obs[w_{H+1}]``, ``d = w_{H+1} - w_1``, ``B_D = action[w_{1..H}]``,
       ``P[i] = action[w_{min(i + 1, d)}]``, ``DEMO_IS_PAD[i] = i > L_e - 1 - t + d``
       (``t - d + i >= L_e``), ``"episode"`` and ``"step"`` (``e``, ``t``);
-    * base-policy batches (``base=True``, windows drawn with ``d = 0``), the entries of
-      :class:`~rfd_torchrl.data.handoff.BaseBatchSampler`:
+    * base-policy batches (``base=True``, windows drawn with ``d = 0``):
       :data:`~rfd_torchrl.keys.OBSERVATION` ``= o_t``,
       :data:`~rfd_torchrl.keys.ACTION_CHUNK` ``= a_{t:t+H}`` (padded by repeating the
       last action), :data:`~rfd_torchrl.keys.ACTION_IS_PAD`, ``"episode"``, ``"step"``.
@@ -130,13 +94,28 @@ class DemoWindowStorage(TensorStorage):
     from a table built from ``starts`` and ``lengths``, 24 bytes a step). Any other index
     (an integer, a slice, a 1-d index) gets the stored steps, as
     :class:`~torchrl.data.TensorStorage`. Writing raises: the buffer serves recorded
-    demonstrations.
+    demonstrations. :meth:`at` gives the batch at chosen ``(episode, t, d)``.
+
+    ==================================  =====================  =============================
+    handoff batch (``base=False``)      shape                  content
+    ==================================  =====================  =============================
+    ``keys.OBS_MINUS``                  ``[B, *obs]``          ``o_{t-d}``
+    ``keys.OBS_PLUS``                   ``[B, *obs]``          ``o_t``
+    ``keys.PREFIX``                     ``[B, d_max, A]``      ``P``, padded (module doc)
+    ``keys.DELAY``                      ``[B]`` long           ``d``
+    ``keys.DEMO_CHUNK``                 ``[B, H, A]``          ``B_D``, padded (module doc)
+    ``keys.DEMO_IS_PAD``                ``[B, H]`` bool        ``t - d + i >= L_e``
+    ``keys.EPISODE``, ``keys.STEP``     ``[B]`` long           ``e`` and ``t``
+    ==================================  =====================  =============================
+
+    ``*obs`` is the shape of the stored observation (a sub-tensordict works too).
 
     Args:
         demos: the demonstration set.
 
     Keyword Args:
-        horizon: ``H``. d_max: width of :data:`~rfd_torchrl.keys.PREFIX` (handoffs).
+        horizon: chunk length ``H`` (``> d_max``).
+        d_max: width of :data:`~rfd_torchrl.keys.PREFIX` (handoffs), the largest delay.
         base: base-policy batches instead of handoff tuples.
         obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
         cut_key: base batches only: a recorded boolean entry (an event flag, e.g.
@@ -174,14 +153,13 @@ class DemoWindowStorage(TensorStorage):
             raise TypeError(f"base must be a bool, got {base!r}")
         if base and self.d_max:
             raise ValueError(f"base-policy batches have d = 0: got d_max={d_max!r} with base=True")
-        if self.d_max >= self.horizon:
-            raise ValueError(f"need d_max < horizon, got d_max={self.d_max!r} and horizon={self.horizon!r}")
+        _check_prefix_fits(self.d_max, self.horizon)
         self.base = base
         self.obs_key = demos.obs_keys[0] if obs_key is None else obs_key
         if self.obs_key not in set(demos.data.keys(include_nested=True)):
             raise KeyError(f"obs_key {self.obs_key!r} is not stored in the demonstrations (obs_keys={demos.obs_keys})")
         self.action_key = demos.action_key
-        super().__init__(demos.data.select(self.obs_key, self.action_key, EPISODE, STEP))
+        super().__init__(demos.data.select(self.obs_key, self.action_key, keys.EPISODE, keys.STEP))
         self._obs, self._action = self._storage.get(self.obs_key), self._storage.get(self.action_key)
         lengths = demos.lengths
         episode = torch.repeat_interleave(torch.arange(lengths.numel()), lengths)
@@ -200,6 +178,48 @@ class DemoWindowStorage(TensorStorage):
             self._table[:, 2] = last[torch.searchsorted(last, index)] - index
         self._pos = torch.arange(self.horizon)
         self._pos1 = torch.arange(1, self.d_max + 1)
+        self._starts, self._lengths = demos.starts, demos.lengths
+
+    def at(self, episode: Tensor, t: Tensor, d: int | Tensor = 0) -> TensorDict:
+        """The batch entry (class docstring) at given ``(episode, t)`` pairs ``[B]`` with delay(s) ``d``.
+
+        ``t`` is the step within the episode (that of ``o+``); each pair must satisfy
+        ``d <= t < L_episode`` and ``0 <= d <= d_max`` (``d = 0`` for base batches). The
+        window is :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`'s, so a sampled
+        batch equals ``at`` of its own ``"episode"``, ``"step"`` and delays.
+
+        Example:
+            >>> ep = TensorDict({"observation": torch.zeros(3, 1), "action": torch.arange(3.0)[:, None]}, [3])
+            >>> storage = DemoWindowStorage(Demonstrations.from_episodes([ep]), horizon=2, d_max=1)
+            >>> td = storage.at(torch.tensor([0, 0]), torch.tensor([0, 2]), 0)
+            >>> td["handoff", "prefix"][:, 0, 0].tolist()   # d = 0: a_t at t = 0, else a_{t-1}
+            [0.0, 1.0]
+            >>> storage.at(torch.tensor([0]), torch.tensor([1]), 2)
+            Traceback (most recent call last):
+            ...
+            ValueError: delays must lie in [0, d_max=1], got [2]; build the storage with a larger d_max
+        """
+        episode = torch.as_tensor(episode).long().reshape(-1).cpu()
+        t = torch.as_tensor(t).long().reshape(-1).cpu()
+        d = torch.as_tensor(d).long().cpu()
+        d = d.expand_as(t).clone() if d.dim() == 0 else d.reshape(-1)
+        if not (episode.shape == t.shape == d.shape):
+            raise ValueError(f"episode, t and d must have the same length, got {tuple(episode.shape)}, "
+                             f"{tuple(t.shape)}, {tuple(d.shape)}")
+        num_episodes = self._lengths.numel()
+        if ((episode < 0) | (episode >= num_episodes)).any():
+            raise IndexError(f"episode indices must lie in [0, {num_episodes}), got {episode.tolist()}")
+        if ((d < 0) | (d > self.d_max)).any():
+            raise ValueError(f"delays must lie in [0, d_max={self.d_max}], got {d.tolist()}; build the storage "
+                             f"with a larger d_max" + (" (base batches have d = 0)" if self.base else ""))
+        bad = (t < d) | (t >= self._lengths[episode])
+        if bad.any():
+            raise IndexError(f"need d <= t < episode length (o- = o_(t-d) and o+ = o_t inside the episode); invalid "
+                             f"(episode, t, d): {list(zip(episode[bad].tolist(), t[bad].tolist(), d[bad].tolist()))}")
+        start = self._starts[episode]
+        begin = start + t - d
+        chunk = torch.minimum(begin[:, None] + self._pos, (start + self._lengths[episode] - 1)[:, None])
+        return self.get(torch.cat([torch.maximum(begin - 1, start)[:, None], chunk, (start + t)[:, None]], 1))
 
     def get(self, index):
         """The batch entry (class docstring) of a ``[B, H + 2]`` window, else the stored steps at ``index``."""
@@ -222,15 +242,15 @@ class DemoWindowStorage(TensorStorage):
             entries = {
                 keys.OBS_MINUS: obs[:, 0],
                 keys.OBS_PLUS: obs[:, 1],
-                # P[i] = window action 1 + min(i, d - 1) = min(i + 1, d) (column 0 at d = 0), as HandoffSampler
+                # P[i] = window action 1 + min(i, d - 1) = min(i + 1, d) (column 0 at d = 0)
                 keys.PREFIX: torch.gather(actions, 1, torch.minimum(self._pos1, d[:, None])[..., None].expand(
                     -1, -1, actions.shape[-1])),
                 keys.DELAY: d,
                 keys.DEMO_CHUNK: actions[:, 1 : H + 1],
                 keys.DEMO_IS_PAD: self._pos > (plus[:, 2] + d)[:, None],
             }
-        entries[EPISODE] = plus[:, 0]
-        entries[STEP] = plus[:, 1]
+        entries[keys.EPISODE] = plus[:, 0]
+        entries[keys.STEP] = plus[:, 1]
         return TensorDict._new_unsafe(_nested(entries), batch_size=torch.Size([index.shape[0]]))
 
     def set(self, *args, **kwargs):
@@ -258,9 +278,10 @@ class TeacherChunkTransform(Transform):
     (those of ``o+`` in handoff and base batches alike): it equals the window's last
     column, since :class:`~rfd_torchrl.data.demos.Demonstrations` stores its episodes
     contiguously in order (checked when it is built), and unlike the window it is in
-    every batch, so the transform works on :class:`DemoWindowStorage`'s batches and
-    after :class:`~rfd_torchrl.data.handoff.HandoffWindowTransform` in a ``Compose``
-    (the route of :func:`~rfd_torchrl.data.handoff.make_handoff_buffer`) alike.
+    every batch, so the transform works on :class:`DemoWindowStorage`'s batches and on
+    any other buffer whose batches carry those two entries (e.g. after a transform that
+    assembles handoffs from a plain :class:`~torchrl.data.TensorStorage`, in a
+    :class:`~torchrl.envs.transforms.Compose`).
 
     Args:
         bank: a complete teacher bank ``[num_steps, M, H, A]``.
@@ -300,7 +321,7 @@ class TeacherChunkTransform(Transform):
         if starts.dim() != 1 or starts.is_floating_point():
             raise ValueError(f"starts must be a 1-d integer tensor, got dtype {starts.dtype} and shape "
                              f"{tuple(starts.shape)}")
-        super().__init__(in_keys=[EPISODE, STEP], out_keys=[out_key])
+        super().__init__(in_keys=[keys.EPISODE, keys.STEP], out_keys=[out_key])
         self.bank = bank
         self.starts = starts.long().cpu()
         self.num_samples = num_samples
@@ -310,7 +331,7 @@ class TeacherChunkTransform(Transform):
         self._rows = bank.chunks.view(-1, *bank.chunks.shape[2:])  # [num_obs * M, H, A], a view of the memmap
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        index = self.starts[tensordict.get(EPISODE)] + tensordict.get(STEP)  # flat index of o+
+        index = self.starts[tensordict.get(keys.EPISODE)] + tensordict.get(keys.STEP)  # flat index of o+
         # TeacherBank.sample's draw (the same randint), gathered with one index_select of rows index * M + pick
         # rather than its two-index advanced indexing and clone (2.5x faster; a test pins the equality).
         pick = torch.randint(0, self._m, (index.numel(),), generator=self.generator)
@@ -376,39 +397,27 @@ def make_training_buffer(
     seed: int = 0,
     obs_key: NestedKey | None = None,
     cut_key: NestedKey | None = None,
+    s: int | None = None,
 ) -> TrainingReplayBuffer:
     """The replay buffer of a training stage: base-policy batches, handoff tuples, or those with teacher chunks.
 
-    ``rb.sample()`` returns, for the same ``seed``, the batches of (a test checks them
-    batch by batch, values and keys):
-
     =====================================  ==============================================================
-    arguments                              same batches as
+    arguments                              each ``rb.sample()``
     =====================================  ==============================================================
-    ``delays=None``                        ``BaseBatchSampler(demos, horizon=, batch_size=, seed=, weights=)``
-    ``delays=law``                         ``HandoffSampler(demos, horizon=, delays=, batch_size=, seed=, weights=)``
+    ``delays=None``                        base-policy batches ``(o_t, a_{t:t+H}, action_is_pad)`` at
+                                           the root keys, ``(e, t)`` drawn as a ``d = 0`` handoff
+    ``delays=law``                         handoff tuples (:class:`DemoWindowStorage`'s table), ``d ~ law``
     ``delays=law, bank=b``                 the above plus ``TEACHER_CHUNK = b.sample(starts[e] + t,
                                            generator=Generator().manual_seed(seed + 1), num_samples=bank_samples)``
-                                           (``fit_student``'s batch function)
     =====================================  ==============================================================
 
     ``(e, t)`` is drawn with probability proportional to ``weights[starts[e] + t]`` (the
     weight of ``o+``, one per stored step; ``None``: uniform) among the valid pairs of the
-    drawn ``d`` (``d = 0`` for base batches). The sampler's generator is seeded with
-    ``seed`` and the teacher's with ``seed + 1``; both are exposed as
-    :attr:`TrainingReplayBuffer.generators` for checkpoints. A bank with ``delays=None``
-    attaches ``B_V`` at ``o_t``.
-
-    Speed: faster than the direct samplers in every run. ``python benchmarks/bench_replay.py``
-    (256 episodes of 280-320 steps, 7-d observations, 2-d actions, ``H = 50``,
-    ``d ~ U{0..10}``, batch 256, 1 thread, interleaved repeats, two runs in RAM and one
-    memory-mapped) measured this buffer's batches/s over the direct route's at
-    1.24-1.27x for base batches (``BaseBatchSampler``), 1.07-1.12x for TT-RTC handoffs
-    (``HandoffSampler``) and 1.09-1.12x for RFD / TSS handoffs with an ``M = 8`` bank
-    (``HandoffSampler`` plus ``fit_student``'s ``bank.sample``); the
-    :class:`~torchrl.data.TensorStorage` route of
-    :func:`~rfd_torchrl.data.handoff.make_handoff_buffer` measured 0.47-0.52x (why:
-    module docstring).
+    drawn ``d`` (``d = 0`` for base batches; :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`).
+    The sampler's generator is seeded with ``seed`` and the teacher's with ``seed + 1``;
+    both are exposed as :attr:`TrainingReplayBuffer.generators` for checkpoints. A bank
+    with ``delays=None`` attaches ``B_V`` at ``o_t``. ``rb.storage.at(e, t, d)``
+    (:meth:`DemoWindowStorage.at`) gives the batch at chosen handoffs.
 
     Args:
         demos: the demonstration set.
@@ -425,18 +434,26 @@ def make_training_buffer(
         obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
         cut_key: base batches only: chunks end at the steps this flag marks
             (:class:`DemoWindowStorage`).
+        s: actions executed per chunk; when given, the chunk geometry ``d_max <= s``,
+            ``s + d_max <= H`` is checked (:func:`~rfd_torchrl.utils.checks.check_chunk_geometry`).
+            It does not change the batches.
 
     Example:
-        >>> from rfd_torchrl.data.handoff import HandoffSampler
-        >>> acts = torch.arange(6.0)[:, None]
+        >>> acts = torch.arange(6.0)[:, None]                 # one 6-step episode, a_t = t, o_t = 10 + t
         >>> demos = Demonstrations.from_episodes([TensorDict({"observation": 10 + acts, "action": acts}, [6])])
         >>> rb = make_training_buffer(demos, horizon=3, delays=DelayDistribution.uniform(2), batch_size=4, seed=0)
-        >>> ref = HandoffSampler(demos, horizon=3, delays=DelayDistribution.uniform(2), batch_size=4, seed=0)
-        >>> all(bool((rb.sample() == ref.sample()).all()) for _ in range(3))
+        >>> td = rb.sample()
+        >>> bool((td["handoff", "obs_minus"][:, 0] == 10 + td["step"] - td["handoff", "delay"]).all())
+        True
+        >>> bool((rb.storage.at(td["episode"], td["step"], td["handoff", "delay"]) == td).all())
         True
         >>> base = make_training_buffer(demos, horizon=3, batch_size=2, seed=0).sample()
         >>> base["observation"][:, 0].tolist() == (10 + base["step"]).tolist()
         True
+        >>> make_training_buffer(demos, horizon=3, batch_size=2, delays=DelayDistribution.uniform(2), s=2)
+        Traceback (most recent call last):
+        ...
+        ValueError: need s + d_max <= H (the executed segment d:d+s inside the chunk), got H=3, s=2, d_max=2 (make_training_buffer); use a longer chunk or a smaller s or d_max
     """
     if not isinstance(demos, Demonstrations):
         raise TypeError(f"demos must be a Demonstrations set, got {type(demos).__name__}")
@@ -450,7 +467,9 @@ def make_training_buffer(
         raise ValueError(f"bank_samples={bank_samples!r} needs a teacher bank (bank=None)")
     base = delays is None
     law = DelayDistribution.fixed(0) if base else delays
-    sampler = _LeanWindowSampler(demos.starts, demos.lengths, horizon=horizon, delays=law, seed=seed, weights=weights)
+    if s is not None:
+        check_chunk_geometry(horizon, s, law.max, what="make_training_buffer")
+    sampler = HandoffIndexSampler(demos.starts, demos.lengths, horizon=horizon, delays=law, seed=seed, weights=weights)
     storage = DemoWindowStorage(demos, horizon=horizon, d_max=sampler.d_max, base=base, obs_key=obs_key,
                                 cut_key=cut_key)
     transforms = []

@@ -32,7 +32,8 @@ Outputs (observation entries of the handoff-level env), all per env:
 
 Rewards are summed over the executed inner steps; done flags come from the step where
 the episode ended; the rest of the chunk is not executed for that env (the others go
-on). Other per-step entries are aggregated (:func:`default_aggregation`).
+on). Other per-step entries are aggregated (:func:`default_aggregation`). Bad chunks,
+strategies and delays are refused, with the value quoted (:mod:`rfd_torchrl.envs.delay_checks`).
 """
 from __future__ import annotations
 
@@ -45,7 +46,9 @@ from torchrl.data import Binary, Bounded, Composite
 from torchrl.envs.transforms import Transform
 
 from rfd_torchrl import keys
+from rfd_torchrl.envs.delay_checks import check_shard, checked_chunk, checked_delays, strategy_max_delay
 from rfd_torchrl.envs.delay_strategies import DelayStrategy, FixedDelay
+from rfd_torchrl.utils.checks import check_chunk_geometry
 
 __all__ = ["DelayTransform", "default_aggregation", "window_key", "EXECUTED_STEPS", "AGGREGATIONS"]
 
@@ -126,26 +129,36 @@ class DelayTransform(Transform):
 
     Subclasses may override :meth:`form_prefix` (how ``P'`` is formed),
     :meth:`form_prev_chunk` (how ``Y`` is formed) and :meth:`prev_chunk_valid` (where it
-    is real).
+    is real). At every (partial) reset the transform calls the strategy's
+    :meth:`~rfd_torchrl.envs.delay_strategies.DelayStrategy.on_reset` with the mask of the
+    envs that reset.
 
-    Example:
+    Example (the embedded tier's 2-D robot, ``A = 2``; the chunk's position ``i`` holds ``(i + 1) / 4``):
         >>> from torchrl.envs import TransformedEnv
-        >>> from rfd_torchrl.envs.testing import IntegratorEnv
-        >>> env = TransformedEnv(IntegratorEnv(2, 1, init_scale=0.0, max_steps=50),
-        ...                      DelayTransform(1, s=2, H=4))
+        >>> from rfd_torchrl.tasks.embedded import EmbeddedEnv
+        >>> env = TransformedEnv(EmbeddedEnv(num_envs=2, seed=0), DelayTransform(1, s=2, H=4))
         >>> td = env.reset()
         >>> td[keys.DELAY].tolist()
         [0, 0]
-        >>> td[keys.ACTION_CHUNK] = torch.arange(1.0, 5.0).expand(2, 4).unsqueeze(-1)
+        >>> td[keys.ACTION_CHUNK] = torch.arange(1.0, 5.0).div(4).reshape(1, 4, 1).expand(2, 4, 2)
         >>> out = env.step(td)["next"]
-        >>> out["observation"].squeeze(-1).tolist()  # executed B~[0:2] = 1, 2
-        [3.0, 3.0]
-        >>> out[keys.OBS_MINUS].squeeze(-1).tolist(), out[keys.PREFIX].squeeze(-1).tolist()
-        ([1.0, 1.0], [[2.0], [2.0]])
-        >>> out[keys.PREV_CHUNK][0].squeeze(-1).tolist()  # Y[i] = B~[0 + 2 - 1 + i]
-        [2.0, 3.0, 4.0, 4.0]
+        >>> out[keys.DELAY].tolist(), out[keys.EXECUTED_STEPS].tolist()  # executed B~[0:2]
+        ([1, 1], [2, 2])
+        >>> out[keys.PREFIX][0].tolist()  # P' = U[1:2], the action still running while the next chunk is planned
+        [[0.5, 0.5]]
+        >>> bool((out[keys.OBS_PLUS] == out["observation"]).all()), bool((out[keys.OBS_MINUS] != out[keys.OBS_PLUS]).any())
+        (True, True)
+        >>> out[keys.PREV_CHUNK][0, :, 0].tolist()  # Y[i] = B~[0 + 2 - 1 + i]
+        [0.5, 0.75, 1.0, 1.0]
         >>> out[keys.PREV_VALID][0].tolist(), td[keys.PREV_VALID][0].tolist()  # B~ ends at position 3
         ([True, True, True, False], [False, False, False, False])
+
+    A chunk the env cannot execute is refused, e.g. one action coordinate for a 2-D robot:
+        >>> td = env.reset().set(keys.ACTION_CHUNK, torch.zeros(2, 4, 1))
+        >>> env.step(td)
+        Traceback (most recent call last):
+        ...
+        ValueError: action-width mismatch: the chunk at ('vla_action', 'chunk') has A=1 action entries per step, the base env's action spec at 'action' has A=2; make the policy produce the env's actions (e.g. action_dim=2)
     """
 
     def __init__(
@@ -163,24 +176,12 @@ class DelayTransform(Transform):
         shard: tuple[int, int] | None = None,
     ):
         super().__init__()
-        if shard is not None:
-            if (len(tuple(shard)) != 2 or any(isinstance(v, bool) or int(v) != v for v in shard)
-                    or not 0 <= shard[0] < shard[1]):
-                raise ValueError(f"shard must be (first, total) with 0 <= first < total, got {shard!r}")
-            shard = (int(shard[0]), int(shard[1]))
-        self.shard = shard
+        self.shard = check_shard(shard)
         if isinstance(delay, int) and not isinstance(delay, bool):
             delay = FixedDelay(delay)
         if not isinstance(delay, DelayStrategy):
             raise TypeError(f"delay must be a DelayStrategy or an int, got {delay!r}")
-        for name, value in (("s", s), ("H", H)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-        d_max = int(delay.max_delay)
-        if not 0 <= d_max <= s:
-            raise ValueError(f"need 0 <= d <= s, got d_max={d_max} with s={s} (strategy {delay!r})")
-        if s + d_max > H:
-            raise ValueError(f"need s + d_max <= H, got s={s}, d_max={d_max}, H={H}")
+        H, s, d_max = check_chunk_geometry(H, s, strategy_max_delay(delay), what=f"strategy {delay!r}")
         aggregation = {unravel_key(k): v for k, v in dict(aggregation or {}).items()}
         for k, mode in aggregation.items():
             if mode not in AGGREGATIONS:
@@ -387,6 +388,7 @@ class DelayTransform(Transform):
         reset = None if tensordict is None else tensordict.get("_reset", None)
         mask = torch.ones(batch, dtype=torch.bool, device=device) if reset is None else (
             reset.reshape(*batch, -1).any(-1))
+        self.strategy.on_reset(self._whole_batch(mask))
         zeros = torch.zeros(batch, dtype=torch.long, device=device)
         if self._delay is None or self._delay.shape != batch:
             self._delay = zeros.clone()
@@ -448,13 +450,10 @@ class DelayTransform(Transform):
         batch, device = td.batch_size, td.device
         if self._delay is None or self._delay.shape != batch:
             raise RuntimeError("DelayTransform: call env.reset() before the first step")
-        chunk = td.get(self.chunk_key)
-        if chunk.shape[-2] != self.H:
-            raise ValueError(f"expected a chunk with H={self.H} positions at {self.chunk_key!r}, got {tuple(chunk.shape)}")
+        chunk = checked_chunk(td, self.chunk_key, batch, self.H, plan["action_dim"], plan["action_key"],
+                              env_keys=plan["specs"])
         delay = self._delay.to(device)
-        next_delay = self._sample_delays(batch).to(device=device, dtype=torch.long)
-        if next_delay.shape != batch or bool((next_delay < 0).any() or (next_delay > self.d_max).any()):
-            raise ValueError(f"the delay strategy returned {next_delay.tolist()}, expected shape {tuple(batch)} in 0..{self.d_max}")
+        next_delay = checked_delays(self._sample_delays(batch), self.strategy, batch, self.d_max, device)
         index = delay.unsqueeze(-1) + torch.arange(self.s, device=device)
         continuation = chunk.gather(-2, index.unsqueeze(-1).expand(*index.shape, chunk.shape[-1]))
         live = td.get("_step", None)
@@ -483,13 +482,25 @@ class DelayTransform(Transform):
             window={k: torch.zeros(plan["specs"][k].shape, dtype=torch.bool, device=device) for k in plan["window_keys"]},
         )
 
+    def _check_shard(self, batch: torch.Size) -> tuple[int, int]:
+        if len(batch) != 1 or self.shard[0] + batch[0] > self.shard[1]:
+            raise ValueError(f"shard {self.shard} needs a batch [n] with first + n <= total, got {tuple(batch)}")
+        return self.shard
+
+    def _whole_batch(self, mask: torch.Tensor) -> torch.Tensor:
+        """``mask`` ``[*batch]`` over the strategy's batch: with a ``shard``, ``[total]`` with this transform's rows."""
+        if self.shard is None:
+            return mask.clone()
+        first, total = self._check_shard(mask.shape)
+        whole = torch.zeros(total, dtype=torch.bool, device=mask.device)
+        whole[first:first + mask.shape[0]] = mask
+        return whole
+
     def _sample_delays(self, batch: torch.Size) -> torch.Tensor:
         """The next handoff's delays ``[*batch]``; with a ``shard``, this transform's rows of the whole batch's draw."""
         if self.shard is None:
             return self.strategy.sample(tuple(batch), self._generator)
-        first, total = self.shard
-        if len(batch) != 1 or first + batch[0] > total:
-            raise ValueError(f"shard {self.shard} needs a batch [n] with first + n <= total, got {tuple(batch)}")
+        first, total = self._check_shard(batch)
         delays = self.strategy.sample((total,), self._generator)
         return delays[first:first + batch[0]] if delays.shape == (total,) else delays
 

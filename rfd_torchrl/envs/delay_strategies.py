@@ -1,19 +1,27 @@
-"""Delay strategies: where the inference delay ``d`` of each handoff comes from.
+"""Delay strategies: how many control steps each plan arrives late.
 
-The delay transform (:class:`rfd_torchrl.envs.delay.DelayTransform`) asks its strategy
-for the delay ``d'`` of the next handoff once per macro-step (method.md, "Execution
-timeline"; paper Sec. 2): ``d'`` actions of the executed continuation are committed
-while inference runs. A strategy is a small object with
+A delay ``d`` is a whole number of control steps, not a wall-clock latency: the number
+of actions of the executed continuation that are committed while the next chunk is
+inferred (paper Sec. 2, the execution timeline). The delay transform
+(:class:`rfd_torchrl.envs.delay.DelayTransform`) asks its strategy for the delay ``d'``
+of the next handoff once per macro-step. A strategy is a small object with
 
 * :attr:`DelayStrategy.max_delay` -- the largest delay it can return (``d_max``), which
-  sizes the prefix entry and is validated against ``s`` and ``H``;
+  sizes the prefix entry and is validated against ``s`` and ``H`` when the transform is
+  built (a strategy without it is refused there);
 * :meth:`DelayStrategy.sample` ``(batch_shape, generator) -> long tensor`` in
-  ``{0, ..., max_delay}``;
-* :meth:`DelayStrategy.reset` -- optional rewind; the transform never calls it (a trace
-  plays on across episode resets, so the delays do not depend on when episodes end).
+  ``{0, ..., max_delay}`` (a non-integral delay is an error, not floored);
+* :meth:`DelayStrategy.on_reset` ``(mask)`` -- called by the transform at every (partial)
+  env reset with the ``[*batch]`` bool mask of the envs that reset: a stateful strategy
+  (a per-env Markov chain) restarts those envs' state there. No-op by default;
+* :meth:`DelayStrategy.reset` -- optional rewind called by the user, never by the
+  transform (a trace plays on across episode resets, so its delays do not depend on when
+  episodes end).
 
 To add one (e.g. a delay that depends on a load model), subclass
-:class:`DelayStrategy`, set ``max_delay`` and implement ``sample``.
+:class:`DelayStrategy`, set ``max_delay`` and implement ``sample`` (``docs/delay_transform.md``
+has a log-normal latency and a Markov-chain example). A latency measured in seconds becomes
+control steps with ``ceil(latency / control_period)`` (:class:`TraceDelay`).
 """
 from __future__ import annotations
 
@@ -24,20 +32,17 @@ import torch
 from torch import Tensor
 
 from rfd_torchrl.delays import DelayDistribution
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["DelayStrategy", "FixedDelay", "RandomDelay", "TraceDelay"]
 
 
-def _check_delay(d, name: str = "delay") -> int:
-    if isinstance(d, bool) or int(d) != d or d < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {d!r}")
-    return int(d)
-
-
 class DelayStrategy:
-    """Base class: draws the delay ``d'`` of each handoff (method.md, Execution timeline).
+    """Base class: draws the delay ``d'`` (control steps) of each handoff (paper Sec. 2).
 
-    Subclasses set :attr:`max_delay` and implement :meth:`sample`.
+    Subclasses set :attr:`max_delay` (there is no default: the transform refuses a
+    strategy without it) and implement :meth:`sample`; stateful ones override
+    :meth:`on_reset`.
 
     Example:
         >>> class AlwaysOne(DelayStrategy):
@@ -48,12 +53,23 @@ class DelayStrategy:
         [1, 1]
     """
 
-    #: Largest delay this strategy can return (``d_max``).
-    max_delay: int = 0
+    #: Largest delay this strategy can return (``d_max``); every subclass must set it.
+    max_delay: int
 
     def sample(self, batch_shape: Sequence[int], generator: torch.Generator | None = None) -> Tensor:
         """Returns a long tensor of shape ``batch_shape`` with values in ``0..max_delay``."""
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__name__} must implement sample(batch_shape, generator)")
+
+    def on_reset(self, mask: Tensor) -> None:
+        """Called by the delay transform at every (partial) reset; ``mask`` ``[*batch]`` bool marks the envs that reset.
+
+        The batch is the one :meth:`sample` draws for (with a sharded transform, the whole
+        batch ``[total]``, only the transform's rows set). The first reset marks every env.
+        Default: nothing (the provided strategies keep no per-env state).
+
+        Example:
+            >>> FixedDelay(1).on_reset(torch.tensor([True, False]))  # no state: nothing to do
+        """
 
     def reset(self) -> None:
         """Rewinds a stateful strategy (called by the user, not by the transform)."""
@@ -68,7 +84,7 @@ class FixedDelay(DelayStrategy):
     """
 
     def __init__(self, delay: int):
-        self.delay = _check_delay(delay)
+        self.delay = check_int("delay", delay, 0)
         self.max_delay = self.delay
 
     def sample(self, batch_shape, generator=None):
@@ -138,7 +154,7 @@ class TraceDelay(DelayStrategy):
                 f"a trace without control_period must hold integer control steps, got {values.tolist()}"
             )
         self.trace = values.to(torch.long)
-        self.offset = _check_delay(offset, "offset")
+        self.offset = check_int("offset", offset, 0)
         self.max_delay = int(self.trace.max())
         self._position = self.offset
 

@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from rfd_torchrl import keys
 from rfd_torchrl.data.demos import Demonstrations
-from rfd_torchrl.data.handoff import HandoffSampler
+from rfd_torchrl.data.replay import make_training_buffer
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.flow import behind_prefix
 from rfd_torchrl.metrics import SUPPORT_METRICS, executed_segments, support_precision_recall
@@ -37,6 +37,7 @@ from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.proposers import Proposer, SynchronousProposer
 from rfd_torchrl.eval.closed_loop import DelayedRollout
 from rfd_torchrl.eval.stats import mean_confidence_interval
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment", "summarize_support"]
 
@@ -52,8 +53,9 @@ def demonstration_states(demos: Demonstrations, *, delay: int, horizon: int, num
                          ) -> TensorDict:
     """``num_states`` handoff tuples at delay ``d`` drawn uniformly from the demonstrations.
 
-    The tuples are :class:`~rfd_torchrl.data.handoff.HandoffSampler`'s (seeded with
-    ``seed``). RTC's previous plan ``Y`` (:data:`keys.PREV_CHUNK`) is the demonstrated
+    The tuples are one batch of :func:`~rfd_torchrl.data.replay.make_training_buffer`
+    with the fixed delay ``d`` (sampler seeded with ``seed``: ``(e, t)`` uniform over the
+    valid pairs). RTC's previous plan ``Y`` (:data:`keys.PREV_CHUNK`) is the demonstrated
     chunk ``B_D = a_{t-d : t-d+H}`` (:data:`keys.DEMO_CHUNK`), whose first ``d`` actions
     are ``P``: the plan the demonstrator was executing; it is valid
     (:data:`keys.PREV_VALID`) where it is not padding (:data:`keys.DEMO_IS_PAD`).
@@ -67,9 +69,9 @@ def demonstration_states(demos: Demonstrations, *, delay: int, horizon: int, num
         >>> bool((td[keys.PREV_VALID] == ~td[keys.DEMO_IS_PAD]).all())
         True
     """
-    sampler = HandoffSampler(demos, horizon=horizon, delays=DelayDistribution.fixed(delay), batch_size=num_states,
-                             seed=seed)
-    td = sampler.sample()
+    buffer = make_training_buffer(demos, horizon=horizon, delays=DelayDistribution.fixed(delay),
+                                  batch_size=num_states, seed=seed)
+    td = buffer.sample()
     td.set(keys.PREV_CHUNK, td.get(keys.DEMO_CHUNK).clone())
     td.set(keys.PREV_VALID, ~td.get(keys.DEMO_IS_PAD))
     return td
@@ -124,6 +126,7 @@ def rollout_states(
     num_envs: int = 64,
     seed: int = 0,
     max_handoffs: int = 200,
+    num_steps: int = 10,
 ) -> TensorDict:
     """Handoff states at delay ``d`` visited by VLA rollouts (:class:`VLAPlanActor`).
 
@@ -133,21 +136,20 @@ def rollout_states(
     whose episode goes on after the macro-step (the env's ``done_keys``), until at least
     ``num_states`` are collected (or ``max_handoffs`` macro-steps ran). Returns
     ``num_states`` of them, chosen at random with ``seed``: a tensordict
-    ``[num_states]`` with :data:`HANDOFF_KEYS`.
+    ``[num_states]`` with :data:`HANDOFF_KEYS`. ``num_steps``: the VLA's Euler steps ``N``.
 
     Example:
-        >>> from rfd_torchrl.envs.testing import IntegratorEnv
         >>> from rfd_torchrl.models import MixerFlowPolicy
-        >>> vla = MixerFlowPolicy(obs_dim=1, action_dim=1, horizon=6, width=8, depth=1)
-        >>> states = rollout_states(lambda n: IntegratorEnv(n, 1, max_steps=12), vla, delay=2, s=3, horizon=6,
-        ...                         num_states=5, num_envs=4)
+        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
+        >>> vla = MixerFlowPolicy(obs_dim=7, action_dim=2, horizon=6, width=8, depth=1)
+        >>> make_env = lambda n: EmbeddedEnv(EmbeddedEnvConfig(max_steps=12), n)
+        >>> states = rollout_states(make_env, vla, delay=2, s=3, horizon=6, num_states=5, num_envs=4)
         >>> states.batch_size, states[keys.DELAY].tolist()
         (torch.Size([5]), [2, 2, 2, 2, 2])
     """
-    if isinstance(num_states, bool) or not isinstance(num_states, int) or num_states < 1:
-        raise ValueError(f"num_states must be an integer >= 1, got {num_states!r}")
+    num_states = check_int("num_states", num_states, 1)
     rollout = DelayedRollout(env_factory, num_envs=num_envs, delay=delay, s=s, H=horizon, seed=seed)
-    actor = VLAPlanActor(vla, generator=_generator(seed, vla.action_loc.device))
+    actor = VLAPlanActor(vla, num_steps=num_steps, generator=_generator(seed, vla.action_loc.device))
     collected: list[TensorDict] = []
     total = 0
     with contextlib.closing(rollout), torch.no_grad():
@@ -177,14 +179,15 @@ def support_alignment(
     seed: int = 0,
     progress: bool = True,
     keep_samples: int = 0,
+    num_steps: int = 10,
 ) -> dict[str, TensorDict]:
     """Per-state support precision / recall of each proposer against the VLA at ``o+`` (paper Sec. 5.1).
 
     ``proposers`` map names to :class:`Proposer` modules built with ``num_samples`` =
     the number of proposals per state (the paper: 128); give each its own seeded
     ``generator`` for reproducible results. The VLA's support and query banks
-    (``num_vla_samples`` chunks each at ``o+``) draw from generators seeded with
-    ``seed`` and ``seed + 1``. Returns, per name, a tensordict ``[num_states]`` with
+    (``num_vla_samples`` chunks each at ``o+``, ``num_steps`` Euler steps) draw from
+    generators seeded with ``seed`` and ``seed + 1``. Returns, per name, a tensordict ``[num_states]`` with
     ``precision``, ``recall``, ``self_coverage``, ``relative_precision``,
     ``relative_recall`` (:func:`~rfd_torchrl.metrics.support_precision_recall`). With
     ``keep_samples = n`` the first ``n`` states' normalised segments are also returned
@@ -204,8 +207,9 @@ def support_alignment(
 
     n = len(states)
     device = vla.action_loc.device
-    support = SynchronousProposer(vla, num_samples=num_vla_samples, generator=_generator(seed, device))
-    query = SynchronousProposer(vla, num_samples=num_vla_samples, generator=_generator(seed + 1, device))
+    support = SynchronousProposer(vla, num_samples=num_vla_samples, num_steps=num_steps, generator=_generator(seed, device))
+    query = SynchronousProposer(vla, num_samples=num_vla_samples, num_steps=num_steps,
+                                generator=_generator(seed + 1, device))
     results: dict[str, list[TensorDict]] = {name: [] for name in proposers}
     samples: dict[str, list[torch.Tensor]] = {name: [] for name in [*proposers, "vla"]}
     bar = tqdm(range(0, n, block), desc="alignment", disable=not progress, mininterval=1.0)

@@ -16,8 +16,9 @@ Reported per run (:class:`EvalResult`): success rate (an episode succeeds if
 (the episode's sum of rewards over the env's ``reward_keys``), mean episode length in
 control steps, seam statistics per handoff (the ``("info", "seam")`` summed over a
 macro-step, i.e. the jump at the switch: mean, max, violation rate from
-``("info", "seam_violation")``) and counts of every other ``("info", *)`` entry, summed
-over the first episodes, plus the number of handoffs whose window between ``o-`` and
+``("info", "seam_violation")``; ``None``, "not measured", for an env without the entry,
+never a 0.0 that would read as a perfectly smooth run) and counts of every other
+``("info", *)`` entry, summed over the first episodes, plus the number of handoffs whose window between ``o-`` and
 ``o+`` saw a boolean info entry fire (``"handoff/window/<name>"``, e.g. hazards that
 appeared after inference started: reactions no proposer could foresee).
 """
@@ -51,7 +52,10 @@ class EvalResult:
 
     ``success_ci`` is the 95% Wilson interval of ``success_rate``; two methods evaluated
     with the same ``seed`` share their episodes, so compare their ``per_episode["success"]``
-    pairwise (:func:`~rfd_torchrl.eval.stats.compare_success`).
+    pairwise (:func:`~rfd_torchrl.eval.stats.compare_success`). ``seam_mean`` and
+    ``seam_max`` are ``None`` (not measured) when the env has no ``("info", "seam")``
+    entry, ``seam_violation_rate`` when it has no ``("info", "seam_violation")``; their
+    per-episode tensors are then absent from ``per_episode``.
 
     Example:
         >>> r = EvalResult(episodes=2, delay="3", success_rate=0.5, success_ci=(0.09, 0.91), mean_return=1.0,
@@ -67,9 +71,9 @@ class EvalResult:
     success_ci: tuple[float, float]
     mean_return: float
     mean_length: float
-    seam_mean: float
-    seam_max: float
-    seam_violation_rate: float
+    seam_mean: float | None
+    seam_max: float | None
+    seam_violation_rate: float | None
     event_counts: dict[str, float]
     unfinished: int
     per_episode: dict[str, torch.Tensor] = field(repr=False)
@@ -122,10 +126,10 @@ class DelayedRollout:
             episode that would never be scored.
 
     Example:
-        >>> from rfd_torchrl.envs.testing import IntegratorEnv
-        >>> make = lambda n: IntegratorEnv(n, 1, max_steps=4, success_tol=0.0, fail_bound=10.0)
+        >>> from rfd_torchrl.tasks.embedded import EmbeddedEnv, EmbeddedEnvConfig
+        >>> make = lambda n: EmbeddedEnv(EmbeddedEnvConfig(max_steps=4), num_envs=n)  # truncated after 4 steps
         >>> rollout = DelayedRollout(make, num_envs=2, delay=1, s=2, H=4)
-        >>> still = lambda td: td.set(keys.ACTION_CHUNK, torch.zeros(2, 4, 1))
+        >>> still = lambda td: td.set(keys.ACTION_CHUNK, torch.zeros(2, 4, 2))
         >>> [rollout.done(nxt).tolist() for nxt in rollout.steps(still, max_macro_steps=2)]
         [[False, False], [True, True]]
     """
@@ -351,13 +355,13 @@ def evaluate(
 
     Example:
         >>> from rfd_torchrl import keys
-        >>> from rfd_torchrl.envs.testing import IntegratorEnv
+        >>> from rfd_torchrl.tasks.embedded import EmbeddedEnv, EmbeddedEnvConfig
         >>> def still(td):  # zero actions: every episode is truncated at max_steps
-        ...     return td.set(keys.ACTION_CHUNK, torch.zeros(*td.batch_size, 4, 1))
-        >>> res = evaluate(lambda n: IntegratorEnv(n, 1, max_steps=5, success_tol=0.0), still,
+        ...     return td.set(keys.ACTION_CHUNK, torch.zeros(*td.batch_size, 4, 2))
+        >>> res = evaluate(lambda n: EmbeddedEnv(EmbeddedEnvConfig(max_steps=5), num_envs=n), still,
         ...                episodes=3, delay=1, s=2, H=4, progress=False)
-        >>> res.mean_length, res.success_rate
-        (5.0, 0.0)
+        >>> res.mean_length, res.success_rate, res.seam_max  # the env has seam entries: measured, no jumps
+        (5.0, 0.0, 0.0)
     """
     check_int("episodes", episodes)
     check_int("max_macro_steps", max_macro_steps)
@@ -376,8 +380,13 @@ def evaluate(
     per_episode = {k: torch.cat([r[0][k] for r in runs]) for k in runs[0][0]}
     events = {k: sum(float(r[1].get(k, 0.0)) for r in runs) for k in dict.fromkeys(k for r in runs for k in r[1])}
     handoffs, finished = per_episode["handoffs"], per_episode["finished"]
-    seam_sum = per_episode.pop("seam_sum")
-    violations = per_episode["violation_rate"] * handoffs.clamp_min(1)
+    seam_sum = per_episode.pop("seam_sum", None)  # absent: the env has no seam entry (not measured)
+    seam_mean = None if seam_sum is None else float(seam_sum.sum() / handoffs.sum().clamp_min(1))
+    seam_max = None if seam_sum is None else float(per_episode["seam_max"].max())
+    violation_rate = None
+    if "violation_rate" in per_episode:
+        violations = per_episode["violation_rate"] * handoffs.clamp_min(1)
+        violation_rate = float(violations.sum() / handoffs.sum().clamp_min(1))
     k = int(per_episode["success"].sum())
     return EvalResult(
         episodes=episodes,
@@ -386,9 +395,9 @@ def evaluate(
         success_ci=wilson_interval(k, episodes),
         mean_return=float(per_episode["ret"].mean()),
         mean_length=float(per_episode["length"].float().mean()),
-        seam_mean=float(seam_sum.sum() / handoffs.sum().clamp_min(1)),
-        seam_max=float(per_episode["seam_max"].max()),
-        seam_violation_rate=float(violations.sum() / handoffs.sum().clamp_min(1)),
+        seam_mean=seam_mean,
+        seam_max=seam_max,
+        seam_violation_rate=violation_rate,
         event_counts=events,
         unfinished=int((~finished).sum()),
         per_episode=per_episode,
@@ -450,4 +459,8 @@ def _run_wave(env, actor, *, num_envs: int, delay, s: int, H: int, seed: int, ma
     n_handoffs = handoffs.clamp_min(1).float()
     per_episode = dict(success=success, ret=ret, length=length, handoffs=handoffs, seam_mean=seam_sum / n_handoffs,
                        seam_max=seam_max, violation_rate=violations / n_handoffs, finished=finished, seam_sum=seam_sum)
+    # seam statistics of an env without the entries are not measured: absent, not zeros
+    unmeasured = ({"seam_mean", "seam_max", "seam_sum"} if SEAM not in spec_keys else set()) | (
+        {"violation_rate"} if SEAM_VIOLATION not in spec_keys else set())
+    per_episode = {k: v for k, v in per_episode.items() if k not in unmeasured}
     return per_episode, {"/".join(k): float(v.sum()) for k, v in events.items()}

@@ -17,67 +17,32 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torch import Tensor
 
 from rfd_torchrl import keys
 from rfd_torchrl.flow import TimeSampler, interpolate, make_time_sampler, velocity_target
 from rfd_torchrl.models.interface import FlowPolicy
-from rfd_torchrl.utils.distributed import mean_denominator
-from rfd_torchrl.objectives.common import KeyedLoss, find_handoff_entry, normalized_chunk
+from rfd_torchrl.objectives.common import (FlowLoss, draw_noise_and_time, find_handoff_entry, masked_mean,
+                                           normalized_chunk, require_entries)
+
+#: Where the base loss's batches come from (quoted by its missing-entry error).
+BASE_BATCH_HINT = ("build base batches (o_t, a_{t:t+H}) with rfd_torchrl.data.make_training_buffer(demos, horizon=H, "
+                   "batch_size=B) (no delays), or rename the loss's keys with set_keys")
 
 __all__ = ["FlowMatchingLoss", "masked_mean", "draw_noise_and_time"]
 
 
-def draw_noise_and_time(tensordict: TensorDictBase, like: Tensor, noise_key, time_key, time_sampler) -> tuple[Tensor, Tensor]:
-    """``(eps, tau)`` for a loss: fixed entries of the input when present, fresh draws otherwise.
-
-    ``eps`` has the shape of ``like`` ``[*B, H, A]``; ``tau`` is one time per chunk ``[*B]``.
-
-    Example:
-        >>> from tensordict import TensorDict
-        >>> from rfd_torchrl.flow import UniformTime
-        >>> td = TensorDict({"t": torch.full((2,), 0.5)}, [2])
-        >>> eps, tau = draw_noise_and_time(td, torch.zeros(2, 4, 1), "eps", "t", UniformTime())
-        >>> eps.shape, tau.tolist()
-        (torch.Size([2, 4, 1]), [0.5, 0.5])
-    """
-    noise = tensordict.get(noise_key, None)
-    if noise is None:
-        noise = torch.randn_like(like)
-    tau = tensordict.get(time_key, None)
-    if tau is None:
-        tau = time_sampler(like.shape[:-2], device=like.device)
-    return noise, tau.to(like.dtype)
-
-
-def masked_mean(values: Tensor, valid: Tensor | None) -> Tensor:
-    """Mean of ``values`` ``[*B, H]`` over positions where ``valid`` is ``True``.
-
-    Without a mask it is the plain mean. Fully masked batches give 0 (no NaN). In a
-    data-parallel trainer the valid count is the global batch's
-    (:func:`~rfd_torchrl.utils.distributed.global_masked_means`).
-
-    Example:
-        >>> masked_mean(torch.tensor([[1.0, 3.0]]), torch.tensor([[True, False]]))
-        tensor(1.)
-    """
-    if valid is None:
-        return values.mean()
-    valid = valid.to(values.dtype)
-    return (values * valid).sum() / mean_denominator(valid.sum()).clamp_min(1.0)
-
-
-class FlowMatchingLoss(KeyedLoss):
+class FlowMatchingLoss(FlowLoss):
     """Flow-matching loss of a :class:`~rfd_torchrl.models.FlowPolicy` on demonstrated chunks.
 
     Reads the observation ``o_t``, the chunk ``B = a_{t:t+H}`` ``[*B, H, A]`` that starts
     at the observation's own time, in physical units (normalised with the policy's
     action statistics) and, when present, ``action_is_pad`` ``[*B, H]``. Fixed
     ``flow_noise`` ``[*B, H, A]`` and ``flow_time`` ``[*B]`` entries are used when the
-    input holds them (reproducible evaluation, tests); otherwise they are drawn, the
-    times from ``time_sampler`` (SmolVLA's ``Beta(1.5, 1) * 0.999 + 0.001`` by default,
-    or ``"uniform"``). Base-policy batches come from
-    :class:`~rfd_torchrl.data.BaseBatchSampler`.
+    input holds them (reproducible evaluation, tests); otherwise they are drawn from
+    ``generator`` (``None``, the default: the global torch RNG), the times from
+    ``time_sampler`` (SmolVLA's ``Beta(1.5, 1) * 0.999 + 0.001`` by default, or ``"uniform"``).
+    Base-policy batches come from :func:`~rfd_torchrl.data.make_training_buffer` without
+    delays; a batch without the observation or the chunk raises a ``KeyError`` naming them.
 
     A handoff batch (any entry under :data:`~rfd_torchrl.keys.HANDOFF` that is not one
     of this loss's own keys, e.g. :data:`~rfd_torchrl.keys.DELAY`) is refused with a
@@ -126,17 +91,14 @@ class FlowMatchingLoss(KeyedLoss):
     tensor_keys: _AcceptedKeys
     out_keys = ["loss_flow"]
 
-    def __init__(self, policy: FlowPolicy, *, time_sampler: str | TimeSampler = "beta"):
+    def __init__(self, policy: FlowPolicy, *, time_sampler: str | TimeSampler = "beta",
+                 generator: torch.Generator | None = None):
         super().__init__()
         if not isinstance(policy, FlowPolicy):
             raise TypeError(f"policy must implement rfd_torchrl.models.FlowPolicy, got {type(policy).__name__}")
         self.policy = policy
         self.time_sampler = make_time_sampler(time_sampler)
-
-    def draw_noise_and_time(self, tensordict: TensorDictBase, chunk: Tensor) -> tuple[Tensor, Tensor]:
-        """Returns ``(eps, tau)``: the input's fixed entries when present, fresh draws otherwise."""
-        k = self.tensor_keys
-        return draw_noise_and_time(tensordict, chunk, k.noise, k.flow_time, self.time_sampler)
+        self.generator = self._check_generator(generator)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         found = find_handoff_entry(tensordict, keys.HANDOFF, self.in_keys)
@@ -145,8 +107,10 @@ class FlowMatchingLoss(KeyedLoss):
                 f"FlowMatchingLoss got a handoff batch (entry {found!r}): a handoff tuple's demonstrated chunk "
                 f"{keys.DEMO_CHUNK!r} starts at t - d (o-'s time), so base flow matching on it would train on "
                 "misaligned pairs. Use TTRTCLoss (or TeacherSampleLoss / RFDLoss) for handoff batches, and "
-                "rfd_torchrl.data.BaseBatchSampler for base-policy batches (o_t, a_{t:t+H})."
+                "rfd_torchrl.data.make_training_buffer(demos, horizon=H, batch_size=B) (no delays) for base-policy "
+                "batches (o_t, a_{t:t+H})."
             )
+        require_entries(tensordict, self, ("observation", "action_chunk"), BASE_BATCH_HINT)
         policy = self.policy
         chunk = normalized_chunk(policy, tensordict.get(self.tensor_keys.action_chunk), self.tensor_keys.action_chunk)
         noise, tau = self.draw_noise_and_time(tensordict, chunk)

@@ -26,8 +26,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.flow import TimeSampler, behind_prefix, interpolate, make_time_sampler, per_position_time, shift_right
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.sampler import sample_chunks
-from rfd_torchrl.objectives.common import KeyedLoss, normalized_chunk
-from rfd_torchrl.objectives.flow_matching import draw_noise_and_time, masked_mean
+from rfd_torchrl.objectives.common import HANDOFF_BATCH_HINT, FlowLoss, masked_mean, normalized_chunk, require_entries
 
 __all__ = ["RFDLoss", "freeze", "check_compatible"]
 
@@ -72,12 +71,14 @@ def check_compatible(student: FlowPolicy, teacher: FlowPolicy) -> None:
         )
 
 
-class RFDLoss(KeyedLoss):
+class RFDLoss(FlowLoss):
     """The RFD objective: a prefix-conditioned student regresses the frozen VLA's field at ``o+``.
 
     Input tensordict (keys renamable with :meth:`set_keys`):
 
-    * ``obs_minus`` (``o-``), ``obs_plus`` (``o+``);
+    * ``observation`` (``o-``, read by the student; the key field TT-RTC and TSS call
+      ``observation`` too, formerly ``obs_minus``: ``set_keys(obs_minus=...)`` raises a
+      ``ValueError`` naming ``observation``), ``obs_plus`` (``o+``, read by the teacher);
     * ``prefix`` ``[*B, D, A]`` and ``delay`` ``[*B]`` — delays are drawn per example
       by the data sampler (``o-`` depends on ``d``), from any
       :class:`~rfd_torchrl.delays.DelayDistribution` on ``{0..d_max}``;
@@ -87,8 +88,14 @@ class RFDLoss(KeyedLoss):
       ``flow_time`` (fixed draws, as in :class:`FlowMatchingLoss`).
 
     The teacher is frozen at construction (no gradients, eval mode, kept in eval mode by
-    :meth:`train`) and runs under ``no_grad``. Returns ``loss_rfd`` (mean over all
-    supervised positions ``d:H`` of the batch, as the other losses of the library).
+    :meth:`train`) and runs under ``no_grad``. The trained network is ``.policy`` (as in
+    every loss of the library; state-dict entries ``policy.*``, and a state dict saved
+    with the former ``student.*`` names still loads), the teacher ``.teacher``. Noise, flow
+    times and online teacher chunks are drawn from ``generator`` (``None``, the default:
+    the global torch RNG). Returns ``loss_rfd`` (mean over all supervised positions
+    ``d:H`` of the batch, as the other losses of the library). A batch without ``o-``,
+    ``o+``, ``P`` or ``d`` (e.g. a base batch) raises a ``KeyError`` naming the missing
+    entries and the handoff buffer to use.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -108,7 +115,7 @@ class RFDLoss(KeyedLoss):
         """Tensordict keys read by the loss.
 
         Attributes:
-            obs_minus: ``o-``, read by the student.
+            observation: ``o-``, read by the student.
             obs_plus: ``o+``, read by the teacher.
             prefix: committed prefix ``P`` ``[*B, D, A]`` (physical units).
             delay: delay per example ``[*B]``.
@@ -120,7 +127,7 @@ class RFDLoss(KeyedLoss):
             noise: fixed flow noise (optional). flow_time: fixed flow time (optional).
         """
 
-        obs_minus: NestedKey = keys.OBS_MINUS
+        observation: NestedKey = keys.OBS_MINUS
         obs_plus: NestedKey = keys.OBS_PLUS
         prefix: NestedKey = keys.PREFIX
         delay: NestedKey = keys.DELAY
@@ -132,6 +139,7 @@ class RFDLoss(KeyedLoss):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
     out_keys = ["loss_rfd", "teacher_target_norm"]
+    renamed_keys = {"obs_minus": "observation"}
 
     def __init__(
         self,
@@ -140,15 +148,18 @@ class RFDLoss(KeyedLoss):
         *,
         time_sampler: str | TimeSampler = "beta",
         teacher_num_steps: int = 10,
+        generator: torch.Generator | None = None,
     ):
         super().__init__()
         check_compatible(student, teacher)
         if student is teacher:
             raise ValueError("student and teacher must be distinct modules (copy the VLA to initialise a student)")
-        self.student = student
+        self.policy = student
         self.teacher = freeze(teacher)
         self.time_sampler = make_time_sampler(time_sampler)
         self.teacher_num_steps = int(teacher_num_steps)
+        self.generator = self._check_generator(generator)
+        self._register_load_state_dict_pre_hook(_renamed_student_entries)
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -165,23 +176,23 @@ class RFDLoss(KeyedLoss):
             context = teacher.encode(tensordict.get(self.tensor_keys.obs_plus))
             chunk = tensordict.get(self.tensor_keys.teacher_chunk, None)
             if chunk is None:
-                chunk_n = sample_chunks(teacher, context, num_steps=self.teacher_num_steps)
+                chunk_n = sample_chunks(teacher, context, num_steps=self.teacher_num_steps, generator=self.generator)
             else:
                 chunk_n = normalized_chunk(teacher, chunk, self.tensor_keys.teacher_chunk)
-            noise, tau = draw_noise_and_time(tensordict, chunk_n, self.tensor_keys.noise, self.tensor_keys.flow_time,
-                                             self.time_sampler)
+            noise, tau = self.draw_noise_and_time(tensordict, chunk_n)
             z = interpolate(chunk_n, noise, tau)
             T = teacher.velocity(z, tau.unsqueeze(-1).expand(z.shape[:-1]), context)
         return z, tau, T
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
-        student = self.student
+        require_entries(tensordict, self, ("observation", "obs_plus", "prefix", "delay"), HANDOFF_BATCH_HINT)
+        student = self.policy
         z, tau, T = self.teacher_target(tensordict)
         d = tensordict.get(k.delay)
         prefix = student.normalize_action(tensordict.get(k.prefix))
         z_bar, mask = behind_prefix(z, prefix, d)
-        v = student.velocity(z_bar, per_position_time(tau, mask), student.encode(tensordict.get(k.obs_minus)))
+        v = student.velocity(z_bar, per_position_time(tau, mask), student.encode(tensordict.get(k.observation)))
         target = shift_right(T, d)
         error = (v - target).pow(2).mean(-1)
         valid = ~mask
@@ -193,3 +204,10 @@ class RFDLoss(KeyedLoss):
             {"loss_rfd": loss, "teacher_target_norm": masked_mean(target.pow(2).mean(-1), valid).detach()},
             batch_size=[],
         )
+
+
+def _renamed_student_entries(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+    """Loads a state dict saved when :class:`RFDLoss` named its trained network ``student``: ``student.*`` -> ``policy.*``."""
+    old = prefix + "student."
+    for key in [k for k in state_dict if k.startswith(old)]:
+        state_dict[prefix + "policy." + key[len(old):]] = state_dict.pop(key)

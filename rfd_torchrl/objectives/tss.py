@@ -19,7 +19,7 @@ from tensordict.utils import NestedKey
 
 from rfd_torchrl import keys
 from rfd_torchrl.flow import behind_prefix, shift_right
-from rfd_torchrl.objectives.common import normalized_chunk
+from rfd_torchrl.objectives.common import HANDOFF_BATCH_HINT, normalized_chunk, require_entries
 from rfd_torchrl.objectives.ttrtc import TTRTCLoss
 
 __all__ = ["TeacherSampleLoss"]
@@ -33,7 +33,10 @@ class TeacherSampleLoss(TTRTCLoss):
     teacher chunk, as in RFD: it is shifted by ``d`` together with ``B_V``),
     ``flow_time`` and the student-position padding :data:`~rfd_torchrl.keys.TEACHER_IS_PAD`.
     A handoff batch's demonstrated chunk (:data:`~rfd_torchrl.keys.DEMO_CHUNK`) is not
-    read. Returns ``loss_tss`` and ``delay_mean``.
+    read. Returns ``loss_tss`` and ``delay_mean``. A batch without ``o-``, ``P`` or ``B_V``
+    (e.g. a base batch, or a handoff batch built without a bank) raises a ``KeyError``
+    naming the missing entries. Constructor arguments: :class:`~rfd_torchrl.objectives.TTRTCLoss`'s
+    (``generator``: the noise and flow-time draws; default the global torch RNG).
 
     Example:
         >>> import torch
@@ -72,6 +75,7 @@ class TeacherSampleLoss(TTRTCLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
+        require_entries(tensordict, self, ("observation", "prefix", "teacher_chunk"), HANDOFF_BATCH_HINT)
         teacher = normalized_chunk(self.policy, tensordict.get(k.teacher_chunk), k.teacher_chunk)
         d = self._delay(tensordict, teacher.shape[:-2], teacher.device)
         chunk, _ = behind_prefix(teacher, self.policy.normalize_action(tensordict.get(k.prefix)), d)

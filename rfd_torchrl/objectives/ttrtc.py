@@ -26,8 +26,8 @@ from rfd_torchrl import keys
 from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.flow import TimeSampler, interpolate, per_position_time, prefix_mask, velocity_target
 from rfd_torchrl.models.interface import FlowPolicy
-from rfd_torchrl.objectives.common import normalized_chunk
-from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss, masked_mean
+from rfd_torchrl.objectives.common import HANDOFF_BATCH_HINT, masked_mean, normalized_chunk, require_entries
+from rfd_torchrl.objectives.flow_matching import FlowMatchingLoss
 
 __all__ = ["TTRTCLoss"]
 
@@ -35,7 +35,7 @@ __all__ = ["TTRTCLoss"]
 class TTRTCLoss(FlowMatchingLoss):
     """TT-RTC's loss: flow matching on positions ``d:H`` given the clean prefix at ``tau = 0``.
 
-    Reads a handoff batch (:class:`~rfd_torchrl.data.HandoffSampler`): ``o-``, the delay
+    Reads a handoff batch (:func:`~rfd_torchrl.data.make_training_buffer`): ``o-``, the delay
     ``d`` ``[*B]`` (long, may differ per example), the demonstrated chunk ``B_D``
     ``[*B, H, A]`` at :data:`~rfd_torchrl.keys.DEMO_CHUNK` (physical; it starts at
     ``o-``'s time and ``B_D[0:d] = P``) and, when present, its padding
@@ -50,7 +50,8 @@ class TTRTCLoss(FlowMatchingLoss):
     ``p(d) ∝ exp(d_max - d)``, :class:`~rfd_torchrl.delays.DelayDistribution`).
 
     Returns a tensordict with no batch dimension: ``loss_ttrtc`` and the detached
-    diagnostic ``delay_mean``.
+    diagnostic ``delay_mean``. A batch without ``o-`` or ``B_D`` (e.g. a base batch)
+    raises a ``KeyError`` naming the missing entries and the handoff buffer to use.
 
     Keys (rename with :meth:`set_keys`): ``observation`` (default ``o-``), ``action_chunk``
     (default :data:`~rfd_torchrl.keys.DEMO_CHUNK`), ``action_is_pad`` (default
@@ -60,6 +61,8 @@ class TTRTCLoss(FlowMatchingLoss):
         policy: the prefix-conditioned :class:`~rfd_torchrl.models.FlowPolicy`.
         time_sampler: law of ``tau`` (``"beta"``, SmolVLA's, or ``"uniform"``).
         delay_distribution: law of ``d`` used only when the input lacks the delay key.
+        generator: ``torch.Generator`` of the noise, flow-time and (drawn) delay samples
+            (``None``, the default: the global torch RNG).
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -103,8 +106,9 @@ class TTRTCLoss(FlowMatchingLoss):
         *,
         time_sampler: str | TimeSampler = "beta",
         delay_distribution: DelayDistribution | None = None,
+        generator: torch.Generator | None = None,
     ):
-        super().__init__(policy, time_sampler=time_sampler)
+        super().__init__(policy, time_sampler=time_sampler, generator=generator)
         if delay_distribution is not None:
             if not isinstance(delay_distribution, DelayDistribution):
                 raise TypeError(
@@ -125,7 +129,7 @@ class TTRTCLoss(FlowMatchingLoss):
                     f"{type(self).__name__}: the input has no delay at {self.tensor_keys.delay!r} and no "
                     "delay_distribution was given to draw one"
                 )
-            return self.delay_distribution.sample(batch, device=device)
+            return self.delay_distribution.sample(batch, device=device, generator=self.generator)
         if d.is_floating_point():
             raise TypeError(f"delay at {self.tensor_keys.delay!r} must be an integer tensor, got dtype {d.dtype}")
         return d.to(device=device, dtype=torch.long).expand(batch)
@@ -158,6 +162,7 @@ class TTRTCLoss(FlowMatchingLoss):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         k = self.tensor_keys
+        require_entries(tensordict, self, ("observation", "action_chunk"), HANDOFF_BATCH_HINT)
         chunk = normalized_chunk(self.policy, tensordict.get(k.action_chunk), k.action_chunk)
         delay = self._delay(tensordict, chunk.shape[:-2], chunk.device)
         return self.prefix_conditioned_loss(tensordict, chunk, delay, None)

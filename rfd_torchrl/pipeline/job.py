@@ -110,7 +110,9 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
     (:meth:`~.lanes.StageLanes.run_here`; ``"evaluation"`` is alignment and closed loop),
     waiting for their inputs: the embedded job keeps its batched-inference stages on this
     process's two threads, where they are faster than in two one-thread workers
-    (``docs/main_job.md``).
+    (``docs/main_job.md``). ``chunk.N`` (Euler steps) reaches every sampler: the teacher
+    banks, every proposer of the alignment, closed-loop and latency stages, and the VLA's
+    rollouts and support banks of the alignment; each records it in its settings.
 
     Example:
         >>> import tempfile
@@ -134,9 +136,8 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
     unknown = sorted(set(here) - set(GROUPS))
     if unknown:
         raise ValueError(f"unknown stage groups {unknown} in here=; expected some of {list(GROUPS)}")
-    seed, H, s, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["progress"]
+    seed, H, s, N, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["chunk"]["N"], cfg["progress"]
     sampling = dict(cfg.get("sampling") or {})
-
 
     def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0, group: str = "") -> StageFuture:
         if (group or name) in here:
@@ -157,7 +158,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
     banks = submit("teacher_banks", lambda: stage_banks(
         store, task, demos.result(), vla.result(), rfd_samples=banks_cfg["rfd_samples"],
         resolver_samples=banks_cfg["resolver_samples"], resolver_observations=banks_cfg["resolver_observations"],
-        num_steps=cfg["chunk"]["N"], batch_size=banks_cfg["batch_size"], seed=seed, progress=progress),
+        num_steps=N, batch_size=banks_cfg["batch_size"], seed=seed, progress=progress),
         after=[demos, vla], priority=2.0)
 
     # 4. Students across delays 0..d_max: TT-RTC (demonstrated continuations), TSS (teacher
@@ -185,7 +186,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                         **{k: load_policy(task, f.result()) for k, f in students.items()}}
             loaded.update(policies=policies, trained=[f.result() for f in trained_f],
                           resolver=load_resolver(task, resolver.result(), policies["vla"], s=s,
-                                                 hidden=cfg["resolver"].get("hidden", (754, 512, 256))))
+                                                 hidden=cfg["resolver"]["hidden"]))
         return loaded
 
     # 6. Distribution alignment at o+: support precision / recall per state.
@@ -196,7 +197,8 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 store, task, models()["policies"], models()["trained"], demos.result(), split=split, delay=d,
                 methods=cfg["methods"]["alignment"],
                 num_states=align["states"] if split == "demo" else align["rollout_states"],
-                num_samples=align["samples"], k=align["k"], s=s, horizon=H, seed=seed, progress=progress),
+                num_samples=align["samples"], k=align["k"], s=s, horizon=H, num_steps=N, seed=seed,
+                progress=progress),
                 after=[demos, *trained_f], priority=simulation_priority, group="evaluation")
     # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR.
     loop = cfg["closed_loop"]
@@ -205,13 +207,13 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
             f"closed_loop_{method}_d{d}_K{K}", lambda method=method, d=d, K=K: stage_closed_loop(
                 store, task, models()["policies"], None if method == "sync" else models()["resolver"],
                 models()["trained"], method=method, delay=d, num_samples=K, episodes=loop["episodes"], s=s,
-                horizon=H, seed=seed, progress=progress),
+                horizon=H, num_steps=N, seed=seed, progress=progress),
             after=trained_f, priority=simulation_priority, group="evaluation")
     # 8. Latency of proposal (K = 1 .. 32) and of resolution (after everything else: a quiet machine).
     lat = cfg["latency"]
     job.latency = submit("latency", lambda: stage_latency(
         store, task, models()["policies"], models()["resolver"], models()["trained"], demos.result(),
-        method=cfg["methods"]["latency"], ks=lat["ks"], delay=max(loop["delays"]), s=s, horizon=H,
+        method=cfg["methods"]["latency"], ks=lat["ks"], delay=max(loop["delays"]), s=s, horizon=H, num_steps=N,
         repeats=lat["repeats"], warmup=lat["warmup"], seed=seed),
         after=[demos, *trained_f, *job.alignment.values(), *job.closed_loop.values()], priority=-10.0)
     return job

@@ -1,7 +1,8 @@
 """The report's text: markdown tables in the paper's layout (Sec. 5) rendered from :class:`~.schema.Results`.
 
-:func:`render_markdown` lays out the header (variant, switches, seed, geometry, stage
-times, memory), the claims table (:mod:`.claims`), distribution alignment, closed-loop
+:func:`render_markdown` lays out the title (a run at a non-default size says so), the
+header (task, variant and the task's switches, size, the command that reruns it, seed,
+geometry, stage times, memory, the task's own settings), the claims table (:mod:`.claims`), distribution alignment, closed-loop
 success, the component ablation, latency, the control experiments, how to read the
 report and the figures. Numbers are printed as given (x100 for rates, one decimal); the
 only statistic applied here is the paired PR-gain interval of the ablation table, from
@@ -15,15 +16,13 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.stats import compare_success
 
-from rfd_torchrl.pipeline.claims import NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
+from rfd_torchrl.pipeline.claims import CONSISTENT, NOT_EVIDENCE, NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
 from rfd_torchrl.pipeline.schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
-__all__ = ["render_markdown", "table", "format_state", "format_record", "CONTROL_COMMANDS"]
+__all__ = ["render_markdown", "table", "format_state", "format_record", "title", "flat_settings"]
 
-#: How to run each control experiment (shown when its results are absent).
-CONTROL_COMMANDS = {"markovian": "python recipes/rfd_pr.py env.non_markovian=false",
-                    "no_events": "python recipes/rfd_pr.py env.events=false"}
 _WINDOW_EVENT = "handoff/window/event"
+_BENCHMARK_NAMES = {"robomimic": "RoboMimic", "libero": "LIBERO"}
 
 
 def table(header: Sequence[str], rows: Sequence[Sequence]) -> str:
@@ -65,32 +64,83 @@ def format_record(r: ClosedLoopRecord | None) -> str:
     return f"{100 * r.success_rate:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
 
+def title(res: Results) -> str:
+    """The report's title: the task, and for a run at a non-default size that its numbers are not evidence.
+
+    Example:
+        >>> title(Results.empty(size="smoke"))
+        '# Real-time execution report: RFD + Propose-Resolve on embedded, size=smoke (not evidence for the paper)'
+    """
+    text = f"# Real-time execution report: RFD + Propose-Resolve on {res.task}"
+    return text if res.evidence else f"{text}, size={res.size} (not evidence for the paper)"
+
+
+def flat_settings(settings, prefix: str = "") -> list[tuple[str, object]]:
+    """Nested settings as ``(dotted.key, value)`` pairs, in order.
+
+    Example:
+        >>> flat_settings({"suites": ["libero_goal"], "dataset": {"repo_id": "x", "root": None}})
+        [('suites', ['libero_goal']), ('dataset.repo_id', 'x'), ('dataset.root', None)]
+    """
+    out = []
+    for k, v in settings.items():
+        if isinstance(v, Mapping) and v:
+            out += flat_settings(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
+
+
+def _switches(res: Results) -> str:
+    if not res.env:
+        return "no switches"
+    return "switches " + ", ".join(f"{k} = {v}" for k, v in res.env.items())
+
+
 def _header(res: Results) -> list[str]:
-    env, demo = res.env, res.demonstrations
+    demo = res.demonstrations
     total = sum(res.timings.values())
-    out = ["# Real-time execution report: RFD + Propose-Resolve", "",
-           f"- task: **{res.task}**; variant: **{res.variant}** (non-Markovian demonstrator: {env.non_markovian}, events: {env.events})",
-           f"- seed: {res.seed}; chunk: H = {res.chunk.H}, s = {res.chunk.s}; delays d = {list(res.delays)} "
-           f"(d_max = {res.d_max})",
-           f"- demonstrations: {demo.episodes} episodes, {demo.steps} steps (mean length {demo.mean_length:.1f}; "
-           f"demonstrator success {100 * demo.demonstrator_success_rate:.1f}%)",
-           f"- stage time (sum of the stages' times when they ran; with `workers` > 1 they overlap): {total:.1f} s; "
-           f"elapsed in this process: {res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB"]
+    size = (f"- size: **{res.size}**" if res.evidence else
+            f"- size: **{res.size}**: reduced sizes that check the pipeline end to end; its numbers are no evidence "
+            f"for or against the paper's claims (rerun without `size=` for that)")
+    out = [title(res), "",
+           f"- task: **{res.task}**; variant: **{res.variant}** ({_switches(res)})", size]
+    if res.recipe:
+        rerun = res.recipe + ("" if res.evidence else f" size={res.size}")
+        out.append(f"- command: `{rerun}` (with the run's other overrides, if any)")
+    out += [f"- seed: {res.seed}; chunk: H = {res.chunk.H}, s = {res.chunk.s}; delays d = {list(res.delays)} "
+            f"(d_max = {res.d_max})",
+            f"- demonstrations: {demo.episodes} episodes, {demo.steps} steps (mean length {demo.mean_length:.1f}; "
+            f"demonstrator success {100 * demo.demonstrator_success_rate:.1f}%)",
+            f"- stage time (sum of the stages' times when they ran; with `workers` > 1 they overlap): {total:.1f} s; "
+            f"elapsed in this process: {res.wall_seconds:.1f} s; peak memory: {res.peak_memory_mb:.0f} MB"]
     if res.versions:
         out.append("- versions: " + ", ".join(f"{k} {v}" for k, v in res.versions.items()
                                               if v is not None and k not in ("platform",)))
     out.append("")
+    if res.settings:
+        out += ["<details><summary>the task's settings</summary>", "",
+                table(["setting", "value"], [[f"`{k}`", f"`{v}`"] for k, v in flat_settings(res.settings)]), "",
+                "</details>", ""]
     if res.timings:
         out += [table(["stage", "seconds"], [[k, f"{v:.1f}"] for k, v in res.timings.items()]), ""]
     return out
 
 
-def _claims(claims: Sequence[ClaimResult]) -> list[str]:
-    n_rep = sum(c.verdict == REPRODUCED for c in claims)
+def _claims(res: Results, claims: Sequence[ClaimResult]) -> list[str]:
     n_meas = sum(c.verdict != NOT_MEASURED for c in claims)
-    rows = [[c.id, c.statement, c.paper, c.measured, f"**{c.verdict}**", c.note] for c in claims]
-    return ["## Paper claims vs this run", "",
-            f"{n_rep} of {n_meas} measured claims reproduced ({len(claims) - n_meas} not measured).", "",
+    if res.evidence:
+        n_rep, n_open = (sum(c.verdict == v for c in claims) for v in (REPRODUCED, CONSISTENT))
+        summary = (f"{n_rep} of {n_meas} measured claims reproduced, {n_open} consistent but not decided "
+                   f"({len(claims) - n_meas} not measured).")
+    else:
+        summary = (f"size={res.size}: {n_meas} claims measured, none judged ({NOT_EVIDENCE}; the note says what "
+                   f"the numbers say); {len(claims) - n_meas} not measured.")
+    paper = (f"The paper column quotes the paper's {_BENCHMARK_NAMES[res.benchmark]} numbers (— where it gives "
+             "none)." if res.benchmark else f"The paper reports no number for the {res.task} task: its column is "
+                                            "empty.")
+    rows = [[c.id, c.statement, c.paper or "—", c.measured, f"**{c.verdict}**", c.note] for c in claims]
+    return ["## Paper claims vs this run", "", summary, paper, "",
             table(["id", "claim", "paper", "measured (95% CI)", "verdict", "rule and note"], rows), ""]
 
 
@@ -135,23 +185,27 @@ def _configurations(res: Results) -> list[tuple[str, int]]:
             if any(res.record(m, d, K) for d in res.delays)]
 
 
+def _detail_row(name: str, K: int, d: int, r: ClosedLoopRecord) -> list:
+    ev = r.event_counts.get(_WINDOW_EVENT)  # absent when the env has no events
+    frac = f"{100 * ev / r.handoffs:.1f}" if ev is not None and r.handoffs else NOT_MEASURED
+    seams = [NOT_MEASURED if v is None else f"{scale * v:.{digits}f}"  # None: the env has no seam entry
+             for v, scale, digits in ((r.seam_mean, 1, 3), (r.seam_max, 1, 3), (r.seam_violation_rate, 100, 1))]
+    return [name, K, d, r.episodes, r.unfinished, r.handoffs, frac, *seams, f"{r.mean_return:.2f}"]
+
+
 def _closed_loop(res: Results) -> list[str]:
     out = ["## Closed-loop success (%, 95% Wilson interval per configuration)", ""]
     if not res.closed_loop:
         return out + [f"{NOT_MEASURED}.", ""]
     rows = [["VLA (sync, d = 0)", "1"] + [format_record(res.sync)] * len(res.delays)]
-    detail = []
+    detail = [] if res.sync is None else [_detail_row("VLA (sync)", 1, 0, res.sync)]
     for m, K in _configurations(res):
         rows.append([method_label(m) + ("+PR" if K > 1 else ""), K] + [format_record(res.record(m, d, K))
                                                                        for d in res.delays])
         for d in res.delays:
             r = res.record(m, d, K)
-            if r is None:
-                continue
-            ev = r.event_counts.get(_WINDOW_EVENT)  # absent when the env has no events
-            frac = f"{100 * ev / r.handoffs:.1f}" if ev is not None and r.handoffs else NOT_MEASURED
-            detail.append([method_label(m), K, d, r.episodes, r.unfinished, r.handoffs, frac, f"{r.seam_mean:.3f}",
-                           f"{r.seam_max:.3f}", f"{100 * r.seam_violation_rate:.1f}", f"{r.mean_return:.2f}"])
+            if r is not None:
+                detail.append(_detail_row(method_label(m), K, d, r))
     return out + [table(["method", "K"] + [f"d = {d}" for d in res.delays], rows), "",
                   f"Per configuration: handoffs with an event between o- and o+ (`{_WINDOW_EVENT}` / handoffs), "
                   "seam statistics (the jump at the switch) and mean return.", "",
@@ -197,6 +251,10 @@ def _latency(res: Results) -> list[str]:
 
 
 def _controls(res: Results, controls: Mapping[str, Results]) -> list[str]:
+    commands = {k: v for k, v in res.control_commands.items() if k != "default"}
+    if not commands and not controls:
+        why = "it has no switches" if not res.env else "no control command was recorded with this run"
+        return ["## Control experiments", "", f"- task {res.task!r}: no control variants ({why}).", ""]
     out = ["## Control experiments", "",
            "- **Markovian demonstrator** (`env.non_markovian=false`). Proposition 1: when the demonstrator is "
            "Markovian, the demonstrated continuation and the VLA at o+ agree, so TT-RTC's target equals the "
@@ -204,8 +262,8 @@ def _controls(res: Results, controls: Mapping[str, Results]) -> list[str]:
            "from single demonstrated samples, isolated by TSS vs RFD.",
            "- **No events** (`env.events=false`). o+ is determined by (o-, P), so Proposition 2 says RFD matches "
            "the VLA at o+: RFD's relative precision should rise toward 100% (self-coverage).", ""]
-    variants = [(f"{res.variant} (this run)", res)] + [(name, controls[name]) for name in CONTROL_COMMANDS
-                                                        if name in controls]
+    variants = [(f"{res.variant} (this run)", res)] + [(name, run) for name, run in controls.items()
+                                                        if name != res.variant]
     methods = ("rfd", "ttrtc", "tss")
     rows = []
     for name, run in variants:
@@ -217,7 +275,7 @@ def _controls(res: Results, controls: Mapping[str, Results]) -> list[str]:
         rows.append([name, run.d_max] + cells)
     header = ["variant", "d_max"] + [f"{method_label(m)} rel. {k}" for m in methods for k in ("precision", "recall")]
     out += ["Relative precision / recall (%, demo states, each run's d_max):", "", table(header, rows), ""]
-    for name, cmd in CONTROL_COMMANDS.items():
+    for name, cmd in commands.items():
         if name not in controls and name != res.variant:
             out.append(f"- {name}: {NOT_MEASURED}; run `{cmd}` and pass its results as `controls['{name}']`.")
     return out + [""]
@@ -231,9 +289,12 @@ _GUIDE = ("Precision is the fraction of a method's proposals inside the VLA's su
           "is scored on the same alignment states and the same closed-loop episodes (shared seeds): per-state "
           "differences with a normal interval, Newcombe's paired interval and the exact McNemar test for success "
           "rates, the Bonett-Price interval for a ratio of success rates, a paired bootstrap over episodes for a "
-          "difference of PR gains; a control run against the default run is independent. A level claim is judged "
-          "on its point estimate, an ordering or difference claim only when its 95% interval excludes the opposite, "
-          "so 'not reproduced' can mean 'not significant'; see the note column.")
+          "difference of PR gains; a control run against the default run is independent. A level claim is "
+          "reproduced when its whole 95% interval lies on the claimed side, not reproduced when it lies wholly on "
+          "the other side, and 'consistent, not decided' when it straddles the threshold; an ordering or difference "
+          "claim is reproduced only when its 95% interval excludes the opposite, so 'not reproduced' can mean 'not "
+          "significant'; see the note column. A run at a non-default size (size=smoke, size=tiny) checks the "
+          "pipeline: its claims read 'not evidence at this size'.")
 
 
 def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls: Mapping[str, Results],
@@ -244,10 +305,12 @@ def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls
         >>> from rfd_torchrl.pipeline.claims import evaluate_claims
         >>> res = Results.empty()
         >>> text = render_markdown(res, evaluate_claims(res), controls={}, figures={"a.png": ("A plot", None)})
-        >>> "0 of 0 measured claims reproduced (10 not measured)." in text, "`a.png`): not measured" in text
-        (True, True)
+        >>> "0 of 0 measured claims reproduced, 0 consistent but not decided (10 not measured)." in text
+        True
+        >>> "`a.png`): not measured" in text, text.splitlines()[0]
+        (True, '# Real-time execution report: RFD + Propose-Resolve on embedded')
     """
-    lines = _header(results) + _claims(claims) + _paired(claims) + _alignment(results) + _closed_loop(results)
+    lines = _header(results) + _claims(results, claims) + _paired(claims) + _alignment(results) + _closed_loop(results)
     lines += _ablation(results)
     lines += _latency(results) + _controls(results, controls) + ["## How to read this report", "", _GUIDE, ""]
     for name, (title, path) in figures.items():

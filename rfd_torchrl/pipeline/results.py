@@ -14,29 +14,58 @@ from typing import Mapping
 import torch
 
 from rfd_torchrl.utils.versions import library_versions
-from rfd_torchrl.pipeline.schema import VARIANTS, ReportArrays, Results, SchemaError
+from rfd_torchrl.pipeline.schema import DEFAULT_SIZE, VARIANTS, ReportArrays, Results, SchemaError
 from rfd_torchrl.pipeline.store import Stage, StageStore
 
-__all__ = ["figure_state", "variant_name", "assemble_results", "load_control_results", "VARIANTS"]
-
-_COMMANDS = {"markovian": "python recipes/rfd_pr.py env.non_markovian=false",
-             "no_events": "python recipes/rfd_pr.py env.events=false",
-             "default": "python recipes/rfd_pr.py"}
+__all__ = ["figure_state", "variant_name", "control_commands", "assemble_results", "load_control_results", "VARIANTS"]
 
 
-def variant_name(env: Mapping) -> str:
-    """``"default"``, ``"markovian"`` (demonstrator without latent) or ``"no_events"``; otherwise ``"custom"``.
+def variant_name(switches: Mapping | None, variants: Mapping[str, Mapping] = VARIANTS) -> str:
+    """The name of the variant that ``switches`` (the task's switches) select among ``variants``.
+
+    Empty or ``None`` switches are ``"default"`` (a task without switches, such as LIBERO).
+    A switch left out takes the ``"default"`` variant's value; switches that match no
+    variant, or that the variants do not know, are ``"custom"``. With the default
+    :data:`VARIANTS` (the embedded and RoboMimic tiers): ``"default"``, ``"markovian"``
+    (demonstrator without latent) or ``"no_events"``.
 
     Example:
-        >>> variant_name({"non_markovian": False, "events": True})
-        'markovian'
+        >>> variant_name({"non_markovian": False, "events": True}), variant_name({"events": False}), variant_name(None)
+        ('markovian', 'no_events', 'default')
+        >>> variant_name({"non_markovian": True, "events": True, "max_steps": 10})
+        'custom'
     """
-    switches = (bool(env.get("non_markovian", True)), bool(env.get("events", True)))
-    others = {k for k in env if k not in ("non_markovian", "events")}
-    for name, value in VARIANTS.items():
-        if value == switches and not others:
-            return name
-    return "custom"
+    if not switches:
+        return "default"
+    base = dict(variants.get("default", {}))
+    chosen = {**base, **dict(switches)}
+    if set(chosen) != set(base):
+        return "custom"
+    return next((name for name, v in variants.items() if {**base, **dict(v)} == chosen), "custom")
+
+
+def control_commands(recipe: str, switches: Mapping | None, variants: Mapping[str, Mapping] = VARIANTS, *,
+                     section: str = "env") -> dict[str, str]:
+    """Each control variant of a task with the command that runs it: ``recipe`` with the switches it changes.
+
+    Only a task whose ``switches`` are those of ``variants`` has controls (none for empty
+    switches); ``section`` is the config section that holds the switches.
+
+    Example:
+        >>> control_commands("python recipes/rfd_pr.py", {"non_markovian": True, "events": True})["markovian"]
+        'python recipes/rfd_pr.py env.non_markovian=false'
+        >>> control_commands("python recipes/rfd_pr_libero.py", {})
+        {}
+    """
+    base = dict(variants.get("default", {}))
+    if not switches or set(switches) != set(base):
+        return {}
+    out = {}
+    for name, v in variants.items():
+        changed = {k: x for k, x in {**base, **dict(v)}.items() if x != base[k]}
+        out[name] = " ".join([recipe] + [f"{section}.{k}={str(x).lower() if isinstance(x, bool) else x}"
+                                         for k, x in changed.items()])
+    return out
 
 
 def _tolist(x) -> list:
@@ -93,11 +122,20 @@ def assemble_results(
     peak_memory_mb: float,
     task: str = "embedded",
     versions: Mapping[str, str | None] | None = None,
+    switches: Mapping | None = None,
+    size: str = DEFAULT_SIZE,
+    benchmark: str | None = None,
+    recipe: str | None = None,
+    settings: Mapping | None = None,
+    control_commands: Mapping[str, str] | None = None,
 ) -> tuple[Results, ReportArrays]:
     """Builds ``(results, arrays)`` for :func:`~rfd_torchrl.pipeline.report.write_report` from finished stages.
 
     ``alignment`` maps ``(split, d)`` and ``closed_loop`` maps ``(method, d, K)`` to their
-    stages. ``results`` (:class:`Results`) holds every summary with the per-state and
+    stages; ``switches`` are the task's switches that define ``variant`` (``None``: the
+    config's ``env`` section, empty if it has none), and ``size``, ``benchmark``,
+    ``recipe``, ``settings`` and ``control_commands`` are recorded as given (see
+    :class:`Results`). ``results`` (:class:`Results`) holds every summary with the per-state and
     per-episode values paired tests need (``results.to_dict()`` is ``results.json``);
     ``arrays`` (:class:`ReportArrays`) one handoff's normalised segments for the PCA
     figure, at the demonstration state chosen by :func:`figure_state` (largest delay). A stage summary with a field
@@ -112,7 +150,7 @@ def assemble_results(
         ...                  demos=demos, alignment={}, closed_loop={}, latency=None, wall_seconds=1.0, peak_memory_mb=1.0)
         Traceback (most recent call last):
         ...
-        rfd_torchrl.pipeline.schema.SchemaError: Results.demonstrations: DemoSummary got unknown field(s) ['extra'] and lacks []; expected exactly ['episodes', 'steps', 'mean_length', 'demonstrator_success_rate', 'seed']
+        rfd_torchrl.pipeline.codecs.SchemaError: Results.demonstrations: DemoSummary got unknown field(s) ['extra'] and lacks []; expected exactly ['episodes', 'steps', 'mean_length', 'demonstrator_success_rate', 'seed']
     """
     delays = sorted({d for (_, d) in alignment} | {d for (_, d, _) in closed_loop if d > 0})
     aligned: dict = {}
@@ -139,7 +177,7 @@ def assemble_results(
         "seed": cfg.get("seed"),
         "config": cfg,
         "variant": variant,
-        "env": {"non_markovian": cfg["env"].get("non_markovian", True), "events": cfg["env"].get("events", True)},
+        "env": dict(cfg.get("env") or {}) if switches is None else dict(switches),
         "chunk": {"H": cfg["chunk"]["H"], "s": cfg["chunk"]["s"]},
         "delays": delays,
         "demonstrations": demos.summary,
@@ -151,29 +189,39 @@ def assemble_results(
         "latency": None if latency is None else latency.summary,
         "task": task,
         "versions": dict(library_versions() if versions is None else versions),
+        "size": size,
+        "benchmark": benchmark,
+        "recipe": recipe,
+        "settings": dict(settings or {}),
+        "control_commands": dict(control_commands or {}),
     })
     return results, ReportArrays(handoff, note)
 
 
-def load_control_results(out_root: str | Path, variant: str) -> dict[str, Results]:
+def load_control_results(out_root: str | Path, variant: str,
+                         commands: Mapping[str, str] | None = None) -> dict[str, Results]:
     """The other variants' :class:`Results` found under ``out_root/<variant>/results.json`` (for the controls).
 
-    A file that does not match the schema (written by an older version) is skipped with a
-    warning naming the command that rewrites it, so the report marks that control as not
-    measured rather than stopping at the end of a run.
+    ``commands`` maps each control variant of the task to the command that runs it
+    (:func:`control_commands`; ``None``: those of ``python recipes/rfd_pr.py``). A file that
+    does not match the schema (written by an older version) is skipped with a warning
+    naming the command that rewrites it, so the report marks that control as not measured
+    rather than stopping at the end of a run.
 
     Example:
         >>> import tempfile
         >>> load_control_results(tempfile.mkdtemp(), "default")
         {}
     """
+    if commands is None:
+        commands = control_commands("python recipes/rfd_pr.py", VARIANTS["default"])
     controls = {}
-    for name in VARIANTS:
+    for name, command in commands.items():
         path = Path(out_root) / name / "results.json"
         if name == variant or not path.exists():
             continue
         try:
             controls[name] = Results.load(path)
         except SchemaError as err:
-            warnings.warn(f"ignoring the {name} control: {err}; rerun `{_COMMANDS[name]}` to rewrite it", stacklevel=2)
+            warnings.warn(f"ignoring the {name} control: {err}; rerun `{command}` to rewrite it", stacklevel=2)
     return controls

@@ -20,14 +20,19 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Mapping
 
 import numpy as np
 
 from rfd_torchrl.metrics.support import SUPPORT_METRICS
 
+from rfd_torchrl.pipeline.codecs import (  # noqa: F401  (SchemaError is part of this module's interface)
+    BOOLEAN, INTEGER, NAME, NUMBER, SCALAR, STRING, Codec, SchemaError, _choice, _f, _int_key, _mapping, _optional,
+    _plain_mapping, _record, _sequence, _number, _integer, _boolean,
+)
+from rfd_torchrl.pipeline.codecs import Record as _Record
 from rfd_torchrl.pipeline.methods import METHODS
 
 __all__ = [
@@ -43,7 +48,8 @@ __all__ = [
     "Timing",
     "Latency",
     "DemoSummary",
-    "EnvSwitches",
+    "DEFAULT_SIZE",
+    "BENCHMARKS",
     "Chunk",
     "Results",
     "ReportArrays",
@@ -51,22 +57,17 @@ __all__ = [
 
 #: The two kinds of alignment states: demonstrations and closed-loop VLA rollouts.
 SPLITS = ("demo", "rollout")
-#: Env switches ``(non_markovian, events)`` of the default run and of the two control experiments.
-VARIANTS = {"default": (True, True), "markovian": (False, True), "no_events": (True, False)}
+#: The control variants of the tiers with a scripted demonstrator (embedded, RoboMimic): name -> the env switches
+#: that define it (:func:`~rfd_torchrl.pipeline.results.variant_name`; a task without switches runs ``"default"``).
+VARIANTS = {"default": {"non_markovian": True, "events": True}, "markovian": {"non_markovian": False, "events": True},
+            "no_events": {"non_markovian": True, "events": False}}
+#: The paper's benchmarks (:attr:`Results.benchmark`: the one whose numbers a claim quotes).
+BENCHMARKS = ("robomimic", "libero")
+#: The size the paper's claims are judged at; any other (``size=smoke``, ``size=tiny``) is not evidence.
+DEFAULT_SIZE = "default"
 #: Display names of the methods (``vla``: the VLA's own samples at ``o+``).
 METHOD_LABELS = {"sync": "VLA (sync)", "naive": "Naive", "rtc": "RTC", "ttrtc": "TT-RTC", "paint": "PAINT",
                  "tss": "TSS", "rfd": "RFD", "vla": "VLA"}
-
-
-class SchemaError(ValueError):
-    """A results mapping that does not match the schema: unknown, missing or ill-typed field (the path is quoted).
-
-    Example:
-        >>> Chunk.from_dict({"H": 50, "S": 10})
-        Traceback (most recent call last):
-        ...
-        rfd_torchrl.pipeline.schema.SchemaError: Chunk: Chunk got unknown field(s) ['S'] and lacks ['s']; expected exactly ['H', 's']
-    """
 
 
 def method_label(method: str) -> str:
@@ -92,156 +93,8 @@ def ordered_methods(names) -> list[str]:
     return [m for m in METHODS if m in names and m != "sync"]
 
 
-# ----------------------------------------------------------------------------- codecs
-def _identity(v):
-    return v
-
-
-@dataclass(frozen=True)
-class _Codec:
-    """How one field is checked/converted (``decode(value, path)``) and written to JSON (``encode``)."""
-
-    decode: Callable[[Any, str], Any]
-    encode: Callable[[Any], Any] = _identity
-
-
-def _fail(where: str, expected: str, value) -> SchemaError:
-    return SchemaError(f"{where}: expected {expected}, got {value!r}")
-
-
-def _number(v, where):
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise _fail(where, "a number", v)
-    return float(v)
-
-
-def _integer(v, where):
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise _fail(where, "an integer", v)
-    return int(v)
-
-
-def _boolean(v, where):
-    if isinstance(v, (bool, np.bool_)) or (isinstance(v, (int, np.integer)) and v in (0, 1)):
-        return bool(v)
-    raise _fail(where, "a bool", v)
-
-
-def _string(v, where):
-    if not isinstance(v, str):
-        raise _fail(where, "a string", v)
-    return v
-
-
-def _sequence(item: Callable, *, length: int | None = None) -> _Codec:
-    def decode(v, where):
-        if hasattr(v, "tolist"):
-            v = v.tolist()
-        if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__iter__"):
-            raise _fail(where, "a list", v)
-        out = tuple(item(x, f"{where}[{i}]") for i, x in enumerate(v))
-        if length is not None and len(out) != length:
-            raise _fail(where, f"{length} values", v)
-        return out
-
-    return _Codec(decode, list)
-
-
-def _mapping(key: _Codec, value: _Codec) -> _Codec:
-    def decode(v, where):
-        if not isinstance(v, Mapping):
-            raise _fail(where, "a mapping", v)
-        return {key.decode(k, where): value.decode(x, f"{where}[{k!r}]") for k, x in v.items()}
-
-    return _Codec(decode, lambda v: {key.encode(k): value.encode(x) for k, x in v.items()})
-
-
-def _int_key(prefix: str = "") -> _Codec:
-    """Integer keys written as ``f"{prefix}{k}"`` in JSON (``"10"``, ``"K32"``)."""
-
-    def decode(k, where):
-        if isinstance(k, str) and k.startswith(prefix) and k[len(prefix):].isdigit():
-            return int(k[len(prefix):])
-        if isinstance(k, (int, np.integer)) and not isinstance(k, bool) and k >= 0:
-            return int(k)
-        raise SchemaError(f"{where}: expected keys like {prefix + '10'!r}, got {k!r}")
-
-    return _Codec(decode, lambda k: f"{prefix}{k}")
-
-
-def _choice(options) -> _Codec:
-    def decode(k, where):
-        if k not in options:
-            raise SchemaError(f"{where}: unknown name {k!r}; expected one of {sorted(options)}")
-        return k
-
-    return _Codec(decode)
-
-
-def _record(cls) -> _Codec:
-    def decode(v, where):
-        if isinstance(v, cls):
-            return v
-        if isinstance(v, Mapping):
-            return cls.from_dict(v, where)
-        raise _fail(where, f"a {cls.__name__} or a mapping", v)
-
-    return _Codec(decode, lambda v: v.to_dict())
-
-
-def _optional(codec: _Codec) -> _Codec:
-    return _Codec(lambda v, w: None if v is None else codec.decode(v, w),
-                  lambda v: None if v is None else codec.encode(v))
-
-
-def _plain_mapping(v, where):
-    if not isinstance(v, Mapping):
-        raise _fail(where, "a mapping", v)
-    return dict(v)
-
-
-NUMBER, INTEGER, BOOLEAN, STRING = _Codec(_number), _Codec(_integer), _Codec(_boolean), _Codec(_string)
-STR_KEY, DELAY_KEY, K_KEY, METHOD_KEY = _Codec(_string), _int_key(), _int_key("K"), _choice(METHODS)
-
-
-def _f(codec: _Codec, **default):
-    return field(metadata={"codec": codec}, **default)
-
-
-class _Record:
-    """Exact-field records: fields checked and converted at construction, ``to_dict`` / ``from_dict`` for JSON."""
-
-    def __post_init__(self):
-        for f in fields(self):
-            object.__setattr__(self, f.name, f.metadata["codec"].decode(getattr(self, f.name),
-                                                                      f"{type(self).__name__}.{f.name}"))
-        self._validate()
-
-    def _validate(self) -> None:
-        """Cross-field checks (after every field was converted)."""
-
-    def to_dict(self) -> dict:
-        """The JSON form (integer keys as strings, tuples as lists)."""
-        return {f.name: f.metadata["codec"].encode(getattr(self, f.name)) for f in fields(self)}
-
-    @classmethod
-    def from_dict(cls, data: Mapping, where: str | None = None):
-        """The record from its JSON form; an unknown or missing field raises :class:`SchemaError`."""
-        where = where or cls.__name__
-        if not isinstance(data, Mapping):
-            raise _fail(where, f"a mapping for {cls.__name__}", data)
-        names = [f.name for f in fields(cls)]
-        optional = {f.name for f in fields(cls) if f.default is not MISSING or f.default_factory is not MISSING}
-        unknown = sorted(set(data) - set(names))
-        missing = [n for n in names if n not in data and n not in optional]
-        if unknown or missing:
-            raise SchemaError(f"{where}: {cls.__name__} got unknown field(s) {unknown} and lacks {missing}; "
-                              f"expected exactly {names}")
-        try:
-            return cls(**{n: data[n] for n in names if n in data})
-        except SchemaError as err:  # re-anchor the path at this record
-            msg = str(err)
-            raise SchemaError(where + msg[len(cls.__name__):] if msg.startswith(cls.__name__) else msg) from None
+STR_KEY, DELAY_KEY, K_KEY, METHOD_KEY = STRING, _int_key(), _int_key("K"), _choice(METHODS)
+SWITCHES = _mapping(STR_KEY, SCALAR)
 
 
 # ----------------------------------------------------------------------------- records
@@ -260,7 +113,7 @@ class StateSummary(_Record):
         >>> StateSummary(mean=0.9, half_width=0.1, low=0.8, high=1.0, per_state=[0.25, 0.75])
         Traceback (most recent call last):
         ...
-        rfd_torchrl.pipeline.schema.SchemaError: StateSummary.mean: 0.9 is not the mean 0.5 of the 2 per-state values
+        rfd_torchrl.pipeline.codecs.SchemaError: StateSummary.mean: 0.9 is not the mean 0.5 of the 2 per-state values
     """
 
     mean: float = _f(NUMBER)
@@ -347,9 +200,9 @@ class ClosedLoopRecord(_Record):
     success_ci: tuple[float, float] = _f(_sequence(_number, length=2))
     mean_return: float = _f(NUMBER)
     mean_length: float = _f(NUMBER)
-    seam_mean: float = _f(NUMBER)
-    seam_max: float = _f(NUMBER)
-    seam_violation_rate: float = _f(NUMBER)
+    seam_mean: float | None = _f(_optional(NUMBER))  # None: the env has no seam entry (not measured)
+    seam_max: float | None = _f(_optional(NUMBER))
+    seam_violation_rate: float | None = _f(_optional(NUMBER))
     event_counts: dict[str, float] = _f(_mapping(STR_KEY, NUMBER))
     unfinished: int = _f(INTEGER)
     handoffs: int = _f(INTEGER)
@@ -428,24 +281,6 @@ class DemoSummary(_Record):
 
 
 @dataclass(frozen=True)
-class EnvSwitches(_Record):
-    """The env switches that define the variant (:data:`VARIANTS`).
-
-    Example:
-        >>> EnvSwitches(non_markovian=False, events=True).variant
-        'markovian'
-    """
-
-    non_markovian: bool = _f(BOOLEAN)
-    events: bool = _f(BOOLEAN)
-
-    @property
-    def variant(self) -> str:
-        """``"default"``, ``"markovian"`` or ``"no_events"`` (``"custom"`` for both off)."""
-        return next((k for k, v in VARIANTS.items() if v == (self.non_markovian, self.events)), "custom")
-
-
-@dataclass(frozen=True)
 class Chunk(_Record):
     """Chunk geometry: chunk length ``H`` and execution horizon ``s`` (method.md, timeline).
 
@@ -470,28 +305,37 @@ _CLOSED_LOOP = _mapping(METHOD_KEY, _mapping(DELAY_KEY, _mapping(K_KEY, _record(
 class Results(_Record):
     """Everything one run of the main job measured (``results.json``); see the module docstring for the layout.
 
-    ``delays`` are the asynchronous delays evaluated (``d_max`` the largest),
+    ``variant`` names the run among its task's control variants and ``env`` holds the
+    task's switches that define it (any mapping; empty for a task without switches, such
+    as LIBERO); ``delays`` are the asynchronous delays evaluated (``d_max`` the largest),
     ``timings`` each stage's seconds when it ran, ``wall_seconds`` this process's time,
     ``latency`` ``None`` when the stage did not run, ``task`` the task's name and
     ``versions`` the library and simulator versions the run used
-    (:func:`~rfd_torchrl.utils.versions.library_versions`); both may be absent from older files.
+    (:func:`~rfd_torchrl.utils.versions.library_versions`). What the report says about the
+    run: ``size`` (the recipe's ``size=`` group; only :data:`DEFAULT_SIZE` is evidence for
+    the paper's claims), ``benchmark`` (the paper's benchmark whose numbers the claims
+    quote, ``"robomimic"`` or ``"libero"``; ``None``: no paper number), ``recipe`` (the
+    command that reruns it), ``settings`` (the task's own settings, :attr:`Task.settings
+    <rfd_torchrl.tasks.base.Task.settings>`) and ``control_commands`` (each control
+    variant of the task with the command that runs it). Fields after ``latency`` may be
+    absent from older files.
 
     Example:
-        >>> res = Results(seed=0, config={}, variant="default", env=EnvSwitches(True, True), chunk=Chunk(50, 10),
+        >>> res = Results(seed=0, config={}, variant="default", env={"events": True}, chunk=Chunk(50, 10),
         ...     delays=[5, 10], demonstrations=DemoSummary(8, 1600, 200.0, 1.0, 0), timings={"demonstrations": 1.5},
         ...     wall_seconds=2.0, peak_memory_mb=100.0, alignment={}, closed_loop={}, latency=None)
-        >>> res.d_max, res.record("rfd", 10, 32), res.pr_K, res.to_dict()["delays"]
-        (10, None, None, [5, 10])
+        >>> res.d_max, res.record("rfd", 10, 32), res.pr_K, res.to_dict()["delays"], res.size
+        (10, None, None, [5, 10], 'default')
         >>> Results.from_dict({**res.to_dict(), "sed": 0})
         Traceback (most recent call last):
         ...
-        rfd_torchrl.pipeline.schema.SchemaError: Results: Results got unknown field(s) ['sed'] and lacks []; expected exactly ['seed', 'config', 'variant', 'env', 'chunk', 'delays', 'demonstrations', 'timings', 'wall_seconds', 'peak_memory_mb', 'alignment', 'closed_loop', 'latency', 'task', 'versions']
+        rfd_torchrl.pipeline.codecs.SchemaError: Results: Results got unknown field(s) ['sed'] and lacks []; expected exactly ['seed', 'config', 'variant', 'env', 'chunk', 'delays', 'demonstrations', 'timings', 'wall_seconds', 'peak_memory_mb', 'alignment', 'closed_loop', 'latency', 'task', 'versions', 'size', 'benchmark', 'recipe', 'settings', 'control_commands']
     """
 
     seed: int = _f(INTEGER)
-    config: dict = _f(_Codec(_plain_mapping))
-    variant: str = _f(_choice((*VARIANTS, "custom")))
-    env: EnvSwitches = _f(_record(EnvSwitches))
+    config: dict = _f(Codec(_plain_mapping))
+    variant: str = _f(NAME)
+    env: dict[str, bool | int | float | str | None] = _f(SWITCHES)
     chunk: Chunk = _f(_record(Chunk))
     delays: tuple[int, ...] = _f(_sequence(_integer))
     demonstrations: DemoSummary = _f(_record(DemoSummary))
@@ -503,6 +347,11 @@ class Results(_Record):
     latency: Latency | None = _f(_optional(_record(Latency)))
     task: str = _f(STRING, default="embedded")
     versions: dict[str, str | None] = _f(_mapping(STR_KEY, _optional(STRING)), default_factory=dict)
+    size: str = _f(NAME, default=DEFAULT_SIZE)
+    benchmark: str | None = _f(_optional(_choice(BENCHMARKS)), default=None)
+    recipe: str | None = _f(_optional(STRING), default=None)
+    settings: dict = _f(Codec(_plain_mapping), default_factory=dict)
+    control_commands: dict[str, str] = _f(_mapping(NAME, STRING), default_factory=dict)
 
     def _validate(self):
         if not self.delays or list(self.delays) != sorted(set(self.delays)) or self.delays[0] < 1:
@@ -514,17 +363,24 @@ class Results(_Record):
                     raise SchemaError(f"Results.alignment[{split!r}][{d}]: methods need the same states, got {counts}")
 
     @classmethod
-    def empty(cls, delays=(10,), *, H: int = 50, s: int = 10, variant: str = "default") -> "Results":
+    def empty(cls, delays=(10,), *, H: int = 50, s: int = 10, variant: str = "default", **fields) -> "Results":
         """A run with nothing measured (no alignment, closed loop or latency): the start of examples and tests.
 
+        ``env`` is the variant's switches of :data:`VARIANTS` (none for another name);
+        ``fields`` set the optional fields (``size``, ``benchmark``, ...).
+
         Example:
-            >>> Results.empty((5, 10)).d_max
-            10
+            >>> Results.empty((5, 10)).d_max, Results.empty(size="smoke").evidence
+            (10, False)
         """
-        env = EnvSwitches(*VARIANTS.get(variant, (False, False)))
-        return cls(seed=0, config={}, variant=variant, env=env, chunk=Chunk(H, s), delays=list(delays),
-                   demonstrations=DemoSummary(0, 0, 0.0, 0.0, 0), timings={}, wall_seconds=0.0, peak_memory_mb=0.0,
-                   alignment={}, closed_loop={}, latency=None)
+        return cls(seed=0, config={}, variant=variant, env=dict(VARIANTS.get(variant, {})), chunk=Chunk(H, s),
+                   delays=list(delays), demonstrations=DemoSummary(0, 0, 0.0, 0.0, 0), timings={}, wall_seconds=0.0,
+                   peak_memory_mb=0.0, alignment={}, closed_loop={}, latency=None, **fields)
+
+    @property
+    def evidence(self) -> bool:
+        """Whether the run's size is the one the paper's claims are judged at (:data:`DEFAULT_SIZE`)."""
+        return self.size == DEFAULT_SIZE
 
     @property
     def d_max(self) -> int:

@@ -57,6 +57,8 @@ __all__ = [
 ]
 
 
+#: Resolver settings that are not :class:`TrainSettings` fields: read by :func:`stage_resolver` itself.
+RESOLVER_KEYS = ("hidden", "validate_every")
 #: The folder of a training stage's TorchRL checkpoints (removed once the stage's outputs are written).
 CHECKPOINTS = "checkpoints"
 
@@ -74,8 +76,24 @@ def _world_summary() -> dict:
     return {"world_size": w.size} if w.distributed else {}
 
 
-def _settings(cfg: Mapping) -> TrainSettings:
-    return TrainSettings(**{k: v for k, v in dict(cfg).items() if k in TrainSettings.__dataclass_fields__})
+def _settings(cfg: Mapping, section: str, consumed: Sequence[str] = ()) -> TrainSettings:
+    """``cfg`` as :class:`TrainSettings`; a key that is neither a field nor in ``consumed`` (read by the stage
+    itself, e.g. the resolver's ``hidden``) is an error naming it and the config ``section``.
+
+    Example:
+        >>> _settings({"steps": 5, "hidden": [8]}, "resolver", consumed=("hidden",)).steps
+        5
+        >>> _settings({"stepz": 5}, "students")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: unknown training setting 'stepz' in students: expected one of ['batch_size', ...]; check its spelling
+    """
+    fields = TrainSettings.__dataclass_fields__
+    for key in cfg:
+        if key not in fields and key not in consumed:
+            raise ValueError(f"unknown training setting {key!r} in {section}: expected one of "
+                             f"{sorted([*fields, *consumed])}; check its spelling")
+    return TrainSettings(**{k: v for k, v in dict(cfg).items() if k in fields})
 
 
 def _generator(policy: FlowPolicy, seed: int, *labels) -> torch.Generator:
@@ -154,9 +172,11 @@ def stage_base_policy(store: StageStore, task: Task, demos: Stage, cfg: Mapping,
         return store.run("base_policy", {"pretrained": task.pretrained, "task": task.settings},
                          lambda path: {"pretrained": task.pretrained, "trained_steps": 0}, deps=[demos])
 
+    settings = _settings(cfg, "base")  # an unknown key fails here, before any stage runs
+
     def run(path: Path) -> dict:
         torch.manual_seed(seed)  # the initial weights too
-        policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), _settings(cfg), seed=seed,
+        policy, history = fit_base_policy(task.make_policy(), load_demonstrations(demos), settings, seed=seed,
                                           progress=progress, logger=logger, event_key=task.event_key,
                                           checkpoint_dir=path / CHECKPOINTS)
         _save_trained(path, "policy.pt", policy.state_dict())
@@ -175,9 +195,11 @@ def stage_student(store: StageStore, task: Task, kind: str, demos: Stage, vla: S
     ``name`` renames the stage (studies that train several students of one kind).
     """
 
+    settings = _settings(cfg, "students")
+
     def run(path: Path) -> dict:
         bank = None if banks is None else load_bank(banks, "rfd")
-        student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), _settings(cfg),
+        student, history = fit_student(kind, load_policy(task, vla), load_demonstrations(demos), settings,
                                        delays=DelayDistribution.make(delay_law, d_max), bank=bank, seed=seed,
                                        progress=progress, logger=logger, event_key=task.event_key,
                                        bank_samples=bank_samples, checkpoint_dir=path / CHECKPOINTS)
@@ -228,14 +250,23 @@ def load_bank(stage: Stage, which: str) -> TeacherBank:
 # (5) ---------------------------------------------------------------------------------
 def stage_resolver(store: StageStore, task: Task, demos: Stage, vla: Stage, banks: Stage, cfg: Mapping, *, s: int,
                    seed: int, progress: bool = True, logger=None) -> Stage:
-    """The resolver on frozen VLA features, selected by validation NLL per coordinate."""
+    """The resolver on frozen VLA features, selected by validation NLL per coordinate.
+
+    ``cfg`` holds :class:`TrainSettings` fields and :data:`RESOLVER_KEYS`: ``hidden`` (the MLP's
+    widths, required: the recipes' config states the paper's default once) and, optionally,
+    ``validate_every``.
+    """
+    if "hidden" not in cfg:
+        raise ValueError(f"the resolver's settings need 'hidden' (its MLP widths, e.g. [754, 512, 256]); got "
+                         f"{sorted(cfg)}")
+    settings = _settings(cfg, "resolver", consumed=RESOLVER_KEYS)
 
     def run(path: Path) -> dict:
         policy = load_policy(task, vla)
         index = torch.load(banks.path / "resolver_index.pt", weights_only=True)
         observations = load_demonstrations(demos).data[keys.OBSERVATION][:][index]
-        resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), _settings(cfg), s=s,
-                                      hidden=tuple(cfg.get("hidden", (754, 512, 256))),
+        resolver, info = fit_resolver(policy, observations, load_bank(banks, "resolver"), settings, s=s,
+                                      hidden=tuple(cfg["hidden"]),
                                       validate_every=cfg.get("validate_every"), seed=seed, progress=progress,
                                       logger=logger, checkpoint_dir=path / CHECKPOINTS)
         _save_trained(path, "resolver.pt", resolver.state_dict())
@@ -255,9 +286,12 @@ def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: 
 # (6) ---------------------------------------------------------------------------------
 def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], deps: Sequence[Stage],
                     demos: Stage, *, split: str, delay: int, methods: Sequence[str], num_states: int, num_samples: int,
-                    k: int, s: int, horizon: int, seed: int, keep_samples: int | None = None,
+                    k: int, s: int, horizon: int, num_steps: int, seed: int, keep_samples: int | None = None,
                     progress: bool = True) -> Stage:
     """Support precision / recall of each method against the VLA at ``o+`` (demonstration or rollout states).
+
+    Every sampler (the rollouts' VLA, the VLA's support and query banks, each method's
+    proposer) integrates with ``num_steps`` Euler steps (the config's ``chunk.N``).
 
     The normalised executed segments of the first ``keep_samples`` states (all of them by
     default) are saved too, for the one-handoff figure (its state is chosen by a rule in
@@ -276,12 +310,13 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
                                           num_states=num_states, seed=seed)
         else:
             states = rollout_states(functools.partial(task.eval_env, seed=seed), vla, delay=delay, s=s, horizon=horizon,
-                                    num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64))
+                                    num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64),
+                                    num_steps=num_steps)
         # One generator per method: a method's proposals do not depend on which others are listed.
-        proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s,
+        proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s, num_steps=num_steps,
                                       generator=_generator(vla, seed, stage_name, m)) for m in methods}
         out = support_alignment(proposers, vla, states, s=s, num_vla_samples=num_samples, k=k, seed=seed,
-                                progress=progress, keep_samples=keep_samples)
+                                progress=progress, keep_samples=keep_samples, num_steps=num_steps)
         samples = out.pop("_samples", {})
         per_state = {m: {name: out[m][name].clone() for name in out[m].keys()} for m in methods}
         atomic_save(path / "alignment.pt", {"per_state": per_state, "samples": samples})
@@ -291,7 +326,7 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
         return summary
 
     settings = {"methods": list(methods), "num_states": num_states, "num_samples": num_samples, "k": k,
-                "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples}
+                "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples, "num_steps": num_steps}
     if split == "rollout" and task.max_envs is not None:  # fewer rollout envs: other states
         settings["max_envs"] = task.max_envs
     return store.run(stage_name, settings, run, deps=list(deps))
@@ -300,19 +335,19 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
 # (7) ---------------------------------------------------------------------------------
 def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver | None,
                       deps: Sequence[Stage], *, method: str, delay: int, num_samples: int, episodes: int, s: int,
-                      horizon: int, seed: int, progress: bool = True) -> Stage:
+                      horizon: int, num_steps: int, seed: int, progress: bool = True) -> Stage:
     """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``.
 
     With ``task.max_envs`` the episodes run in waves of at most that many envs
     (:func:`~rfd_torchrl.eval.closed_loop.evaluate`'s ``batch_size``), the same for every method.
 
     The proposals' noise comes from a generator of this stage alone (seeded with ``seed``
-    and the stage's name).
+    and the stage's name); they integrate with ``num_steps`` Euler steps (``chunk.N``).
     """
     stage_name = f"closed_loop_{method}_d{delay}_K{num_samples}"
 
     def run(path: Path) -> dict:
-        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
+        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver, num_steps=num_steps,
                            generator=_generator(policies["vla"], seed, stage_name))
         with torch.no_grad():
             result = evaluate(functools.partial(task.eval_env, seed=seed), actor, episodes=episodes,
@@ -324,7 +359,8 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
-    settings = {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method}
+    settings = {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method,
+                "num_steps": num_steps}
     if task.max_envs is not None:  # episodes in waves (other seeds): part of what the stage computed
         settings["max_envs"] = task.max_envs
     return store.run(stage_name, settings, run, deps=list(deps))
@@ -333,13 +369,14 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
 # (8) ---------------------------------------------------------------------------------
 def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver,
                   deps: Sequence[Stage], demos: Stage, *, method: str, ks: Sequence[int], delay: int, s: int,
-                  horizon: int, repeats: int, seed: int, warmup: int = 3) -> Stage:
+                  horizon: int, num_steps: int, repeats: int, seed: int, warmup: int = 3) -> Stage:
     """Mean and p99 latency of one proposal (each ``K``) and of one resolution (paper App. D.4).
 
     Timed by :func:`~rfd_torchrl.eval.latency.measure_latency` after ``warmup`` calls:
     each call starts from the handoff tensordict of one demonstration state (a copy:
     preprocessing) and ends with a host read of the result (the proposals, or the
-    resolved chunk), on the policies' device.
+    resolved chunk), on the policies' device. Proposals integrate with ``num_steps`` Euler
+    steps (``chunk.N``).
     """
 
     def run(path: Path) -> dict:
@@ -348,11 +385,11 @@ def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPoli
         out: dict = {"propose": {}, "device": str(vla.action_loc.device), "method": method}
         with torch.no_grad():
             for K in ks:
-                proposer = make_proposer(method, policies, num_samples=K, s=s,
+                proposer = make_proposer(method, policies, num_samples=K, s=s, num_steps=num_steps,
                                          generator=_generator(vla, seed, "latency", K))
                 out["propose"][str(K)] = measure_latency(lambda: proposer(state.copy()).get(keys.PROPOSALS),
                                                          repeats=repeats, warmup=warmup).as_dict()
-            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver,
+            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver, num_steps=num_steps,
                                generator=_generator(vla, seed, "latency", "resolve"))
             proposed = actor.proposer(state.copy())
             out["resolve"] = measure_latency(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK),
@@ -360,4 +397,4 @@ def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPoli
         return out
 
     return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats,
-                                 "warmup": warmup, "seed": seed}, run, deps=list(deps))
+                                 "warmup": warmup, "seed": seed, "num_steps": num_steps}, run, deps=list(deps))

@@ -113,7 +113,7 @@ def recording_settings(recording: Mapping[str, Any] | None) -> tuple[dict, bool]
     """The recording settings with their defaults, and whether they ask for late reactions.
 
     ``late_lag`` (0: record the demonstrator as it is) and ``late_prob`` are the
-    late-reaction recorder's settings (:class:`~rfd_torchrl.tasks.embedded.demonstrator.LateReactionRecorder`).
+    late-reaction recorder's settings (:class:`~rfd_torchrl.tasks.demonstrator.LateReactionRecorder`).
 
     Example:
         >>> recording_settings({"late_lag": 3})
@@ -131,7 +131,7 @@ def _asks_late(recording: Mapping[str, Any]) -> bool:
 
 
 def with_late_reactions(recorder, demo, recording: dict, seed: int):
-    """``demo`` itself, or wrapped in its env's late-reaction ``recorder`` when ``recording`` asks for it.
+    """``demo`` itself, or wrapped in the late-reaction ``recorder`` when ``recording`` asks for it (its seed ``seed + 1``).
 
     Example:
         >>> with_late_reactions(None, "demo", {"late_lag": 0, "late_prob": 0.5}, seed=0)

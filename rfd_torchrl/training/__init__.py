@@ -1,11 +1,18 @@
 """Training: one optimiser config, the TorchRL trainer, and the ``fit_*`` functions of the stages.
 
-* :class:`OptimConfig` (AdamW, warm-up, cosine decay) and :class:`TrainSettings` (steps,
-  batch size, one :class:`OptimConfig`, sampling weights) for one training run;
+* :class:`OptimConfig` (AdamW, warm-up, cosine decay; the one set of optimiser defaults)
+  and :class:`TrainSettings` (steps, batch size, sampling weights and the optimiser knobs,
+  :attr:`TrainSettings.optim`) for one training run;
 * :func:`make_trainer` / :func:`train_with_trainer`: TorchRL's ``Trainer`` stepping any
-  loss module on batches from any source;
+  loss module on batches from any source, checkpointed and resumable;
 * :func:`fit_base_policy`, :func:`fit_student`, :func:`fit_resolver`: the VLA, the
-  TT-RTC / TSS / RFD students and the resolver from demonstrations and teacher banks.
+  TT-RTC / TSS / RFD students and the resolver from demonstrations and teacher banks
+  (each leaves the caller's global RNG as it found it).
+
+Example:
+    >>> from rfd_torchrl.training import TrainSettings, OptimConfig
+    >>> TrainSettings().optim == OptimConfig()
+    True
 """
 from rfd_torchrl.training.fit import (
     STUDENT_KINDS,
@@ -15,16 +22,16 @@ from rfd_torchrl.training.fit import (
     fit_student,
     set_normalization,
 )
-from rfd_torchrl.training.loop import OptimConfig, make_optimizer, train
-from rfd_torchrl.training.trainer import make_trainer, train_with_trainer
+from rfd_torchrl.training.optim import OptimConfig, make_optimizer
+from rfd_torchrl.training.trainer import StepTrainer, make_trainer, train_with_trainer
 
 __all__ = [
     "OptimConfig",
     "TrainSettings",
     "make_optimizer",
-    "train",
     "make_trainer",
     "train_with_trainer",
+    "StepTrainer",
     "fit_base_policy",
     "fit_student",
     "fit_resolver",

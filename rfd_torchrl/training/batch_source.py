@@ -41,18 +41,16 @@ class BatchSourceHook(TrainerHookBase):
 
     ``source`` is one of:
 
-    * a callable ``batches(step) -> TensorDict`` (``step`` counts from 0, as in
-      :func:`~rfd_torchrl.training.loop.train`);
+    * a callable ``batches(step) -> TensorDict`` (``step`` counts from 0);
     * a TorchRL :class:`~torchrl.data.ReplayBuffer`, sampled through TorchRL's
       :meth:`ReplayBufferTrainer.sample <torchrl.trainers.ReplayBufferTrainer.sample>`
       (``batch_size`` or the buffer's own);
-    * an object with ``sample(batch_size=None)`` such as
-      :class:`~rfd_torchrl.data.BaseBatchSampler` or :class:`~rfd_torchrl.data.HandoffSampler`.
+    * an object with ``sample(batch_size=None)`` (a sampler).
 
     The state dict holds the state of every ``torch.Generator`` in ``generators``, plus
     the ones the source exposes itself (a sampler's ``.generator`` or, failing that, its
-    attributes' ``.generator`` properties and ``torch.Generator`` attributes, e.g.
-    ``BaseBatchSampler.handoffs.generator``; a replay buffer's own generator and its
+    attributes' ``.generator`` properties and ``torch.Generator`` attributes; a replay
+    buffer's own generator and its
     sampler's), and a replay buffer's sampler state. Buffer contents
     are not checkpointed (offline data: rebuilt identically by the restarted run).
     ``transform`` maps each drawn batch (data-parallel training: this rank's shard).

@@ -13,10 +13,16 @@ Every stage trains with TorchRL's :class:`~torchrl.trainers.Trainer`
 teacher chunks from the bank at ``o+``). With ``checkpoint_dir`` the trainer checkpoints
 every ``settings.checkpoint_every`` steps (weights, optimiser, schedule, RNG and the
 buffer's generators), and a stage killed midway resumes there to bit-identical weights.
+
+The ``fit_*`` functions leave the caller's global RNG alone: each runs with the global
+torch generators seeded with its ``seed`` inside ``torch.random.fork_rng`` (the initial
+weights of new heads, the losses' noise and flow times are drawn from that stream) and
+restores them on return.
 """
 from __future__ import annotations
 
 import copy
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -31,8 +37,8 @@ from rfd_torchrl.delays import DelayDistribution
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.resolver import Resolver
 from rfd_torchrl.objectives import FlowMatchingLoss, ResolverLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss, segment_moments
+from rfd_torchrl.training.optim import OptimConfig
 from rfd_torchrl.training.trainer import train_with_trainer
-from rfd_torchrl.training.loop import OptimConfig
 
 __all__ = ["TrainSettings", "set_normalization", "fit_base_policy", "fit_student", "fit_resolver", "STUDENT_KINDS"]
 
@@ -40,49 +46,68 @@ __all__ = ["TrainSettings", "set_normalization", "fit_base_policy", "fit_student
 STUDENT_KINDS = ("ttrtc", "tss", "rfd")
 
 
+_OPTIM_DEFAULTS = OptimConfig()
+
+
 @dataclass(frozen=True)
 class TrainSettings:
-    """Steps, batch size and optimiser of one training stage.
+    """Steps, batch size, sampling and optimiser of one training stage; :attr:`optim` is its :class:`OptimConfig`.
 
-    The optimiser fields are :class:`~rfd_torchrl.training.loop.OptimConfig`'s (AdamW
-    (0.9, 0.95), warm-up, cosine decay to ``final_lr_fraction * lr``); the defaults are
-    the embedded backbone's, compared with the paper's SmolVLA settings in
-    :class:`~rfd_torchrl.training.loop.OptimConfig` (``benchmarks/bench_optim.py``).
-    ``event_window`` / ``event_boost``: the steps within ``event_window`` after an event
-    are drawn ``1 + event_boost`` times as often
+    The optimiser knobs (``lr``, ``warmup_steps``, ``weight_decay``, ``grad_clip``,
+    ``final_lr_fraction``, ``fused``) are :class:`~rfd_torchrl.training.optim.OptimConfig`'s,
+    with its defaults (stated there once; a stage's config sets them flat, next to
+    ``steps``). ``event_window`` / ``event_boost``: the steps within ``event_window``
+    after an event are drawn ``1 + event_boost`` times as often
     (:func:`~rfd_torchrl.data.weights.event_window_weights`; the main job's ``sampling``
     section sets them identically for the base policy and every student).
     ``event_cut`` (base policy): its chunks end at the demonstrations' events, so that no
     chunk ``a_{t:t+H}`` holds a reaction to an event ``o_t`` does not show
-    (:class:`~rfd_torchrl.data.replay.DemoWindowStorage`'s ``cut_key``; ``docs/robomimic.md``).
-    ``fused``: PyTorch's fused AdamW (:class:`~rfd_torchrl.training.loop.OptimConfig`).
+    (:class:`~rfd_torchrl.data.replay.DemoWindowStorage`'s ``cut_key``).
     ``checkpoint_every``: steps between the trainer's checkpoints (when a stage gives a
-    ``checkpoint_dir``; one save costs about 0.25 s here).
+    ``checkpoint_dir``).
 
     Example:
-        >>> TrainSettings(steps=10).optim.lr
-        0.001
+        >>> TrainSettings(steps=10).optim == OptimConfig()
+        True
+        >>> TrainSettings(lr=5e-4, fused=True).optim.lr
+        0.0005
     """
 
     steps: int = 2000
     batch_size: int = 256
-    lr: float = 1e-3
-    warmup_steps: int = 100
-    weight_decay: float = 1e-4
-    grad_clip: float = 5.0
-    final_lr_fraction: float = 0.1
+    lr: float = _OPTIM_DEFAULTS.lr
+    warmup_steps: int = _OPTIM_DEFAULTS.warmup_steps
+    weight_decay: float = _OPTIM_DEFAULTS.weight_decay
+    grad_clip: float = _OPTIM_DEFAULTS.grad_clip
+    final_lr_fraction: float = _OPTIM_DEFAULTS.final_lr_fraction
     time_sampler: str = "beta"
     event_window: int = 0
     event_boost: float = 0.0
     event_cut: bool = False
     checkpoint_every: int = 500
-    fused: bool = False
+    fused: bool = _OPTIM_DEFAULTS.fused
 
     @property
     def optim(self) -> OptimConfig:
-        """The stage's :class:`~rfd_torchrl.training.loop.OptimConfig`."""
+        """The stage's :class:`~rfd_torchrl.training.optim.OptimConfig` (``betas``: its default)."""
         return OptimConfig(lr=self.lr, warmup_steps=self.warmup_steps, weight_decay=self.weight_decay,
                            grad_clip=self.grad_clip, final_lr_fraction=self.final_lr_fraction, fused=self.fused)
+
+
+def _restores_global_rng(fit):
+    """``fit`` runs inside ``torch.random.fork_rng`` (CPU and every CUDA device): the caller's global RNG is left alone.
+
+    ``fit`` seeds the forked global generators with its ``seed`` and draws from them as
+    before; the caller's generator states are restored on return (or on an exception).
+    """
+
+    @functools.wraps(fit)
+    def wrapper(*args, **kwargs):
+        devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices):
+            return fit(*args, **kwargs)
+
+    return wrapper
 
 
 def set_normalization(policy: FlowPolicy, demos: Demonstrations) -> None:
@@ -119,6 +144,7 @@ def sampling_weights(demos: Demonstrations, settings: TrainSettings, event_key=N
     return event_window_weights(demos, event_key, window=settings.event_window, boost=settings.event_boost)
 
 
+@_restores_global_rng
 def fit_base_policy(
     policy: FlowPolicy, demos: Demonstrations, settings: TrainSettings, *, seed: int = 0, progress: bool = True, logger=None,
     event_key=None, checkpoint_dir=None,
@@ -164,6 +190,7 @@ def _train(loss, buffer, settings: TrainSettings, *, desc: str, progress: bool, 
                               generators=generators, **kwargs)
 
 
+@_restores_global_rng
 def fit_student(
     kind: str,
     vla: FlowPolicy,
@@ -226,6 +253,7 @@ def fit_student(
     return student.eval(), history
 
 
+@_restores_global_rng
 def fit_resolver(
     vla: FlowPolicy,
     observations: torch.Tensor,

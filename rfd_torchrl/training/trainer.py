@@ -1,16 +1,16 @@
 """The library's training loop on TorchRL's own :class:`~torchrl.trainers.Trainer`, with checkpoints and resume.
 
 :func:`make_trainer` builds a :class:`StepTrainer` (a thin :class:`torchrl.trainers.Trainer`
-subclass) that does exactly what :func:`rfd_torchrl.training.loop.train` does, step for
-step and bit for bit on CPU: AdamW and the warm-up / cosine ``LambdaLR`` of
-:func:`~rfd_torchrl.training.loop.make_optimizer`, the sum of the ``loss_*`` entries,
-gradient-norm clipping, the same history rows and logger scalars, the same callback
-steps. On top, it checkpoints with TorchRL's unified checkpointing
+subclass) that runs the plain training loop (``tests/loop.py``, which it matches step for
+step and bit for bit on CPU): AdamW and the warm-up / cosine ``LambdaLR`` of
+:func:`~rfd_torchrl.training.optim.make_optimizer`, the sum of the ``loss_*`` entries,
+gradient-norm clipping, history rows and logger scalars every ``log_every`` steps, an
+optional callback. On top, it checkpoints with TorchRL's unified checkpointing
 (:class:`torchrl.checkpoint.Checkpoint` in a :class:`torchrl.checkpoint.CheckpointRotation`
 directory: weights, optimizer, scheduler, step counters, history, the process-global
 RNGs and the batch source's ``torch.Generator`` states) and a run restarted with the same
 arguments and ``checkpoint_dir`` continues from the newest checkpoint to bit-identical
-final weights. :func:`train_with_trainer` is a drop-in replacement of ``train``.
+final weights. :func:`train_with_trainer` builds and runs one, returning the history.
 
 How it sits on TorchRL 0.15's Trainer:
 
@@ -28,13 +28,13 @@ How it sits on TorchRL 0.15's Trainer:
   it needs an actor-critic loss with an ``actor_network`` and target updaters.)
 * The update is an :class:`~torchrl.trainers.OptimizationStepper`, :class:`LossSumStepper`,
   not :class:`~torchrl.trainers.DefaultOptimizationStepper`: the latter adds a
-  ``grad_norm`` entry (the history rows would differ from ``train``'s) and reads it back
+  ``grad_norm`` entry (the history rows would differ from the plain loop's) and reads it back
   to the host every step.
 * The schedule is TorchRL's :class:`~torchrl.trainers.LRSchedulerHook` (``interval="optim"``)
   around ``make_optimizer``'s ``LambdaLR``.
 * Logging and the progress bar are ours (``post_optim_complete_log``, ``setup``,
   ``post_steps``, ``shutdown`` hooks) so that the rows, the logger's names
-  ``f"{desc}/{key}"`` and steps are ``train``'s; TorchRL's own logging accumulates every
+  ``f"{desc}/{key}"`` and steps are the plain loop's; TorchRL's own logging accumulates every
   step's losses in memory and its bar redraws every step.
 * Checkpoints are TorchRL's: ``Trainer(checkpoint=<a Checkpoint>, checkpoint_rotation=
   CheckpointRotation(checkpoint_dir, keep_last=...))``, saved every ``checkpoint_every``
@@ -64,8 +64,9 @@ from tqdm.auto import tqdm
 from rfd_torchrl.training.batch_source import BatchSourceHook
 from rfd_torchrl.training.checkpointing import CHECKPOINT_PREFIX, DurableCheckpoint, remove_stale_staging
 from rfd_torchrl.utils.checks import check_int
-from rfd_torchrl.utils.distributed import all_reduce_mean, global_masked_means, presample_flow_randomness, shard, wrap_ddp, world
-from rfd_torchrl.training.loop import OptimConfig, make_optimizer
+from rfd_torchrl.objectives.common import masked_mean_reduction
+from rfd_torchrl.utils.distributed import all_reduce_mean, presample_flow_randomness, shard, wrap_ddp, world
+from rfd_torchrl.training.optim import OptimConfig, make_optimizer
 
 __all__ = ["StepTrainer", "StepClock", "BatchSourceHook", "LossSumStepper", "make_trainer", "train_with_trainer"]
 
@@ -124,7 +125,7 @@ class StepClock:
 class LossSumStepper(OptimizationStepper):
     """One update: the sum of the ``loss_*`` entries, backward, gradient-norm clipping, ``optimizer.step()``.
 
-    The update of :func:`~rfd_torchrl.training.loop.train` on ``trainer.optimizer``,
+    The plain loop's update (``tests/loop.py``) on ``trainer.optimizer``,
     clipping to ``trainer.clip_norm`` (``None``: no clipping). Returns the loss module's
     output, detached, without extra entries and without a host sync (unlike
     :class:`~torchrl.trainers.DefaultOptimizationStepper`, which adds ``grad_norm``).
@@ -158,7 +159,7 @@ class LossSumStepper(OptimizationStepper):
 
 
 class _HistoryHook(TrainerHookBase):
-    """Appends ``train``'s history row every ``log_every`` steps and at the last; sends it to the logger and bar.
+    """Appends the plain loop's history row every ``log_every`` steps and at the last; sends it to the logger and bar.
 
     Row: ``{"step", "lr", <each scalar entry of the loss output>}``; the logger receives
     ``f"{desc}/{key}"`` for every key but ``step``, at ``step``. Checkpointed: the rows so far.
@@ -204,7 +205,7 @@ class _HistoryHook(TrainerHookBase):
 class _EvalCallbackHook(TrainerHookBase):
     """``callback(step)`` after every ``every``-th update and the last, with the loss module in eval mode.
 
-    Registered at ``post_optim`` after the scheduler hook (``train``'s order). A callback
+    Registered at ``post_optim`` after the scheduler hook (the plain loop's order). A callback
     that has ``state_dict``/``load_state_dict`` is checkpointed with the trainer.
     """
 
@@ -235,7 +236,7 @@ class _EvalCallbackHook(TrainerHookBase):
 
 
 class _ProgressHook:
-    """Our tqdm bar (``train``'s: ``desc``, ``mininterval=1``), opened at ``setup`` from the resumed step."""
+    """Our tqdm bar (``desc``, ``mininterval=1``), opened at ``setup`` from the resumed step."""
 
     def __init__(self, desc: str, enabled: bool) -> None:
         self.desc, self.enabled, self.bar = desc, enabled, None
@@ -266,7 +267,7 @@ class StepTrainer(Trainer):
     Built by :func:`make_trainer` (use that). Adds to TorchRL's Trainer: :meth:`train`
     resumes from the newest checkpoint of ``checkpoint_dir`` (when there is one and
     ``resume``), puts the loss module in training mode, runs TorchRL's loop and returns
-    the history rows (then eval mode, as :func:`~rfd_torchrl.training.loop.train`);
+    the history rows (then eval mode);
     ``stop_after`` requests a clean stop (TorchRL's :meth:`request_stop`, which writes a
     checkpoint) once that many steps are done; :attr:`step` is the number of updates done.
 
@@ -298,7 +299,7 @@ class StepTrainer(Trainer):
         """The loss module's output; data-parallel, through DDP (the gradients are averaged over the ranks)."""
         if self.ddp is None or method is not None:
             return super().compute_loss(sub_batch, method)
-        with global_masked_means():  # the global batch's valid counts: the single-process loss
+        with masked_mean_reduction(all_reduce_mean):  # the global batch's valid counts: the single-process loss
             return self.ddp(sub_batch)
 
     def _save_trainer(self) -> None:
@@ -378,10 +379,11 @@ def make_trainer(
 ) -> StepTrainer:
     """A TorchRL trainer that minimises the sum of the ``loss_*`` entries of ``loss_module`` for ``steps`` steps.
 
-    Same optimisation as :func:`~rfd_torchrl.training.loop.train` (``config``: AdamW,
-    warm-up + cosine ``LambdaLR`` over ``steps``, clipping to ``config.grad_clip``); same
-    ``desc``, ``log_every``, ``logger``, ``progress``, ``callback`` / ``callback_every``
-    semantics; :meth:`StepTrainer.train` returns the same history. ``batches``: a
+    ``config`` (:class:`~rfd_torchrl.training.optim.OptimConfig`): AdamW, warm-up + cosine
+    ``LambdaLR`` over ``steps``, clipping to ``config.grad_clip``. Every ``log_every``
+    steps (and at the last) a history row ``{"step", "lr", <scalar loss entries>}`` is kept
+    and sent to ``logger`` as ``f"{desc}/{key}"``; ``callback(step)`` runs every
+    ``callback_every`` updates in eval mode; :meth:`StepTrainer.train` returns the rows. ``batches``: a
     ``batches(step)`` callable, a TorchRL replay buffer or a sampler with ``.sample()``
     (``batch_size``: for those two; see :class:`BatchSourceHook`).
 
@@ -389,7 +391,9 @@ def make_trainer(
     end (or at ``stop_after``), the ``keep_last`` newest kept, each holding the loss
     module's weights and buffers, the optimizer, the scheduler, the trainer's counters,
     the history, the global RNGs (torch, numpy, python) and the states of the
-    ``generators`` (plus the batch source's own, see :class:`BatchSourceHook`). With
+    ``generators`` (plus the batch source's own, see :class:`BatchSourceHook`, and the loss
+    module's ``generator`` when it has one: a :class:`~rfd_torchrl.objectives.common.FlowLoss`
+    drawing its noise from a ``torch.Generator``). With
     ``resume`` (default) :meth:`StepTrainer.train` first restores the newest one, so a
     killed run restarted with the same arguments ends with bit-identical weights; with
     ``resume=False`` a directory holding checkpoints is refused. All randomness of a step
@@ -432,6 +436,8 @@ def make_trainer(
     if where.distributed:  # the global batch and its flow noise on every rank, then this rank's rows
         transform = lambda batch: shard(presample_flow_randomness(loss_module, batch), where)  # noqa: E731
         logger, progress = (logger, progress) if where.main else (None, False)
+    own = getattr(loss_module, "generator", None)  # a loss drawing its noise from its own generator
+    generators = [*generators, *([own] if isinstance(own, torch.Generator) else [])]
     source = BatchSourceHook(batches, generators=generators, batch_size=batch_size, transform=transform)
 
     checkpoint = rotation = None
@@ -484,11 +490,11 @@ def make_trainer(
 
 
 def train_with_trainer(loss_module, batches, **kwargs) -> list[dict[str, float]]:
-    """Drop-in replacement of :func:`~rfd_torchrl.training.loop.train` on TorchRL's Trainer; returns the history.
+    """Trains ``loss_module`` on TorchRL's Trainer for ``steps`` steps and returns the history rows.
 
     ``make_trainer(loss_module, batches, **kwargs).train()``: ``kwargs`` are
-    :func:`make_trainer`'s (``train``'s ``steps``, ``config``, ``desc``, ``log_every``,
-    ``logger``, ``progress``, ``callback``, ``callback_every``, plus the checkpoint and
+    :func:`make_trainer`'s (``steps``, ``config``, ``desc``, ``log_every``,
+    ``logger``, ``progress``, ``callback``, ``callback_every``, and the checkpoint and
     source options ``checkpoint_dir``, ``checkpoint_every``, ``keep_last``, ``resume``,
     ``generators``, ``batch_size``, ``stop_after``).
 

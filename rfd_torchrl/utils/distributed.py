@@ -11,8 +11,10 @@ training stage: base policy, students, resolver) become DDP trainers when a
   (:func:`presample_flow_randomness`, exactly the draws the loss would make), and trains on
   its contiguous slice :func:`shard` of ``batch_size / world_size`` rows. DDP averages the
   gradients; masked means (padding, committed prefixes) divide by the valid count of the
-  whole global batch (:func:`global_masked_means`), so an update is the single-process
-  update on the global batch up to the order of floating-point sums. Every rank holds the
+  whole global batch: the trainer computes its losses inside
+  ``rfd_torchrl.objectives.common.masked_mean_reduction(all_reduce_mean)`` (:func:`all_reduce_mean`),
+  so an update is the single-process update on the global batch up to the order of
+  floating-point sums. Every rank holds the
   same weights, optimiser, schedule and generator states, so one checkpoint is every
   rank's, and a run is paired with its single-process counterpart row for row.
 * **One writer.** Rank 0 logs, draws the progress bar, writes checkpoints and stage
@@ -31,11 +33,10 @@ Example:
 """
 from __future__ import annotations
 
-import contextlib
 import os
 from dataclasses import dataclass
 from datetime import timedelta
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -43,7 +44,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 __all__ = ["World", "world", "is_main", "init_distributed", "barrier", "shard", "presample_flow_randomness",
-           "LossForwarder", "wrap_ddp", "all_reduce_mean", "global_masked_means", "mean_denominator", "rank0_value"]
+           "LossForwarder", "wrap_ddp", "all_reduce_mean", "rank0_value"]
 
 #: Environment variables ``torchrun`` sets for every rank.
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
@@ -180,13 +181,13 @@ def shard(batch: TensorDictBase, where: World | None = None) -> TensorDictBase:
 def presample_flow_randomness(loss_module: nn.Module, batch: TensorDictBase) -> TensorDictBase:
     """Writes the flow noise ``eps`` and flow time ``tau`` a flow loss would draw into ``batch``, for every row.
 
-    The library's flow losses (:class:`~rfd_torchrl.objectives.FlowMatchingLoss`,
-    TT-RTC, TSS, RFD) read fixed ``tensor_keys.noise`` / ``tensor_keys.flow_time`` entries
-    when present and otherwise draw them from the global torch RNG with
-    :func:`~rfd_torchrl.objectives.flow_matching.draw_noise_and_time`; this function makes
+    The library's flow losses (:class:`~rfd_torchrl.objectives.common.FlowLoss`:
+    flow matching, TT-RTC, TSS, RFD) read fixed ``tensor_keys.noise`` /
+    ``tensor_keys.flow_time`` entries when present and otherwise draw them (from their
+    ``generator``, by default the global torch RNG); their ``presample_randomness`` makes
     exactly those draws (a ``[B, H, A]`` standard normal, then the loss's time sampler) on
     the whole global batch, so that a shard's rows get the values the single-process loss
-    gives them. Losses without flow randomness (the resolver's NLL) are left as they are.
+    gives them. A loss without that method (the resolver's) is left as it is.
 
     Example:
         >>> from tensordict import TensorDict
@@ -197,15 +198,8 @@ def presample_flow_randomness(loss_module: nn.Module, batch: TensorDictBase) -> 
         >>> td[loss.tensor_keys.noise].shape, td[loss.tensor_keys.flow_time].shape
         (torch.Size([3, 4, 2]), torch.Size([3]))
     """
-    from rfd_torchrl.objectives.flow_matching import draw_noise_and_time
-
-    sampler, tkeys = getattr(loss_module, "time_sampler", None), getattr(loss_module, "tensor_keys", None)
-    if sampler is None or not hasattr(tkeys, "noise") or not hasattr(tkeys, "flow_time"):
-        return batch
-    policy = getattr(loss_module, "student", None) or getattr(loss_module, "policy")
-    like = torch.empty(*batch.batch_size, policy.horizon, policy.action_dim, device=batch.device)
-    noise, tau = draw_noise_and_time(batch, like, tkeys.noise, tkeys.flow_time, sampler)
-    return batch.set(tkeys.noise, noise).set(tkeys.flow_time, tau)
+    presample = getattr(loss_module, "presample_randomness", None)
+    return batch if presample is None else presample(batch)
 
 
 class LossForwarder(nn.Module):
@@ -261,40 +255,3 @@ def all_reduce_mean(values: torch.Tensor) -> torch.Tensor:
     out = values.clone()
     dist.all_reduce(out)
     return out / dist.get_world_size()
-
-
-_GLOBAL_MEANS = [False]
-
-
-@contextlib.contextmanager
-def global_masked_means() -> Iterator[None]:
-    """Within the block, masked means of the losses divide by the valid count summed over the ranks.
-
-    The data-parallel trainer computes its losses inside this block: rank ``r``'s loss is
-    then ``world_size * sum_r(valid values) / sum_ranks(valid count)``, whose average over the
-    ranks (DDP's gradient average) is the masked mean over the global batch. Every rank
-    must compute the same losses in the same order (each masked mean is one
-    ``all_reduce``). Outside a process group it changes nothing.
-
-    Example:
-        >>> with global_masked_means():
-        ...     float(mean_denominator(torch.tensor(3.0)))
-        3.0
-    """
-    previous, _GLOBAL_MEANS[0] = _GLOBAL_MEANS[0], True
-    try:
-        yield
-    finally:
-        _GLOBAL_MEANS[0] = previous
-
-
-def mean_denominator(count: torch.Tensor) -> torch.Tensor:
-    """A masked mean's denominator: ``count``, or inside :func:`global_masked_means` the mean count over the ranks.
-
-    Example:
-        >>> float(mean_denominator(torch.tensor(5.0)))
-        5.0
-    """
-    if not (_GLOBAL_MEANS[0] and world().distributed):
-        return count
-    return all_reduce_mean(count.detach())

@@ -1,4 +1,4 @@
-# The paper's LIBERO experiment on SmolVLA (docs/libero.md).
+# The paper's LIBERO experiment on SmolVLA (docs/libero.md; tier: rfd_torchrl/tasks/libero).
 #   python recipes/rfd_pr_libero.py                  # full protocol: a GPU and the hub (or pre-downloaded ids)
 #   python recipes/rfd_pr_libero.py size=smoke       # offline, CPU, a few minutes: tiny random SmolVLA, recorded data
 #   python recipes/rfd_pr_libero.py vla.checkpoint=/path/to/smolvla_libero dataset.root=/path/to/libero
@@ -7,16 +7,22 @@
 # updates, across d in 0..20; the resolver trains at lr 1e-4, batch 256, 10,000 updates; the
 # closed loop runs 40 tasks x 50 episodes from LIBERO's fixed initial states (the same for
 # every method and delay) with s = 25 executed actions per chunk at d in {5, 10, 15, 20}.
+# Shared settings are the groups of ../common/ (not the built-in backbone's policy, sampling and
+# learning rates: the VLA is SmolVLA); this file holds the tier's own, size/ the sizes.
 defaults:
+  - /common/run@_global_
+  - /common/hydra@hydra
+  - /common/chunk@chunk
+  - /common/delays@delays
+  - /common/methods@methods
+  - /common/latency@latency
+  - /common/resolver@resolver
   - _self_
   - size: default
 
-seed: 0
-out_root: outputs/rfd_pr_libero     # <out_root>/<variant>/: stage cache, results.json, report.md
-progress: true
+out_root: outputs/rfd_pr_libero     # <out_root>/default/: stage cache, results.json, report.md; hydra's run folder
 threads: 2                          # torch threads of the main process
 workers: 1                          # processes for independent stages
-eval_workers: 1                     # processes simulating each evaluation's envs (docs/scale.md; same episodes)
 
 vla:
   checkpoint: HuggingFaceVLA/smolvla_libero   # hub id or local directory (LeRobot's save_pretrained layout)
@@ -36,26 +42,36 @@ libero:
   max_steps: {libero_spatial: 220, libero_object: 280, libero_goal: 300, libero_10: 520, libero_90: 400}
 max_envs: 50                        # simulators built at once per evaluation wave
 
-env: {non_markovian: true, events: false}   # human demonstrations; LIBERO has no scripted events
-
 chunk:
-  H: 50                             # SmolVLA's chunk
-  s: 25                             # executed actions per chunk: ours, never the checkpoint's n_action_steps
-  N: 10                             # Euler steps
+  s: 25                             # executed actions per chunk: ours, never the checkpoint's n_action_steps (H: SmolVLA's 50)
 
 demos: {episodes: null, num_envs: 1}    # every episode of the dataset
 base: {}                            # nothing: the VLA is the released checkpoint
-sampling: {}
+sampling: {}                        # uniform: LIBERO's human demonstrations have no recorded events
 banks: {rfd_samples: 8, resolver_samples: 32, resolver_observations: 16384, batch_size: 64}
 students: {steps: 25000, batch_size: 16, lr: 2.5e-5, warmup_steps: 1000, weight_decay: 1.0e-10, grad_clip: 10.0,
            final_lr_fraction: 0.1, checkpoint_every: 1000}
-delays: {train_max: 20, law: uniform}
+delays: {train_max: 20}
 resolver: {steps: 10000, batch_size: 256, lr: 1.0e-4, warmup_steps: 500, weight_decay: 1.0e-4, grad_clip: 5.0,
-           final_lr_fraction: 0.05, checkpoint_every: 500, validate_every: 500, hidden: [754, 512, 256]}
+           final_lr_fraction: 0.05, checkpoint_every: 500, validate_every: 500}
 alignment: {delays: [5, 10, 15, 20], states: 64, rollout_states: 64, samples: 128, k: 5}
 closed_loop: {delays: [5, 10, 15, 20], episodes: 2000, K: 32, pr_every_delay: [rfd], ablation_delay: 10}
-latency: {ks: [1, 8, 16, 32], repeats: 30, warmup: 3}
-methods:
-  alignment: [rtc, ttrtc, paint, tss, rfd]
-  closed_loop: [naive, rtc, ttrtc, paint, rfd]
-  latency: rfd
+
+hydra:
+  help:
+    app_name: rfd_pr_libero
+    template: |-
+      recipes/rfd_pr_libero.py: the paper's LIBERO experiment (rfd_torchrl/tasks/libero): SmolVLA's released
+      LIBERO checkpoint as the VLA; TT-RTC, TSS and RFD fine-tune its action expert; resolver, alignment,
+      closed loop over the suites' tasks x initial states, latency; out_root/default/{results.json,report.md}.
+
+      Sizes (size=...):
+        default   the paper's protocol: 40 tasks x 50 initial states, 25,000 student updates (a GPU, many hours)
+        smoke     offline on a CPU: a tiny random-weight SmolVLA, a small dataset recorded from the simulator,
+                  two libero_goal tasks, every stage end to end (a few minutes; CI); not evidence
+
+      vla.checkpoint=<dir> dataset.root=<dir> use local copies of the checkpoint and its LeRobotDataset.
+      Any key below can be overridden (key=value); an unknown or misspelt key is an error.
+
+      == Config ==
+      $CONFIG

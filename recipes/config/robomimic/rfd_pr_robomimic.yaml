@@ -1,4 +1,5 @@
-# The main job on RoboMimic tasks in robosuite (MuJoCo), low-dimensional observations, CPU.
+# The main job on RoboMimic tasks in robosuite (MuJoCo), low-dimensional observations, CPU
+# (tier: rfd_torchrl/tasks/robomimic).
 #   python recipes/rfd_pr_robomimic.py                       # default run: Lift and Square (52 min measured, 2 cores)
 #   python recipes/rfd_pr_robomimic.py size=smoke            # reduced sizes (CI; 75 s measured)
 #   python recipes/rfd_pr_robomimic.py tasks=[Lift]          # one task
@@ -7,16 +8,24 @@
 #   python recipes/rfd_pr_robomimic.py dataset=path/to/low_dim.hdf5   # a downloaded RoboMimic dataset
 # The env parameters below (max_steps, event_prob) were fixed from the scripted demonstrator
 # alone (benchmarks/robosuite_demonstrators.py, docs/robomimic.md) before any learned method ran.
+# Shared settings are the groups of ../common/; this file holds the tier's own, size/ the sizes.
 defaults:
+  - /common/run@_global_
+  - /common/hydra@hydra
+  - /common/chunk@chunk
+  - /common/policy@policy
+  - /common/sampling@sampling
+  - /common/delays@delays
+  - /common/methods@methods
+  - /common/latency@latency
+  - /common/resolver@resolver
+  - /common/optim@_global_
   - _self_
   - size: default                   # after _self_: a size file may also shorten tasks and methods
 
-seed: 0
-out_root: outputs/rfd_pr_robomimic  # <out_root>/<variant>/<task>/ per task; stage cache and reports
-progress: true
+out_root: outputs/rfd_pr_robomimic  # <out_root>/<variant>/<task>/ per task; stage cache, reports, hydra's run folder
 threads: 1                          # torch threads of the main process (simulation is single-threaded)
 workers: 2                          # processes for independent stages (both tasks share them)
-eval_workers: 1                     # processes simulating each evaluation's envs (docs/scale.md; same episodes)
 
 tasks: [Lift, NutAssemblySquare]
 dataset: null                       # a RoboMimic HDF5 file: its task, demos and env instead of the scripted ones
@@ -32,29 +41,26 @@ robomimic:                          # per-task env settings (fixed from the demo
                       demos: {episodes: 128},  # twice Lift's demonstrations (docs/robomimic.md)
                       base: {event_cut: true}}   # the VLA's chunks end at the demonstrations' events (docs/robomimic.md)
   # a task may also set recording: {late_lag: 9, late_prob: 1.0} (late-reaction demonstrations, docs/robomimic.md);
-  # control: delta | absolute (the arms' action space); policy: {...}, demos: {...} and base: {...} (overrides of policy:, demos: and base:)
+  # control: delta | absolute (the arms' action space); policy: {...}, demos: {...} and base: {...} are merged
+  # over the sections of the same name for that task only (OmegaConf.merge; checked like the rest)
 max_envs: 16                        # simulators built at once per stage (~140 MB each)
 
-chunk:
-  H: 50                             # chunk length (paper, RoboMimic)
-  s: 10                             # actions executed per chunk
-  N: 10                             # Euler steps
+hydra:
+  help:
+    app_name: rfd_pr_robomimic
+    template: |-
+      recipes/rfd_pr_robomimic.py: the main job on RoboMimic tasks in robosuite (rfd_torchrl/tasks/robomimic),
+      low-dimensional observations, on a CPU: the same stages as recipes/rfd_pr.py per task, every task's
+      stages in one set of worker processes; out_root/<variant>/<task>/{results.json,report.md} and an
+      index report.md in out_root/<variant>/.
 
-policy:                             # MixerFlowPolicy on the raw low-dim observation
-  width: 64
-  depth: 3
-  patch: 5
-  time_dim: 16
+      Sizes (size=...):
+        default   Lift and NutAssemblySquare (~52 min measured on 2 CPU cores)
+        smoke     Lift only, every kind of stage through the real simulator (~75 s measured; CI); not evidence
 
-sampling:                           # the same for the base policy and every student
-  event_window: 20
-  event_boost: 4.0
+      tasks=[Lift] runs one task; dataset=path/to/low_dim.hdf5 a downloaded RoboMimic file.
+      Controls: env.non_markovian=false, env.events=false.
+      Any key below can be overridden (key=value); an unknown or misspelt key is an error.
 
-delays:
-  train_max: 10                     # students train across d in 0..10
-  law: uniform
-
-methods:
-  alignment: [rtc, ttrtc, paint, tss, rfd]
-  closed_loop: [naive, rtc, ttrtc, paint, rfd]
-  latency: rfd
+      == Config ==
+      $CONFIG

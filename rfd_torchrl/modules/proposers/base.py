@@ -191,6 +191,13 @@ class Proposer(KeyedModule):
             raise TypeError(f"delay at {self.tensor_keys.delay!r} must be an integer tensor, got dtype {d.dtype}")
         d = as_delay(d, batch, device)
         prefix = tensordict.get(self.tensor_keys.prefix)
+        if prefix.ndim >= 2 and prefix.shape[-1] != policy.action_dim:
+            raise ValueError(
+                f"action-width mismatch: the policy's actions have A={policy.action_dim} entries, the env's "
+                f"(the prefix at {self.tensor_keys.prefix!r}, shape {tuple(prefix.shape)}) have "
+                f"A={prefix.shape[-1]}; build the policy with action_dim={prefix.shape[-1]} or use an env whose "
+                f"actions have {policy.action_dim} entries"
+            )
         if prefix.shape[:-2] != batch or prefix.shape[-1] != policy.action_dim:
             raise ValueError(
                 f"prefix at {self.tensor_keys.prefix!r} has shape {tuple(prefix.shape)}, "

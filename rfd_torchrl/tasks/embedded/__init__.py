@@ -1,5 +1,8 @@
-"""The embedded benchmark tier: env, scripted demonstrator, policy features, diagnostics, task factory."""
-from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, LateReactionRecorder, ScriptedDemonstrator
+"""The embedded benchmark tier: env, scripted demonstrator, policy features, diagnostics, task factory.
+
+Its late reactions are recorded by the tiers' one :class:`~rfd_torchrl.tasks.demonstrator.LateReactionRecorder`.
+"""
+from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, EmbeddedDemonstrator
 from rfd_torchrl.tasks.embedded.env import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig, RelativeFeatures
 from rfd_torchrl.tasks.embedded.task import embedded_task
 
@@ -8,8 +11,7 @@ __all__ = [
     "EmbeddedEnvConfig",
     "OBS_DIM",
     "RelativeFeatures",
-    "ScriptedDemonstrator",
+    "EmbeddedDemonstrator",
     "DemonstratorConfig",
-    "LateReactionRecorder",
     "embedded_task",
 ]

@@ -26,21 +26,18 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
-from rfd_torchrl import keys
+from rfd_torchrl.tasks.demonstrator import ScriptedDemonstrator
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig, controller_step, integrate_position
+from rfd_torchrl.utils.checks import check_int
 
-__all__ = ["DemonstratorConfig", "ScriptedDemonstrator", "LateReactionRecorder", "LABEL_KEY", "check_late_reaction"]
-
-#: Where :class:`LateReactionRecorder` writes the demonstrator's label (the recorded action).
-LABEL_KEY = keys.LABEL
+__all__ = ["DemonstratorConfig", "EmbeddedDemonstrator"]
 
 
 @dataclass(frozen=True)
 class DemonstratorConfig:
-    """Fixed parameters of :class:`ScriptedDemonstrator` (see ``docs/embedded_env.md``).
+    """Fixed parameters of :class:`EmbeddedDemonstrator` (see ``docs/embedded_env.md``).
 
     Args:
         speed: commanded speed far from the goal (action units, <= the env's bound).
@@ -93,14 +90,17 @@ def _rotate(v: Tensor, angle: Tensor) -> Tensor:
     return torch.cat([c * v[..., :1] - s * v[..., 1:], s * v[..., :1] + c * v[..., 1:]], -1)
 
 
-class ScriptedDemonstrator(TensorDictModuleBase):
-    """The env's scripted expert, usable as a policy: ``env.rollout(T, policy=demo)``.
+class EmbeddedDemonstrator(ScriptedDemonstrator):
+    """The embedded env's scripted expert, usable as a policy: ``env.rollout(T, policy=demo)``.
 
     It reads the env's :meth:`~EmbeddedEnv.privileged_state` (the observation never
     holds its latent), keeps its curvature ``c`` per env (redrawn for the envs that
     started a new episode, i.e. after a full or partial reset) and writes
     ``"action"`` ``[N, 2]``. :meth:`plan` returns the next ``H`` actions it would take
     if nothing new happened (the env's dynamics simulated forward, hazards frozen).
+    The hooks of :class:`~rfd_torchrl.tasks.demonstrator.ScriptedDemonstrator`: an event
+    is a new active hazard (:meth:`events`), and the stale route is the one that ignores
+    the hazard (:meth:`stale_act`), as a chunk planned before it would.
 
     Args:
         env: the :class:`EmbeddedEnv` it demonstrates (not a ``SerialEnv``; use the
@@ -113,7 +113,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
     Example:
         >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
         >>> env = EmbeddedEnv(num_envs=4, seed=0)
-        >>> demo = ScriptedDemonstrator(env, seed=0)
+        >>> demo = EmbeddedDemonstrator(env, seed=0)
         >>> traj = env.rollout(20, policy=demo, break_when_any_done=False)
         >>> traj["action"].shape, demo.plan(10).shape
         (torch.Size([4, 20, 2]), torch.Size([4, 10, 2]))
@@ -135,10 +135,18 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         self.generator = torch.Generator(device=env.device).manual_seed(int(seed))
         self.register_buffer("curvature_sign", torch.zeros(env.num_envs, 1, device=env.device))
         self.register_buffer("episode_seen", torch.full((env.num_envs, 1), -2, dtype=torch.long, device=env.device))
+        self.register_buffer("hazard_seen", torch.zeros(env.num_envs, 2, device=env.device))
 
     # ----------------------------------------------------------------- latent
+    def episode_index(self) -> Tensor:
+        """The env's ``reset_count`` ``[N, 1]`` (it changes at every full or partial reset)."""
+        return self.env.privileged_state()["reset_count"]
+
+    def refresh(self) -> None:
+        """Redraws ``c`` for envs that started a new episode (one draw per env and call; static shapes)."""
+        self._refresh_latent(self.episode_index())
+
     def _refresh_latent(self, episode: Tensor) -> None:
-        """Redraws ``c`` for envs that started a new episode (static shapes, no host sync)."""
         draw = torch.rand(self.curvature_sign.shape, generator=self.generator, device=self.curvature_sign.device)
         sign = torch.where(draw < 0.5, -1.0, 1.0)
         if not self.env.config.non_markovian:
@@ -153,7 +161,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
 
         Example:
             >>> env = EmbeddedEnv(num_envs=1, seed=0)
-            >>> demo = ScriptedDemonstrator(env)
+            >>> demo = EmbeddedDemonstrator(env)
             >>> z = torch.zeros(1, 2)
             >>> demo.nominal(z, torch.tensor([[1.0, 0.0]]), z, torch.zeros(1, 1, dtype=torch.bool),
             ...              torch.zeros(1, 1)).tolist()
@@ -189,15 +197,41 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             return torch.zeros(shape, device=self.curvature_sign.device)
         return self.config.noise_std * torch.randn(shape, generator=self.generator, device=self.curvature_sign.device)
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes the demonstrator's ``"action"`` for the env's current state."""
+    def act(self, tensordict: TensorDictBase | None = None, *, noise: bool = True,
+            ignore_hazard: bool = False) -> Tensor:
+        """Its action ``[N, 2]`` for the env's current state: :meth:`nominal` plus fresh noise, clipped.
+
+        ``ignore_hazard=True``: the route that ignores the hazard (as if it were inactive).
+        The observation in ``tensordict`` is not read.
+
+        Example:
+            >>> env = EmbeddedEnv(num_envs=3, seed=0); td = env.reset()
+            >>> demo = EmbeddedDemonstrator(env, seed=0); demo.refresh()
+            >>> demo.act(td).shape
+            torch.Size([3, 2])
+        """
         state = self.env.privileged_state()
-        self._refresh_latent(state["reset_count"])
-        action = self.nominal(state["position"], state["goal"], state["hazard"], state["hazard_active"],
-                              self.curvature_sign)
+        active = torch.zeros_like(state["hazard_active"]) if ignore_hazard else state["hazard_active"]
+        action = self.nominal(state["position"], state["goal"], state["hazard"], active, self.curvature_sign)
+        if noise:
+            action = action + self._noise(action.shape)
         b = self.env.config.action_bound
-        tensordict.set("action", (action + self._noise(action.shape)).clamp(-b, b))
-        return tensordict
+        return action.clamp(-b, b)
+
+    def events(self, tensordict: TensorDictBase | None = None) -> Tensor:
+        """``[N, 1]``: a new hazard appeared (active, at other coordinates than at the previous call).
+
+        A reset clears the hazard, so a hazard of the new episode counts as new.
+        """
+        state = self.env.privileged_state()
+        hazard, active = state["hazard"], state["hazard_active"]
+        fresh = active & ((hazard - self.hazard_seen).abs().sum(-1, keepdim=True) > 0)
+        self.hazard_seen = torch.where(active, hazard, torch.zeros_like(hazard))
+        return fresh
+
+    def stale_act(self, tensordict: TensorDictBase | None = None, late: Tensor | None = None) -> Tensor:
+        """The action on the route that ignores the hazard, with fresh noise (for every env)."""
+        return self.act(tensordict, ignore_hazard=True)
 
     def plan(self, horizon: int, prefix: Tensor | None = None, *, noise: bool = True) -> Tensor:
         """The next ``horizon`` actions ``[N, horizon, 2]`` it would take if no new event happened.
@@ -211,15 +245,14 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         Example:
             >>> env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=2, seed=1)
             >>> td = env.reset()
-            >>> demo = ScriptedDemonstrator(env, DemonstratorConfig(noise_std=0.0))
+            >>> demo = EmbeddedDemonstrator(env, DemonstratorConfig(noise_std=0.0))
             >>> plan = demo.plan(5)
             >>> bool(torch.allclose(demo(td)["action"], plan[:, 0]))
             True
             >>> demo.plan(5, torch.zeros(2, 2, 2))[:, :2].abs().sum().item()
             0.0
         """
-        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        check_int("horizon", horizon, 1)
         n = self.env.num_envs
         d = 0
         if prefix is not None:
@@ -245,92 +278,3 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             first = torch.zeros_like(first)
             pos = integrate_position(pos, cmd, env_cfg.dt, env_cfg.arena)
         return torch.stack(actions, 1)
-
-
-
-def check_late_reaction(max_lag, prob) -> None:
-    """Refuses a late-reaction length below 1 (or not an integer) and a probability outside ``[0, 1]``.
-
-    Example:
-        >>> check_late_reaction(9, 1.0)
-        >>> check_late_reaction(0, 0.5)
-        Traceback (most recent call last):
-        ...
-        ValueError: max_lag must be an integer >= 1, got 0
-    """
-    if isinstance(max_lag, bool) or int(max_lag) != max_lag or max_lag < 1:
-        raise ValueError(f"max_lag must be an integer >= 1, got {max_lag!r}")
-    if not 0 <= prob <= 1:
-        raise ValueError(f"prob must be in [0, 1], got {prob!r}")
-
-
-class LateReactionRecorder(TensorDictModuleBase):
-    """Records the demonstrator's labels along trajectories that react late to events (DART-style coverage).
-
-    A chunking policy sees a hazard only at its next chunk boundary, up to ``s - 1``
-    steps after it appeared, so it acts from states the synchronous demonstrator never
-    visits (close to the hazard, still heading at it). This wrapper executes, after each
-    event and with probability ``prob``, ``k ~ U{1, ..., max_lag}`` more steps of the
-    route the demonstrator would follow without the hazard (what a stale chunk does),
-    while it writes the demonstrator's own reaction at every visited state as the label
-    :data:`LABEL_KEY`. Recording the labels (``record_demonstrations(...,
-    action_key=LABEL_KEY)``) trains policies to recover from late reactions; the
-    executed ``"action"`` is what moved the robot. Outside those steps both are equal.
-
-    Args:
-        demo: the :class:`ScriptedDemonstrator` (its env, latent and noise are used).
-
-    Keyword Args:
-        max_lag: the largest late-reaction length ``>= 1`` (``s - 1`` matches a
-            synchronous chunking policy's blind steps).
-        prob: the probability that an event is reacted to late.
-        seed: seed of the lag draws.
-
-    Example:
-        >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv
-        >>> env = EmbeddedEnv(num_envs=8, seed=0)
-        >>> rec = LateReactionRecorder(ScriptedDemonstrator(env, seed=0), max_lag=9, prob=1.0, seed=0)
-        >>> traj = env.rollout(60, policy=rec, break_when_any_done=False)
-        >>> differs = (traj["action"] - traj[LABEL_KEY]).norm(dim=-1) > 1e-6
-        >>> bool(differs.any()), bool(differs[:, :8].any())  # late steps exist, never before the first event
-        (True, False)
-    """
-
-    def __init__(self, demo: ScriptedDemonstrator, *, max_lag: int, prob: float = 0.5, seed: int = 0):
-        super().__init__()
-        if not isinstance(demo, ScriptedDemonstrator):
-            raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
-        check_late_reaction(max_lag, prob)
-        self.demo, self.env = demo, demo.env
-        self.max_lag, self.prob = int(max_lag), float(prob)
-        self.in_keys, self.out_keys = [], ["action", LABEL_KEY]
-        n, dev = self.env.num_envs, self.env.device
-        self.generator = torch.Generator(device=dev).manual_seed(int(seed))
-        self.register_buffer("remaining", torch.zeros(n, 1, dtype=torch.long, device=dev))
-        self.register_buffer("hazard_seen", torch.zeros(n, 2, device=dev))
-        self.register_buffer("episode_seen", torch.full((n, 1), -2, dtype=torch.long, device=dev))
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = self.env.privileged_state()
-        new_episode = state["reset_count"] != self.episode_seen
-        self.episode_seen = state["reset_count"].clone()
-        self.remaining = torch.where(new_episode, torch.zeros_like(self.remaining), self.remaining)
-        hazard, active = state["hazard"], state["hazard_active"]
-        # a new hazard: active with other coordinates than last step (a reset clears the hazard)
-        fresh = active & ((hazard - self.hazard_seen).abs().sum(-1, keepdim=True) > 0)
-        self.hazard_seen = torch.where(active, hazard, torch.zeros_like(hazard))
-        shape = self.remaining.shape
-        late = torch.rand(shape, generator=self.generator, device=self.remaining.device) < self.prob
-        lag = torch.randint(1, self.max_lag + 1, shape, generator=self.generator, device=self.remaining.device)
-        self.remaining = torch.where(fresh & late, lag, self.remaining)
-        tensordict = self.demo(tensordict)
-        label = tensordict.get("action")
-        stale = self.demo.nominal(state["position"], state["goal"], hazard, torch.zeros_like(active),
-                                  self.demo.curvature_sign)
-        b = self.env.config.action_bound
-        stale = (stale + self.demo._noise(stale.shape)).clamp(-b, b)
-        executed = torch.where(self.remaining > 0, stale, label)
-        self.remaining = (self.remaining - 1).clamp_min(0)
-        tensordict.set(LABEL_KEY, label.clone())
-        tensordict.set("action", executed)
-        return tensordict

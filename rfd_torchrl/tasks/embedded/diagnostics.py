@@ -238,10 +238,10 @@ def demonstrator_success(env, demo, *, d: int | None, s: int = 10, horizon: int 
     writes it.
 
     Example:
-        >>> from rfd_torchrl.tasks.embedded.demonstrator import ScriptedDemonstrator
+        >>> from rfd_torchrl.tasks.embedded.demonstrator import EmbeddedDemonstrator
         >>> from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
         >>> env = EmbeddedEnv(EmbeddedEnvConfig(events=False), num_envs=16, seed=0)
-        >>> ok, failed = demonstrator_success(env, ScriptedDemonstrator(env, seed=0), d=10)
+        >>> ok, failed = demonstrator_success(env, EmbeddedDemonstrator(env, seed=0), d=10)
         >>> bool(ok.all()), bool(failed.any())
         (True, False)
     """

@@ -28,7 +28,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         >>> tuple(env.batch_size), task.make_policy().horizon
         ((3,), 10)
     """
-    from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, DemonstratorConfig, LateReactionRecorder, ScriptedDemonstrator
+    from rfd_torchrl.tasks.demonstrator import LateReactionRecorder
+    from rfd_torchrl.tasks.embedded.demonstrator import DemonstratorConfig, EmbeddedDemonstrator
     from rfd_torchrl.tasks.embedded.env import OBS_DIM, EmbeddedEnv, EmbeddedEnvConfig, RelativeFeatures
 
     env_config = EmbeddedEnvConfig(**dict(env))
@@ -43,8 +44,8 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         return EmbeddedEnv(env_config, num_envs=num_envs, seed=seed, first_index=first_index)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
-        return with_late_reactions(LateReactionRecorder, ScriptedDemonstrator(env_, demo_config, seed=seed), recording,
-                               seed)
+        return with_late_reactions(LateReactionRecorder, EmbeddedDemonstrator(env_, demo_config, seed=seed), recording,
+                                   seed)
 
     def make_policy() -> FlowPolicy:
         obs_features = RelativeFeatures(env_config.hazard_radius) if features == "relative" else None
@@ -60,5 +61,5 @@ def embedded_task(env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon:
         settings={"env": plain_settings(asdict(env_config)), "demonstrator": asdict(demo_config), "recording": recording,
                   "policy": dict(policy), "horizon": horizon},
         event_key=keys.EVENT,
-        action_key=LABEL_KEY if late else "action",
+        action_key=keys.LABEL if late else "action",
     )

@@ -39,12 +39,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; read when MuJoCo's GL backend loads
 
-import contextlib
 import functools
 import hashlib
 import importlib.util
-import io
-import logging
 import math
 import tempfile
 from typing import Callable, Mapping, Sequence
@@ -56,6 +53,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, LiberoEnv
 
 from rfd_torchrl import keys
+from rfd_torchrl.tasks._sim import quiet
 from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["LIBERO_SUITES", "LIBERO_FEATURES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
@@ -75,14 +73,6 @@ MASK_KEY = (keys.OBSERVATION, keys.LANG_MASK)
 
 _prepared = False
 _rendering_pid: int | None = None  # the process whose EGL contexts this module created
-
-
-@contextlib.contextmanager
-def _quiet():
-    """LIBERO prints its task order, robosuite logs every controller load, gym 0.26 warns at import."""
-    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        yield
 
 
 def _write_config(config_dir: str, root: str) -> None:
@@ -152,7 +142,7 @@ def prepare_libero() -> str:
     if not os.path.isdir(os.path.join(root, "assets")):
         raise RuntimeError(f"LIBERO's assets are missing at {os.path.join(root, 'assets')!r}: run "
                            "`python requirements/libero_assets.py` (part of `make setup`)")
-    with _quiet():
+    with quiet(stderr=True):
         from libero.libero.envs.robots.on_the_ground_panda import OnTheGroundPanda
     if OnTheGroundPanda.default_base.fget(None) is None:
         OnTheGroundPanda.default_base = property(lambda self: "NullMount", doc="mended by rfd_torchrl (robosuite 1.5)")
@@ -210,7 +200,7 @@ def _task(suite: str, task_id: int):
 @functools.lru_cache(maxsize=None)
 def _benchmark(suite: str):
     prepare_libero()
-    with _quiet():
+    with quiet(stderr=True):
         from libero.libero import benchmark
 
         return benchmark.get_benchmark_dict()[suite]()
@@ -366,7 +356,7 @@ class LiberoTaskEnv(LiberoEnv):
         max_steps = check_int("max_steps", max_steps)
         prepare_libero()
         _check_not_forked_renderer()
-        with _quiet():
+        with quiet(stderr=True):
             super().__init__(suite, task_id, camera_height=check_int("image_size", image_size),
                              camera_width=image_size, wrist_camera=WRIST_CAMERA if wrist else None,
                              flip_image=True, init_state_mode="cycle", max_episode_steps=max_steps,
@@ -425,13 +415,13 @@ class LiberoTaskEnv(LiberoEnv):
         state = np.random.get_state()
         np.random.seed(seed)
         try:
-            with _quiet():
+            with quiet(stderr=True):
                 return super()._reset(tensordict, **kwargs)  # reset, set_init_state, settle, read
         finally:
             np.random.set_state(state)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with _quiet():
+        with quiet(stderr=True):
             return super()._step(tensordict)
 
 

@@ -12,10 +12,14 @@ for the control experiments (as in the embedded env, ``docs/robomimic.md``):
   re-approaches; one that executes a plan made before the event closes the gripper where
   the object was, and a missed grasp fails the episode (``RobosuiteEnv(miss_fails=True)``).
 
-:meth:`ScriptedDemonstrator.plan` gives the next actions the demonstrator would take if
+:meth:`RobosuiteDemonstrator.plan` gives the next actions the demonstrator would take if
 nothing new happened, by running it in the real simulator from the current state and
 restoring the state afterwards, so stale plans (chunked execution at delay ``d``,
 :func:`~rfd_torchrl.tasks.embedded.diagnostics.demonstrator_success`) are exact.
+:class:`RobosuiteDemonstrator` subclasses the tiers' one
+:class:`~rfd_torchrl.tasks.demonstrator.ScriptedDemonstrator`, so the one
+:class:`~rfd_torchrl.tasks.demonstrator.LateReactionRecorder` records its late reactions
+to the events.
 """
 from __future__ import annotations
 
@@ -24,14 +28,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 
 from rfd_torchrl import keys
-from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY, check_late_reaction
+from rfd_torchrl.tasks.demonstrator import ScriptedDemonstrator
 from rfd_torchrl.tasks.robomimic.control import delta_to_absolute
 
-__all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "ScriptedDemonstrator", "SimSnapshot",
-           "LateReactionRecorder", "DEMONSTRATORS"]
+__all__ = ["DisplaceObject", "LiftDemonstrator", "SquareDemonstrator", "RobosuiteDemonstrator", "SimSnapshot",
+           "DEMONSTRATORS"]
 
 
 class SimSnapshot:
@@ -144,15 +147,22 @@ class DisplaceObject:
         return True
 
 
-class ScriptedDemonstrator(TensorDictModuleBase):
+class RobosuiteDemonstrator(ScriptedDemonstrator):
     """Base of the robosuite demonstrators: per-env numpy controllers on a :class:`RobosuiteEnv`.
 
     Reads ``"observation"`` ``[N, D]`` and ``"step_count"``, writes ``"action"`` ``[N, A]``.
-    Subclasses implement :meth:`act` (one env, one step, from the parsed observation and the
-    episode's memory ``mem``) and :meth:`new_episode` (the memory drawn from the episode's
-    seed: the latent and the noise stream). ``act`` must not change ``mem`` (beyond drawing
-    noise): everything else is read from the observation, so that a plan simulated ahead
-    and the chunk later executed from it agree.
+    Subclasses implement :meth:`control` (one env, one step, from the parsed observation and
+    the episode's memory ``mem``) and :meth:`new_episode` (the memory drawn from the
+    episode's seed: the latent and the noise stream). ``control`` must not change ``mem``
+    (beyond drawing noise): everything else is read from the observation, so that a plan
+    simulated ahead and the chunk later executed from it agree.
+
+    The hooks of :class:`~rfd_torchrl.tasks.demonstrator.ScriptedDemonstrator`, per env
+    (:meth:`refresh_env`, :meth:`act_env`) and batched: an event is the env's
+    ``("info", "event")`` flag (not on an episode's first step), and the stale route is
+    the demonstrator's action for the observation with the object put back at its pose
+    before the event (``object_pose``, set by the subclass), as a plan made before it
+    would go on.
     """
 
     in_keys = ["observation", "step_count"]
@@ -165,21 +175,30 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         self.env = env
         self.non_markovian, self.noise_std, self.seed = bool(non_markovian), float(noise_std), int(seed)
         self.table_z = float(env.sims[0].model.mujoco_arena.table_offset[2])
-        self.mem = [None] * env.num_envs
-        self._episode = [None] * env.num_envs
+        n = env.num_envs
+        self.mem = [None] * n
+        self._episode = [None] * n
         offsets, start = {}, 0
         for k in env.obs_keys:
             offsets[k] = (start, start + env.obs_sizes[k])
             start += env.obs_sizes[k]
         self.offsets = offsets
+        # event tracking for late reactions: the object's pose at the previous step, before the event, kept
+        self._last: list[np.ndarray | None] = [None] * n
+        self._last_episode: list[tuple | None] = [None] * n
+        self._before: list[np.ndarray | None] = [None] * n
+        self.ghost: list[np.ndarray | None] = [None] * n
 
     def parse(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """The flat observation of one env as ``{obs key: values}``."""
         return {k: obs[a:b] for k, (a, b) in self.offsets.items()}
 
     def new_episode(self, rng: np.random.Generator) -> dict:
+        """The memory of a new episode, drawn from ``rng`` (seeded by the demonstrator's and the episode's seeds)."""
         raise NotImplementedError
 
-    def act(self, o: dict[str, np.ndarray], mem: dict) -> np.ndarray:
+    def control(self, o: dict[str, np.ndarray], mem: dict) -> np.ndarray:
+        """The noise-free action of one env (7 per arm, in ``[-1, 1]`` before clipping) from its parsed observation."""
         raise NotImplementedError
 
     gain = 10.0
@@ -207,17 +226,19 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         a[6] = -1.0
         return a
 
-    def _refresh(self, i: int) -> None:
+    def refresh_env(self, i: int) -> None:
+        """Draws env ``i``'s episode memory when it started a new episode (an episode: its seed and reset count)."""
         seed = int(self.env.last_episode_seeds[i])
         key = (seed, int(self.env._reset_count[i]))
         if self._episode[i] != key:
             self._episode[i] = key
             self.mem[i] = self.new_episode(np.random.default_rng([self.seed, seed]))
 
-    def _action(self, i: int, obs: np.ndarray, noise: bool = True) -> np.ndarray:
-        self._refresh(i)
+    def act_env(self, i: int, obs: np.ndarray, noise: bool = True) -> np.ndarray:
+        """Env ``i``'s action for the flat observation ``obs``: :meth:`control`, the episode's noise, clipped."""
+        self.refresh_env(i)
         mem = self.mem[i]
-        a = self.act(self.parse(obs), mem)
+        a = self.control(self.parse(obs), mem)
         if noise and self.noise_std > 0:
             a[:-1] = a[:-1] + self.noise_std * mem["noise"].standard_normal(len(a) - 1)
         a = np.clip(a, -1.0, 1.0)
@@ -225,10 +246,64 @@ class ScriptedDemonstrator(TensorDictModuleBase):
             a = delta_to_absolute(self.env.sims[i], a).astype(np.float32)
         return a
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    # ------------------------------------------------ the batched hooks of ScriptedDemonstrator
+    def episode_index(self) -> torch.Tensor:
+        """The env's reset counts ``[N, 1]``."""
+        return self.env._reset_count[:, None].clone()
+
+    def refresh(self) -> None:
+        """:meth:`refresh_env` for every env."""
+        for i in range(self.env.num_envs):
+            self.refresh_env(i)
+
+    def act(self, tensordict: TensorDictBase, *, noise: bool = True) -> torch.Tensor:
+        """The actions ``[N, A]`` (float32) for ``tensordict["observation"]`` (:meth:`act_env` per env)."""
         obs = tensordict.get("observation").numpy()
-        actions = np.stack([self._action(i, obs[i]) for i in range(obs.shape[0])])
-        return tensordict.set("action", torch.as_tensor(actions, dtype=torch.float32))
+        return torch.as_tensor(np.stack([self.act_env(i, obs[i], noise) for i in range(obs.shape[0])]),
+                               dtype=torch.float32)
+
+    def check_late_reactions(self) -> None:
+        """Refuses a demonstrator class that does not say where its object's pose is."""
+        if self.object_pose is None:
+            raise ValueError(f"{type(self).__name__} does not say where its object's pose is (object_pose); "
+                             "set it to the object's slice of 'object-state' to record late reactions")
+
+    def _pose_slice(self) -> slice:
+        self.check_late_reactions()
+        start = self.offsets["object-state"][0]
+        return slice(start + self.object_pose.start, start + self.object_pose.stop)
+
+    def events(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``[N, 1]``: the env's ``("info", "event")`` fired in the step that led here (not on an episode's first step)."""
+        pose = self._pose_slice()
+        obs = tensordict.get("observation").numpy()
+        event = tensordict.get(keys.EVENT, None)
+        fired = np.zeros(obs.shape[0], dtype=bool) if event is None else event.reshape(-1).numpy()
+        out = np.zeros(obs.shape[0], dtype=bool)
+        for i in range(obs.shape[0]):
+            self.refresh_env(i)
+            if self._last_episode[i] != self._episode[i]:  # a new episode: no pose before it
+                self._last_episode[i], self._last[i] = self._episode[i], None
+            out[i] = bool(fired[i]) and self._last[i] is not None
+            self._before[i] = self._last[i]
+            self._last[i] = obs[i, pose].copy()
+        return torch.from_numpy(out)[:, None]
+
+    def freeze(self, started: torch.Tensor) -> None:
+        """Keeps the object's pose before the event for the envs whose late reaction starts now."""
+        for i in started.reshape(-1).nonzero().flatten().tolist():
+            self.ghost[i] = self._before[i]
+
+    def stale_act(self, tensordict: TensorDictBase, late: torch.Tensor) -> torch.Tensor:
+        """For the envs in ``late``: the action for the observation with the object at its kept pose (noise drawn)."""
+        pose = self._pose_slice()
+        obs = tensordict.get("observation").numpy()
+        out = np.zeros((obs.shape[0], self.env.action_spec.shape[-1]), dtype=np.float32)
+        for i in late.reshape(-1).nonzero().flatten().tolist():
+            stale_obs = obs[i].copy()
+            stale_obs[pose] = self.ghost[i]
+            out[i] = self.act_env(i, stale_obs)
+        return torch.from_numpy(out)
 
     def plan(self, horizon: int, prefix: torch.Tensor | None = None, *, noise: bool = True) -> torch.Tensor:
         """The next ``horizon`` actions ``[N, horizon, A]`` if nothing new happened (simulated, then undone).
@@ -240,11 +315,11 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         d = 0 if prefix is None else prefix.shape[1]
         out = np.zeros((n, int(horizon), self.env.action_spec.shape[-1]), dtype=np.float32)
         for i, sim in enumerate(self.env.sims):
-            self._refresh(i)
+            self.refresh_env(i)
             snap, noise_state = SimSnapshot(sim), self.mem[i]["noise"].bit_generator.state
             obs = self.env._obs[i].numpy()
             for j in range(int(horizon)):
-                a = prefix[i, j].numpy() if j < d else self._action(i, obs, noise)
+                a = prefix[i, j].numpy() if j < d else self.act_env(i, obs, noise)
                 out[i, j] = a
                 raw, *_ = sim.step(self.env.robosuite_action(a))
                 obs = self.env.flat_observation(raw)
@@ -253,7 +328,7 @@ class ScriptedDemonstrator(TensorDictModuleBase):
         return torch.from_numpy(out)
 
 
-class LiftDemonstrator(ScriptedDemonstrator):
+class LiftDemonstrator(RobosuiteDemonstrator):
     """Lift: approach above the cube on a route bent to the episode's side, descend, close, lift.
 
     Route: the target is above the cube, raised and shifted sideways (perpendicular to the
@@ -279,7 +354,7 @@ class LiftDemonstrator(ScriptedDemonstrator):
     def new_episode(self, rng):
         return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
 
-    def act(self, o, mem):
+    def control(self, o, mem):
         cube, cube_yaw = o["object-state"][:3], _yaw(o["object-state"][3:7])
         eef = o["robot0_eef_pos"]
         width = _width(o["robot0_gripper_qpos"])
@@ -324,7 +399,7 @@ def _rotation(quat_xyzw: np.ndarray) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
-class SquareDemonstrator(ScriptedDemonstrator):
+class SquareDemonstrator(RobosuiteDemonstrator):
     """NutAssemblySquare (RoboMimic's Square): grasp the nut's handle, carry the nut over the square peg, let go.
 
     Approach: the grasp point lies ``grasp_offset`` along the nut's own x axis, on the handle's outer half (the
@@ -392,7 +467,7 @@ class SquareDemonstrator(ScriptedDemonstrator):
     def new_episode(self, rng):
         return {"side": (1.0 if rng.uniform() < 0.5 else -1.0) if self.non_markovian else 0.0, "noise": rng}
 
-    def act(self, o, mem):
+    def control(self, o, mem):
         obj = o["object-state"]  # robosuite's order: nut-to-eef position and quaternion, nut position and quaternion
         nut, rot = obj[7:10].astype(np.float64), _rotation(obj[10:14])
         nut_yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
@@ -457,90 +532,6 @@ class SquareDemonstrator(ScriptedDemonstrator):
         a[:2] = np.clip(err * gain, -1.0, 1.0)
         a[2] = np.clip((z - nut[2]) * self.lift_gain, -self.descent_max, 1.0)
         return a
-
-
-class LateReactionRecorder(TensorDictModuleBase):
-    """Records a robosuite demonstrator's labels along trajectories that react late to events (DART-style coverage).
-
-    The robosuite counterpart of :class:`rfd_torchrl.tasks.embedded.demonstrator.LateReactionRecorder`.
-    A chunking policy sees an event only at its next chunk boundary, up to ``s - 1`` steps
-    after it: meanwhile it follows the plan it made for the object where it was, and then it
-    acts from states the synchronous demonstrator never visits (the gripper lower and nearer
-    the empty spot, or already closing there). After each event (``("info", "event")``),
-    with probability ``prob``, this wrapper executes ``k ~ U{1, ..., max_lag}`` more steps of
-    that stale route: the demonstrator's action for the observation with the object put back
-    at its pose before the event (``demo.object_pose``), while it writes the demonstrator's
-    own reaction at every visited state as the label
-    :data:`~rfd_torchrl.tasks.embedded.demonstrator.LABEL_KEY`. Recording the labels
-    (``record_demonstrations(..., action_key=LABEL_KEY)``) trains policies to recover from
-    late reactions; the executed ``"action"`` is what moved the robot. Outside those steps
-    both are equal. Both draw the demonstrator's noise.
-
-    ``demo`` is a :class:`ScriptedDemonstrator` whose class sets ``object_pose``;
-    ``max_lag``, ``prob`` and ``seed`` (of the lag draws, per episode) are those of the
-    embedded env's recorder.
-
-    Example:
-        >>> from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY
-        >>> from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
-        >>> env = RobosuiteEnv("Lift", 1, seed=0, events=lambda: DisplaceObject(body="cube_main", joint="cube_joint0",
-        ...                                                              prob=1.0))
-        >>> rec = LateReactionRecorder(LiftDemonstrator(env), max_lag=9, prob=1.0, seed=0)
-        >>> traj = env.rollout(80, policy=rec, break_when_any_done=False)
-        >>> late = (traj["action"] - traj[LABEL_KEY]).norm(dim=-1) > 1e-6
-        >>> first = int(traj["next", "info", "event"].squeeze(-1).nonzero()[0, 1])  # the step the event fired in
-        >>> bool(late[0, first + 1]), bool(late[0, : first + 1].any())
-        (True, False)
-    """
-
-    def __init__(self, demo: ScriptedDemonstrator, *, max_lag: int, prob: float = 0.5, seed: int = 0):
-        super().__init__()
-        if not isinstance(demo, ScriptedDemonstrator):
-            raise TypeError(f"demo must be a ScriptedDemonstrator, got {type(demo).__name__}")
-        if demo.object_pose is None:
-            raise ValueError(f"{type(demo).__name__} does not say where its object's pose is (object_pose)")
-        check_late_reaction(max_lag, prob)
-        self.demo, self.env = demo, demo.env
-        self.max_lag, self.prob, self.seed = int(max_lag), float(prob), int(seed)
-        self.in_keys, self.out_keys = list(demo.in_keys), ["action", LABEL_KEY]
-        start = demo.offsets["object-state"][0]
-        self._pose = slice(start + demo.object_pose.start, start + demo.object_pose.stop)
-        n = self.env.num_envs
-        self.remaining = [0] * n
-        self.ghost: list[np.ndarray | None] = [None] * n  # the object's pose before the event
-        self._last: list[np.ndarray | None] = [None] * n  # its pose in the previous observation
-        self._episode: list[tuple | None] = [None] * n
-        self._rng: list[np.random.Generator | None] = [None] * n
-
-    def _refresh(self, i: int) -> None:
-        self.demo._refresh(i)
-        key = self.demo._episode[i]  # (episode seed, reset count), as the demonstrator tells episodes apart
-        if self._episode[i] != key:  # a new episode: its own lag draws
-            self._episode[i], self.remaining[i], self._last[i] = key, 0, None
-            self._rng[i] = np.random.default_rng([self.seed, key[0], 1])
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs = tensordict.get("observation").numpy()
-        event = tensordict.get(keys.EVENT, None)
-        fired = np.zeros(obs.shape[0], dtype=bool) if event is None else event.reshape(-1).numpy()
-        labels, executed = [], []
-        for i in range(obs.shape[0]):
-            self._refresh(i)
-            if fired[i] and self._last[i] is not None and self._rng[i].uniform() < self.prob:
-                self.remaining[i] = int(self._rng[i].integers(1, self.max_lag + 1))
-                self.ghost[i] = self._last[i]
-            label = self.demo._action(i, obs[i])
-            if self.remaining[i] > 0:
-                stale_obs = obs[i].copy()
-                stale_obs[self._pose] = self.ghost[i]
-                executed.append(self.demo._action(i, stale_obs))
-                self.remaining[i] -= 1
-            else:
-                executed.append(label)
-            labels.append(label)
-            self._last[i] = obs[i, self._pose].copy()
-        tensordict.set(LABEL_KEY, torch.as_tensor(np.stack(labels), dtype=torch.float32))
-        return tensordict.set("action", torch.as_tensor(np.stack(executed), dtype=torch.float32))
 
 
 #: Task -> (demonstrator class, event factory).

@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import io
-import logging
 import types
 from dataclasses import dataclass
 
@@ -38,6 +36,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from rfd_torchrl.tasks._sim import quiet
 from rfd_torchrl.tasks.robomimic.control import absolute_to_robosuite, action_bounds, check_control, controller_config
 
 __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
@@ -75,12 +74,6 @@ TASKS = {
     "ToolHang": TaskSpec("ToolHang", ("Panda",), horizon=700),
     "TwoArmTransport": TaskSpec("TwoArmTransport", ("Panda", "Panda"), horizon=700),
 }
-
-
-def _quiet():
-    """robosuite logs every controller load at INFO and prints warnings; keep them out of progress bars."""
-    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
-    return contextlib.redirect_stdout(io.StringIO())
 
 
 @contextlib.contextmanager
@@ -148,7 +141,7 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
     if config is not None:
         options["controller_configs"] = config
     options.update(kwargs)
-    with _quiet():
+    with quiet():
         return robosuite.make(spec.env_name, **options)
 
 
@@ -344,7 +337,7 @@ class RobosuiteEnv(EnvBase):
         mask = torch.ones(n, dtype=torch.bool)
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(n)
-        with _quiet():
+        with quiet():
             for i in torch.nonzero(mask).flatten().tolist():
                 seed = self.episode_seed(i, int(self._episode_index[i]))
                 self._episode_index[i] += 1
@@ -374,7 +367,7 @@ class RobosuiteEnv(EnvBase):
         failure = torch.zeros(n, 1, dtype=torch.bool)
         seam = torch.zeros(n, 1)
         actions = action.clamp(self.action_spec.space.low, self.action_spec.space.high).numpy()
-        with _quiet():
+        with quiet():
             for i in torch.nonzero(live).flatten().tolist():
                 sim = self.sims[i]
                 step = int(self._steps[i]) + 1

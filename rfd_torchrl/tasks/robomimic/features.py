@@ -14,9 +14,18 @@ import torch
 from torch import Tensor, nn
 
 from rfd_torchrl.tasks.robomimic.env import TASKS
-from rfd_torchrl.tasks.robomimic.demonstrators import SquareDemonstrator
 
-__all__ = ["SquareFeatures", "FEATURES", "make_features"]
+__all__ = ["SquareFeatures", "FEATURES", "make_features", "SQUARE_GRASP_OFFSET", "SQUARE_PEG_XY"]
+
+# The policy's input depends on the task's geometry, not on the scripted expert's module. The values are
+# robosuite's NutAssemblySquare geometry, the same numbers the scripted expert uses
+# (SquareDemonstrator.grasp_offset and .peg in tasks/robomimic/demonstrators.py; tests/test_robosuite_square.py
+# checks that they agree):
+#: Metres along the square nut's x axis to a point on the handle's outer half (the ring's edge is at 0.044,
+#: the handle's end at 0.079): where a gripper grasps the nut.
+SQUARE_GRASP_OFFSET = 0.062
+#: The square peg's (robosuite's ``peg1``) fixed horizontal position in the world.
+SQUARE_PEG_XY = (0.23, 0.10)
 
 
 def _x_axis(quat_xyzw: Tensor) -> Tensor:
@@ -31,17 +40,16 @@ class SquareFeatures(nn.Module):
 
     ``[*B, 23] -> [*B, 33]``: the observation (RoboMimic's low-dim keys: object state, eef
     position, eef quaternion, finger joints), then the handle's grasp point minus the eef
-    position (3; the point ``grasp_offset`` along the nut's x axis, where
-    :class:`~rfd_torchrl.tasks.robomimic.demonstrators.SquareDemonstrator` grasps), the cosine and
+    position (3; the point ``grasp_offset`` along the nut's x axis, on the handle), the cosine and
     sine of twice the nut's yaw relative to the gripper's (2; the fingers are symmetric
     under a half turn), the cosine and sine of the nut's yaw (2), the nut's horizontal
     offset from the peg (2) and the finger opening (1).
 
     Args:
-        grasp_offset: metres along the nut's x axis to the grasp point (default the
-            demonstrator's).
-        peg_xy: the square peg's position (fixed in robosuite's NutAssemblySquare; default the
-            demonstrator's).
+        grasp_offset: metres along the nut's x axis to the grasp point (default
+            :data:`SQUARE_GRASP_OFFSET`).
+        peg_xy: the square peg's position (fixed in robosuite's NutAssemblySquare; default
+            :data:`SQUARE_PEG_XY`).
 
     Example:
         >>> obs = torch.zeros(1, 23)
@@ -55,8 +63,7 @@ class SquareFeatures(nn.Module):
     obs_dim = 23
     out_dim = 33
 
-    def __init__(self, grasp_offset: float = SquareDemonstrator.grasp_offset,
-                 peg_xy: tuple[float, float] = tuple(SquareDemonstrator.peg)):
+    def __init__(self, grasp_offset: float = SQUARE_GRASP_OFFSET, peg_xy: tuple[float, float] = SQUARE_PEG_XY):
         super().__init__()
         self.grasp_offset = float(grasp_offset)
         self.register_buffer("peg_xy", torch.tensor(peg_xy, dtype=torch.float32), persistent=False)

@@ -35,7 +35,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     ``"delta"`` or ``"absolute"`` goal poses (:mod:`~rfd_torchrl.tasks.robomimic.control`: the
     demonstrator moves the same way in both). ``recording`` (``late_lag``,
     ``late_prob``) records the demonstrations with late reactions to the events
-    (:class:`~rfd_torchrl.tasks.robomimic.demonstrators.LateReactionRecorder`; ``late_lag: 0``, the
+    (:class:`~rfd_torchrl.tasks.demonstrator.LateReactionRecorder`; ``late_lag: 0``, the
     default, records the demonstrator as it is).
 
     Example:
@@ -47,10 +47,10 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     """
     import dataclasses
 
-    from rfd_torchrl.tasks.embedded.demonstrator import LABEL_KEY
+    from rfd_torchrl.tasks.demonstrator import LateReactionRecorder
     from rfd_torchrl.tasks.robomimic.env import TASKS, RobosuiteEnv
     from rfd_torchrl.tasks.robomimic.control import ARM_ACTION_DIM, check_control
-    from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS, LateReactionRecorder
+    from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS
     from rfd_torchrl.tasks.robomimic.features import make_features
 
     if name not in DEMONSTRATORS:
@@ -98,7 +98,7 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
                   **({"recording": recording} if late else {})},
         event_key=keys.EVENT,
         max_envs=max_envs,
-        action_key=LABEL_KEY if late else "action",
+        action_key=keys.LABEL if late else "action",
     )
 
 

@@ -2,10 +2,9 @@
 # Sizes of the default run: Lift and Square in 52.5 min measured on this 2-core machine, where a
 # robosuite control step costs about 25 ms (docs/robomimic.md, "Results of the default run").
 demos: {episodes: 64, num_envs: 16}
-base: {steps: 3000, batch_size: 256, lr: 1.0e-3, warmup_steps: 200}
-students: {steps: 800, batch_size: 256, lr: 5.0e-4, warmup_steps: 100, fused: true}
+base: {steps: 3000, batch_size: 256, warmup_steps: 200}
+students: {steps: 800, batch_size: 256, warmup_steps: 100}
 banks: {rfd_samples: 4, resolver_samples: 32, resolver_observations: 2048, batch_size: 512}
-resolver: {steps: 1000, batch_size: 256, lr: 3.0e-4, warmup_steps: 100, fused: true, hidden: [754, 512, 256]}
+resolver: {steps: 1000, batch_size: 256, warmup_steps: 100}
 alignment: {delays: [10], states: 32, rollout_states: 16, samples: 128, k: 5}
 closed_loop: {delays: [10], episodes: 24, K: 32, pr_every_delay: [rfd]}
-latency: {ks: [1, 8, 16, 32], repeats: 30, warmup: 3}

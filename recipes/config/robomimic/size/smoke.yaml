@@ -3,17 +3,16 @@
 # under three minutes in CI, tests/test_robomimic_recipe.py). The numbers mean nothing at this size.
 tasks: [Lift]
 robomimic:   # per-task demos and base overrides here (5 demos, chunks cut at events), to run them through the recipe
-  Lift: {max_steps: 150, event_prob: 1.0, miss_width: 0.03, demos: {episodes: 5}, base: {event_cut: true}}
+  Lift: {max_steps: 150, demos: {episodes: 5}, base: {event_cut: true}}
 max_envs: 8
 demos: {episodes: 6, num_envs: 4}
-base: {steps: 60, batch_size: 64, lr: 1.0e-3, warmup_steps: 10}
-students: {steps: 30, batch_size: 64, lr: 5.0e-4, warmup_steps: 5, fused: true}
+base: {steps: 60, batch_size: 64, warmup_steps: 10}
+students: {steps: 30, batch_size: 64, warmup_steps: 5}
 banks: {rfd_samples: 2, resolver_samples: 8, resolver_observations: 128, batch_size: 256}
-resolver: {steps: 30, batch_size: 64, lr: 3.0e-4, warmup_steps: 5, fused: true, hidden: [64]}
+resolver: {steps: 30, batch_size: 64, warmup_steps: 5, hidden: [64]}
 alignment: {delays: [10], states: 4, rollout_states: 4, samples: 16, k: 5}
 closed_loop: {delays: [10], episodes: 4, K: 8, pr_every_delay: [rfd]}
 latency: {ks: [1, 8], repeats: 3, warmup: 1}
 methods:
   alignment: [ttrtc, rfd]
   closed_loop: [naive, rfd]
-  latency: rfd

@@ -1,9 +1,12 @@
-"""A small deterministic batched env for tests: the integrator ``o_{t+1} = o_t + a_t``.
+"""Test envs and fixed policies (not part of the library): the integrator ``o_{t+1} = o_t + a_t`` and two helpers.
+
+Tests import them as ``from envs import IntegratorEnv`` (``tests/`` is on the path, as for
+:mod:`policies`); a benchmark adds ``tests/`` to ``sys.path`` first.
 
 :class:`IntegratorEnv` is a batch-locked TorchRL env with ``batch_size [N]`` that
 supports per-env partial resets and the ``"_step"`` partial-step mask (envs with
-``_step = False`` are left untouched). Per step it writes the entries the embedded
-robot env writes (so the delay transform's aggregation can be tested):
+``_step = False`` are left untouched). Per step it writes the entries a benchmark env
+writes (so the delay transform's aggregation can be tested):
 
 * ``"observation"`` ``[N, A]``: ``o_{t+1} = o_t + a_t`` (plus a kick at the event step);
 * ``"reward"`` ``[N, 1]``: ``-sum_j |o_{t+1, j}|``;
@@ -27,6 +30,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded, Categorical
 from torchrl.envs import EnvBase
+
+from rfd_torchrl import keys
 
 __all__ = ["IntegratorEnv", "lateral_offset", "lift_servo"]
 
@@ -218,8 +223,6 @@ def lift_servo(td: TensorDictBase, horizon: int = 10) -> TensorDictBase:
         >>> td["vla_action", "chunk"].shape
         torch.Size([2, 4, 7])
     """
-    from rfd_torchrl import keys
-
     obs = td["observation"]
     rel = obs[:, 7:10]  # object-state: cube position, quaternion, cube - eef
     near = (rel[:, :2].norm(dim=-1) < 0.012) & (rel[:, 2].abs() < 0.012)

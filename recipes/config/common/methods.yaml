@@ -1,0 +1,4 @@
+# The methods compared (rfd_torchrl/pipeline/methods.py); a size file may shorten the lists.
+alignment: [rtc, ttrtc, paint, tss, rfd]
+closed_loop: [naive, rtc, ttrtc, paint, rfd]
+latency: rfd
