@@ -20,6 +20,7 @@ examples, noise and times for every run; ``± s.e.`` over 64 groups of 64 exampl
 the paired difference to ``defaults``) and the synchronous closed-loop success
 (``rfd_torchrl.eval.closed_loop.evaluate``, VLA at ``o+``, ``--episodes`` episodes,
 seed 0, the same initial states for every run) with its 95% Wilson interval.
+The measured table is in ``docs/results.md`` (entry of 2026-12-15, optimiser settings).
 """
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ import torch
 from tensordict import TensorDict
 
 from rfd_torchrl import keys
-from rfd_torchrl.data.handoff import BaseBatchSampler
+from rfd_torchrl.data.replay import make_training_buffer
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.flow import BetaTime
 from rfd_torchrl.objectives import FlowMatchingLoss
@@ -40,8 +41,7 @@ from rfd_torchrl.pipeline.methods import make_actor
 from rfd_torchrl.pipeline.stages import load_demonstrations, stage_demonstrations
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.embedded import embedded_task
-from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
-from rfd_torchrl.training.loop import OptimConfig
+from rfd_torchrl.training import OptimConfig, TrainSettings, fit_base_policy
 
 H, S = 50, 10
 POLICY = {"width": 64, "depth": 3, "patch": 5, "time_dim": 16}
@@ -63,7 +63,7 @@ def _configs(steps: int) -> dict[str, TrainSettings]:
 
 
 def _held_out_batch(demos, n: int = 4096) -> TensorDict:
-    td = BaseBatchSampler(demos, horizon=H, batch_size=n, seed=123).sample()
+    td = make_training_buffer(demos, horizon=H, batch_size=n, seed=123).sample()  # the former BaseBatchSampler's batch
     g = torch.Generator().manual_seed(321)
     td.set(keys.FLOW_NOISE, torch.randn(n, H, 2, generator=g))
     td.set(keys.FLOW_TIME, BetaTime()((n,), generator=g))
@@ -112,8 +112,9 @@ def main() -> None:
                 f"held-out loss {groups.mean():.4f} ± {groups.std() / math.sqrt(len(diff)):.4f}  "
                 f"(vs defaults {diff.mean():+.4f} ± {diff.std() / math.sqrt(len(diff)):.4f})  train {seconds:.0f} s")
         if args.episodes > 0:
-            # The proposals' noise: the global RNG, in the same state for every run (fit_base_policy
-            # seeds it and every run draws alike), so all runs face the same initial states and noise.
+            # The proposals' noise: the global RNG, seeded alike for every run (fit_base_policy leaves
+            # the caller's RNG alone), so all runs face the same initial states and noise.
+            torch.manual_seed(0)
             actor = make_actor("sync", {"vla": policy}, num_samples=1, s=S)
             with torch.no_grad():
                 res = evaluate(task.make_env, actor, episodes=args.episodes, delay=0, s=S, H=H, seed=0, progress=False)

@@ -1,20 +1,22 @@
-"""Training batches per second: ``make_training_buffer`` (a TorchRL ReplayBuffer) versus today's samplers, one run.
+"""Training batches per second: ``make_training_buffer`` (a TorchRL ReplayBuffer) versus the reference routes.
 
     python benchmarks/bench_replay.py [--repeats 200] [--threads 1] [--memmap]
 
-Three training stages draw their batches two ways each, from a demonstration set shaped
+Three training stages draw their batches two ways each (the library's
+``make_training_buffer`` and the former direct samplers kept in
+``tests/handoff_reference.py``), from a demonstration set shaped
 like the main job's (256 episodes of 280-320 steps, 7-d observations, 2-d actions),
 ``H = 50``, batch 256:
 
 * base policy: ``BaseBatchSampler.sample()`` versus ``make_training_buffer(delays=None)``;
 * TT-RTC: ``HandoffSampler.sample()`` (``d ~ U{0..10}``) versus
   ``make_training_buffer(delays=...)``;
-* RFD / TSS: ``HandoffSampler.sample()`` plus ``fit_student``'s bank lookup at ``o+``
+* RFD / TSS: ``HandoffSampler.sample()`` plus a bank lookup at ``o+`` (``bank.sample``)
   versus ``make_training_buffer(delays=..., bank=...)``, with a bank of ``M = 8``
   chunks per stored step (random values written in :class:`TeacherBank`'s layout: the
   sampling cost does not depend on what the chunks hold).
 
-Also shown for reference: ``make_handoff_buffer`` (the ``TensorStorage`` route, TT-RTC
+Also shown: the reference ``make_handoff_buffer`` (a ``TensorStorage`` route, TT-RTC
 batches). Each pair is first checked to give the same batches. Timings interleave every
 route round-robin, so drift on a shared machine affects them alike; the ratios
 (replay buffer over direct, > 1 is faster) are the claim, absolute times indicative.
@@ -24,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 from pathlib import Path
 
@@ -33,10 +36,12 @@ from tensordict import MemoryMappedTensor, TensorDict
 from rfd_torchrl import keys
 from timing import interleaved
 from rfd_torchrl.data.demos import Demonstrations
-from rfd_torchrl.data.handoff import BaseBatchSampler, HandoffSampler, make_handoff_buffer
 from rfd_torchrl.data.replay import make_training_buffer
 from rfd_torchrl.data.teacher_bank import TeacherBank
 from rfd_torchrl.delays import DelayDistribution
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from handoff_reference import BaseBatchSampler, HandoffSampler, make_handoff_buffer  # noqa: E402
 
 H, D_MAX, OBS, A, M = 50, 10, 7, 2, 8
 
@@ -91,7 +96,7 @@ def main() -> None:
         rfd_gen = torch.Generator().manual_seed(1)
         starts = demos.starts
 
-        def rfd_direct():  # fit_student's batch function
+        def rfd_direct():  # reference handoffs plus the bank's own draw
             td = rfd_sampler.sample()
             flat = starts[td["episode"]] + td["step"]
             td.set(keys.TEACHER_CHUNK, bank.sample(flat, generator=rfd_gen))

@@ -1,4 +1,4 @@
-"""Overhead of the TorchRL-trainer loop (``utils.trainer``) against the hand-written ``utils.training.train``.
+"""Overhead of the TorchRL-trainer loop (``rfd_torchrl.training.trainer``) against the plain loop ``tests/loop.py``.
 
     python benchmarks/bench_trainer.py [--steps 10] [--repeats 3] [--tiny-steps 60] [--floor-steps 500]
                                        [--ckpt-saves 2] [--threads 1]
@@ -6,7 +6,7 @@
 The same loss, batches, optimiser settings and seed for every candidate; each timed call
 builds a fresh copy of the initial loss module and trains it from scratch:
 
-* ``train``: :func:`rfd_torchrl.training.loop.train`;
+* ``train``: the plain loop ``tests/loop.py::train`` (the tests' reference);
 * ``trainer``: :func:`rfd_torchrl.training.trainer.make_trainer` ``(...).train()``, no checkpoints;
 * ``trainer+ckpt``: the same, writing ``--ckpt-saves`` checkpoints per call into a fresh
   directory (``checkpoint_every = ceil(steps / saves)``: far more often than a real run
@@ -26,7 +26,9 @@ from __future__ import annotations
 import argparse
 import copy
 import statistics
+import sys
 import tempfile
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -35,9 +37,11 @@ from torchrl.objectives import LossModule
 
 from rfd_torchrl.models import MixerFlowPolicy
 from rfd_torchrl.objectives import FlowMatchingLoss
-from rfd_torchrl.training.trainer import make_trainer
-from rfd_torchrl.training.loop import OptimConfig, train
+from rfd_torchrl.training import OptimConfig, make_trainer
 from timing import interleaved
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from loop import train  # noqa: E402  (the plain loop: a test reference, not library API)
 
 CONFIG = OptimConfig(lr=1e-3, warmup_steps=4)
 

@@ -4,7 +4,8 @@
     python recipes/toy_flow.py train.steps=300 # quicker
 
 1. Draw the dataset (``rfd_torchrl.data.toy``): two modes with known proportions.
-2. Train a ``MixerFlowPolicy`` with ``FlowMatchingLoss``.
+2. Train a ``MixerFlowPolicy`` with ``FlowMatchingLoss`` in TorchRL's trainer
+   (``rfd_torchrl.training.train_with_trainer``).
 3. Sample ``K`` chunks per observation with ``ChunkSampler`` (one encode each) and
    compare the sampled mode proportion with the data's.
 Writes ``results.json`` (seed and numbers) and ``samples.png`` to the run folder.
@@ -29,7 +30,7 @@ from rfd_torchrl.data.toy import mode_of, two_mode_chunks  # noqa: E402
 from rfd_torchrl.models import MixerFlowPolicy  # noqa: E402
 from rfd_torchrl.modules import ChunkSampler  # noqa: E402
 from rfd_torchrl.objectives import FlowMatchingLoss  # noqa: E402
-from rfd_torchrl.training import OptimConfig, train  # noqa: E402
+from rfd_torchrl.training import OptimConfig, train_with_trainer  # noqa: E402
 from rfd_torchrl.utils import atomic_write_json  # noqa: E402
 
 
@@ -54,7 +55,8 @@ def main(cfg: DictConfig) -> dict:
         return data[idx]
 
     start = time.perf_counter()
-    history = train(loss, batch, steps=cfg.train.steps, config=OptimConfig(lr=cfg.train.lr, warmup_steps=cfg.train.warmup_steps), desc="flow matching")
+    config = OptimConfig(lr=cfg.train.lr, warmup_steps=cfg.train.warmup_steps)
+    history = train_with_trainer(loss, batch, steps=cfg.train.steps, config=config, desc="flow matching")  # TorchRL's Trainer
     train_s = time.perf_counter() - start
 
     # 3. Sampling: K chunks per observation share one encode.

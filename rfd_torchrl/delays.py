@@ -1,8 +1,9 @@
 """Distributions of the inference delay ``d`` on ``{0, ..., d_max}``.
 
-Used wherever a delay is drawn per example or per handoff: the handoff sampler and
-the training losses (TT-RTC, TSS, RFD train across delays ``0..d_max``) and the delay
-transform's random-delay strategy. TT-RTC's two laws (method.md, Baselines):
+Used wherever a delay is drawn per example or per handoff: the training buffer's handoff
+sampler (:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`; TT-RTC, TSS and RFD
+students train across delays ``0..d_max``) and the delay transform's random-delay
+strategy. TT-RTC's two training-time laws:
 
 * uniform: ``p(d) = 1 / (d_max + 1)``;
 * exponential: ``p(d) ∝ exp(d_max - d)`` (more mass on short delays).
@@ -13,6 +14,8 @@ import math
 
 import torch
 from torch import Tensor
+
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["DelayDistribution"]
 
@@ -45,7 +48,7 @@ class DelayDistribution:
     @classmethod
     def uniform(cls, d_max: int, d_min: int = 0) -> "DelayDistribution":
         """Uniform on ``{d_min, ..., d_max}``."""
-        cls._check(d_max, d_min)
+        d_max, d_min = cls._check(d_max, d_min)
         return cls([0.0] * d_min + [1.0] * (d_max - d_min + 1))
 
     @classmethod
@@ -57,13 +60,13 @@ class DelayDistribution:
             >>> bool(p[0] > p[1] > p[2])
             True
         """
-        cls._check(d_max, 0)
+        d_max, _ = cls._check(d_max, 0)
         return cls([math.exp(d_max - d) for d in range(d_max + 1)])
 
     @classmethod
     def fixed(cls, d: int) -> "DelayDistribution":
         """The constant delay ``d``."""
-        cls._check(d, d)
+        d, _ = cls._check(d, d)
         return cls([0.0] * d + [1.0])
 
     @classmethod
@@ -80,9 +83,12 @@ class DelayDistribution:
         return table[kind](d_max)
 
     @staticmethod
-    def _check(d_max: int, d_min: int) -> None:
-        if int(d_max) != d_max or int(d_min) != d_min or not 0 <= d_min <= d_max:
-            raise ValueError(f"need integers 0 <= d_min <= d_max, got d_min={d_min!r}, d_max={d_max!r}")
+    def _check(d_max: int, d_min: int) -> tuple[int, int]:
+        """``(d_max, d_min)`` as ints if ``0 <= d_min <= d_max``, else a ``ValueError`` naming them."""
+        d_max, d_min = check_int("d_max", d_max, 0), check_int("d_min", d_min, 0)
+        if d_min > d_max:
+            raise ValueError(f"need 0 <= d_min <= d_max, got d_min={d_min!r} > d_max={d_max!r}; swap them or raise d_max")
+        return d_max, d_min
 
     def sample(self, shape=(), *, generator: torch.Generator | None = None, device=None) -> Tensor:
         """Draws delays of the given shape (long tensor)."""

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from rfd_torchrl.eval.stats import mean_confidence_interval, wilson_interval
+from rfd_torchrl.pipeline.results import control_commands
 from rfd_torchrl.pipeline.schema import (
     ClosedLoopRecord,
     Latency,
@@ -149,5 +150,6 @@ def example_results(seed: int = 0, *, variant: str = "default", num_states: int 
         "timings": {"demonstrations": 1.2, "base_policy": 52.0, "students": 140.0, "alignment": 30.5,
                     "closed_loop": 210.0, "latency": 8.3},
         "wall_seconds": 450.0, "peak_memory_mb": 1234.0, "alignment": alignment, "closed_loop": closed_loop,
-        "latency": latency})
+        "latency": latency, "recipe": "python recipes/rfd_pr.py",
+        "control_commands": control_commands("python recipes/rfd_pr.py", env)})
     return results, ReportArrays(handoff)

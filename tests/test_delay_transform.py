@@ -1,4 +1,4 @@
-"""DelayTransform against a hand-written control-rate loop (method.md, Execution timeline)."""
+"""DelayTransform against a hand-written control-rate loop (the paper's execution timeline, Sec. 2)."""
 import re
 
 import pytest
@@ -289,7 +289,7 @@ def test_shards_draw_the_whole_batch_delays_and_keep_their_rows():
 @pytest.mark.parametrize("kwargs,match", [
     (dict(delay=3, s=2, H=8), "0 <= d <= s"),
     (dict(delay=2, s=3, H=4), "s \\+ d_max <= H"),
-    (dict(delay=0, s=0, H=4), "s must be"),
+    (dict(delay=0, s=0, H=4), "s \\(executed actions per chunk\\) must be an integer >= 1, got 0"),
     (dict(delay=-1, s=2, H=4), "delay must be"),
     (dict(delay="x", s=2, H=4), "DelayStrategy"),
 ])

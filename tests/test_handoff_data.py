@@ -518,3 +518,16 @@ def test_sampling_is_fast_on_memmap_storage(tmp_path):
         torch.set_num_threads(before)
     # ~1.5 ms on one core; generous bound for a shared 2-core machine.
     assert per_batch < 0.03, per_batch
+
+
+def test_delay_laws_validate_their_bounds():
+    assert torch.allclose(DelayDistribution.uniform(3, 1).probs, torch.tensor([0.0, 1 / 3, 1 / 3, 1 / 3]))
+    assert DelayDistribution.fixed(2.0).max == 2  # an integral float is an integer
+    with pytest.raises(ValueError, match="d_max must be an integer >= 0, got -1"):
+        DelayDistribution.uniform(-1)
+    with pytest.raises(ValueError, match="d_max must be an integer >= 0, got 1.5"):
+        DelayDistribution.fixed(1.5)
+    with pytest.raises(ValueError, match="got d_min=3 > d_max=2; swap them"):
+        DelayDistribution.uniform(2, 3)
+    with pytest.raises(ValueError, match="unknown delay distribution 'gauss'"):
+        DelayDistribution.make("gauss", 2)

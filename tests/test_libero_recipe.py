@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from rfd_torchrl.pipeline.config import compose_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "config" / "libero"
@@ -31,7 +31,7 @@ CONFIG = ROOT / "recipes" / "config" / "libero"
 def _run(out_root: Path, *overrides: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
     cmd = [sys.executable, "recipes/rfd_pr_libero.py", "size=smoke", f"out_root={out_root}", "progress=false",
-           f"hydra.run.dir={out_root}/hydra", *overrides]
+           *overrides]
     return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
 
 
@@ -45,8 +45,7 @@ def smoke_run(tmp_path_factory):
 
 
 def _compose(*overrides: str):
-    with initialize_config_dir(config_dir=str(CONFIG), version_base=None):
-        return compose(config_name="rfd_pr_libero", overrides=list(overrides))
+    return compose_recipe(CONFIG, "rfd_pr_libero", overrides)
 
 
 def test_full_configuration_is_the_papers_protocol():
@@ -133,8 +132,11 @@ def test_bad_input_is_named(tmp_path):
 
     with pytest.raises(ValueError, match="s \\+ d = 25 \\+ 30 = 55"):
         check_chunking(50, 25, [30])
+    # the recipe checks the chunk geometry (0 <= d <= s, s + d <= H) of every delay it uses at start
     proc = _run(tmp_path / "bad", "closed_loop.delays=[7]", "closed_loop.ablation_delay=7")
-    assert proc.returncode != 0 and "s + d = 4 + 7 = 11 exceeds the chunk length H = 10" in proc.stderr
+    assert proc.returncode != 0 and "got d_max=7 with s=4" in proc.stderr, proc.stderr[-2000:]
+    proc = _run(tmp_path / "bad", "chunk.s=8", "closed_loop.delays=[3]", "closed_loop.ablation_delay=3")
+    assert proc.returncode != 0 and "got H=10, s=8, d_max=3" in proc.stderr, proc.stderr[-2000:]
     path = str(save_smolvla(tmp_path / "ckpt", *tiny_smolvla(tmp_path / "vlm", state_dim=8, action_dim=7)))
     common = dict(checkpoint=path, dataset={"repo_id": "local/x", "root": str(tmp_path / "ds")}, horizon=16,
                   image_size=64, wrist=False)

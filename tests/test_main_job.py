@@ -26,8 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _run(out_root: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="1")
     # One thread: on cores shared with other jobs, two threads per process can be several times slower.
-    cmd = [sys.executable, "recipes/rfd_pr.py", "size=smoke", "threads=1", f"out_root={out_root}", "progress=false",
-           f"hydra.run.dir={out_root}/hydra"]
+    cmd = [sys.executable, "recipes/rfd_pr.py", "size=smoke", "threads=1", f"out_root={out_root}", "progress=false"]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc

@@ -29,6 +29,7 @@ from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.pipeline import figures
 from rfd_torchrl.pipeline.claims import (
     CLAIMS,
+    CONSISTENT,
     INTERVAL,
     LEVEL,
     NOT_MEASURED,
@@ -116,10 +117,15 @@ def test_full_example_measures_every_claim(example, controls):
 
 
 # ----------------------------------------------------------------------------- level claims
-@pytest.mark.parametrize("mean", [0.85, 0.899, 0.901, 0.97])
-def test_a_is_judged_on_the_point_estimate(mean):
-    res = results_with(alignment=_demo(rfd=relative_alignment(relative_recall=_around(mean))))
-    assert _claim(res, "a_rfd_recall").verdict == (REPRODUCED if mean >= 0.9 else NOT_REPRODUCED)
+@pytest.mark.parametrize("mean,spread", [(0.85, 0.01), (0.899, 0.01), (0.901, 0.01), (0.97, 0.01), (0.97, 0.3),
+                                         (0.85, 0.3), (1.107, 2.0)])
+def test_a_needs_the_whole_interval_at_or_above_90_percent(mean, spread):
+    values = _around(mean, spread=spread)
+    half = Z95 * statistics.stdev(values) / math.sqrt(len(values))  # stdlib reference
+    low, high = statistics.fmean(values) - half, statistics.fmean(values) + half
+    res = results_with(alignment=_demo(rfd=relative_alignment(relative_recall=values)))
+    expected = REPRODUCED if low >= 0.9 else NOT_REPRODUCED if high < 0.9 else CONSISTENT
+    assert _claim(res, "a_rfd_recall").verdict == expected
 
 
 @pytest.mark.parametrize("precision,recall", [(0.95, 0.05), (0.95, 0.15), (0.85, 0.05), (0.85, 0.15)])
@@ -137,11 +143,15 @@ def test_d_needs_the_whole_interval_below_self_coverage(mean, spread):
     assert _claim(res, "d_rfd_asymmetry").verdict == (REPRODUCED if upper < 1.0 else NOT_REPRODUCED)
 
 
-@pytest.mark.parametrize("k", [60, 63, 64, 70, 90])
-def test_e_compares_the_success_ratio_with_80_percent(k):
+@pytest.mark.parametrize("k", [30, 60, 63, 64, 70, 80, 90, 100])
+def test_e_compares_the_success_ratio_interval_with_80_percent(k):
     res = results_with(closed_loop=_closed(sync_1=_ones(80), rfd_32=_ones(k)))
     c = _claim(res, "e_rfd_pr_vs_sync")
-    assert c.verdict == (REPRODUCED if k / 80 >= 0.8 else NOT_REPRODUCED)
+    ci = c.measurements[0].interval
+    assert ci.low <= k / 80 <= ci.high
+    expected = REPRODUCED if ci.low >= 0.8 else NOT_REPRODUCED if ci.high < 0.8 else CONSISTENT
+    assert c.verdict == expected
+    assert (k, c.verdict) not in {(30, CONSISTENT), (100, CONSISTENT)}  # far from 80%: decided either way
     assert f"{100 * k / 80:.1f}% [" in c.measured
 
 

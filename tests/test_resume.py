@@ -42,8 +42,7 @@ VOLATILE_SUFFIXES = ("_seconds", "_ms", "_mb")
 def _command(out_root: Path, workers: int) -> list[str]:
     return [sys.executable, "-u", "recipes/rfd_pr.py", "size=tiny", "threads=1", f"workers={workers}",
             "methods.alignment=[rtc,rfd]",
-            "methods.closed_loop=[paint,rfd]", f"out_root={out_root}", "progress=false",
-            f"hydra.run.dir={out_root}/hydra"]
+            "methods.closed_loop=[paint,rfd]", f"out_root={out_root}", "progress=false"]
 
 
 def _run(out_root: Path, kill_after: int | None = None, workers: int = 1) -> list[str]:

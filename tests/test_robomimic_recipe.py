@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
+from rfd_torchrl.pipeline.config import compose_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _run(out_root: Path, *overrides: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="1")
     cmd = [sys.executable, "recipes/rfd_pr_robomimic.py", "size=smoke", f"out_root={out_root}", "progress=false",
-           f"hydra.run.dir={out_root}/hydra", *overrides]
+           *overrides]
     proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc
@@ -98,8 +98,7 @@ def test_second_run_reuses_every_stage(smoke_run):
 
 def test_default_configuration_is_the_issue_protocol():
     """The default run: Lift and Square, H = 50, s = 10, every method with K = 1 and K = 32 + PR at d = 10."""
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config" / "robomimic"), version_base=None):
-        cfg = compose(config_name="rfd_pr_robomimic")
+    cfg = compose_recipe(ROOT / "recipes" / "config" / "robomimic", "rfd_pr_robomimic")
     assert list(cfg.tasks) == ["Lift", "NutAssemblySquare"]
     assert (cfg.chunk.H, cfg.chunk.s, cfg.closed_loop.K) == (50, 10, 32)
     assert set(cfg.methods.closed_loop) == {"naive", "rtc", "ttrtc", "paint", "rfd"}

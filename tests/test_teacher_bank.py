@@ -71,7 +71,18 @@ def test_bank_is_keyed_by_teacher_weights(tmp_path):
 
 
 def test_bank_validates_arguments(tmp_path):
-    with pytest.raises(ValueError, match="0"):
+    with pytest.raises(ValueError, match=r"num_samples \(M\) must be an integer >= 1, got 0"):
         TeacherBank.build(_teacher(), torch.randn(2, 3), num_samples=0, root=tmp_path, progress=False)
+    with pytest.raises(ValueError, match="batch_size must be an integer >= 1, got 2.5"):
+        TeacherBank.build(_teacher(), torch.randn(2, 3), num_samples=2, root=tmp_path, batch_size=2.5, progress=False)
+    with pytest.raises(ValueError, match="max_batches must be an integer >= 0, got -1"):
+        TeacherBank.build(_teacher(), torch.randn(2, 3), num_samples=2, root=tmp_path, progress=False, max_batches=-1)
+    with pytest.raises(ValueError, match="at least one observation to build a teacher bank, got 0"):
+        TeacherBank.build(_teacher(), torch.randn(0, 3), num_samples=2, root=tmp_path, progress=False)
+    bank = TeacherBank.build(_teacher(), torch.randn(2, 3), num_samples=2, root=tmp_path, progress=False)
+    with pytest.raises(ValueError, match=r"num_samples must be in \[1, M=2\], got 3; a bank cannot serve more"):
+        bank.sample(torch.tensor([0]), num_samples=3)
+    with pytest.raises(ValueError, match="num_samples must be an integer >= 1, got 0"):
+        bank.sample(torch.tensor([0]), num_samples=0)
     with pytest.raises(FileNotFoundError, match="meta.json"):
         TeacherBank(tmp_path / "nothing")

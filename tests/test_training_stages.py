@@ -126,3 +126,68 @@ def test_a_killed_resolver_resumes_to_the_same_selected_head(setup, tmp_path, mo
     assert draws == settings.steps - 6
     _assert_same_weights(resumed.head, reference.head)
     assert (info["val_nll"], info["best_step"]) == (ref_info["val_nll"], ref_info["best_step"])
+
+
+@pytest.mark.parametrize("stage", ["base", "ttrtc", "tss", "rfd", "resolver"])
+def test_fit_leaves_the_callers_global_rng_alone_and_draws_the_seeded_stream(setup, stage):
+    """A ``fit_*`` call restores ``torch.get_rng_state()``; its draws are those of ``torch.manual_seed(seed)`` as before."""
+    from rfd_torchrl.data import make_training_buffer
+    from rfd_torchrl.objectives import FlowMatchingLoss, RFDLoss, TeacherSampleLoss, TTRTCLoss
+    from rfd_torchrl.training import train_with_trainer
+    from rfd_torchrl.training.fit import set_normalization
+
+    demos, vla, bank = setup
+    settings = TrainSettings(steps=4, batch_size=8, lr=1e-3, warmup_steps=1)
+    delays = DelayDistribution.uniform(3)
+
+    def fit(policy):
+        if stage == "base":
+            return fit_base_policy(policy, demos, settings, seed=5, progress=False)[0]
+        if stage == "resolver":
+            return fit_resolver(vla, demos.data["observation"][:], bank, settings, s=3, hidden=(8,), seed=5,
+                                progress=False)[0]
+        return fit_student(stage, vla, demos, settings, delays=delays, bank=bank, seed=5, progress=False)[0]
+
+    def fresh():
+        torch.manual_seed(11)
+        return MixerFlowPolicy(obs_dim=2, action_dim=2, horizon=6, width=16, depth=1, patch=2, time_dim=4)
+
+    policy = fresh() if stage == "base" else None
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    trained = fit(policy)
+    assert torch.equal(torch.get_rng_state(), before)
+    policy = fresh() if stage == "base" else None
+    torch.manual_seed(999)  # another caller state: the same result
+    _assert_same_weights(fit(policy), trained)
+    if stage in ("base", "ttrtc", "tss", "rfd"):  # the former body: reseed the caller's RNG, train in it
+        import copy
+
+        torch.manual_seed(5)
+        if stage == "base":
+            policy = fresh()
+            torch.manual_seed(5)
+            set_normalization(policy, demos)
+            buffer = make_training_buffer(demos, horizon=6, batch_size=8, seed=5)
+            loss = FlowMatchingLoss(policy)
+        else:
+            policy = copy.deepcopy(vla).train().requires_grad_(True)
+            buffer = make_training_buffer(demos, horizon=6, batch_size=8, delays=delays, bank=bank, seed=5)
+            loss = {"ttrtc": lambda: TTRTCLoss(policy), "tss": lambda: TeacherSampleLoss(policy),
+                    "rfd": lambda: RFDLoss(policy, copy.deepcopy(vla))}[stage]()
+        train_with_trainer(loss, buffer, steps=4, config=settings.optim, progress=False,
+                           generators=list(buffer.generators.values()))
+        _assert_same_weights(policy, trained)
+
+
+def test_train_settings_take_the_optimiser_defaults_from_optim_config():
+    from dataclasses import fields
+
+    from rfd_torchrl.training import OptimConfig
+
+    defaults = OptimConfig()
+    settings = TrainSettings()
+    shared = [f.name for f in fields(OptimConfig) if f.name in TrainSettings.__dataclass_fields__]
+    assert set(shared) == {"lr", "warmup_steps", "weight_decay", "grad_clip", "final_lr_fraction", "fused"}
+    assert all(getattr(settings, k) == getattr(defaults, k) for k in shared)
+    assert settings.optim == defaults and settings.lr == 1e-3

@@ -20,6 +20,7 @@ import torch
 from tensordict import TensorDict
 
 from rfd_torchrl import keys
+from rfd_torchrl.utils.optional import optional_stack
 from rfd_torchrl.data.demos import EPISODE, STEP, Demonstrations, _make_buffer
 
 __all__ = ["write_lerobot_dataset", "load_lerobot_demos", "open_lerobot_dataset", "check_features"]
@@ -44,7 +45,8 @@ def write_lerobot_dataset(root: str | os.PathLike, repo_id: str, episodes: Seque
         >>> open_lerobot_dataset("local/x", root).num_frames
         3
     """
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    with optional_stack("smolvla", "LeRobot datasets"):
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     if len(episodes) == 0 or len(tasks) != len(episodes):
         raise ValueError(f"need one task string per episode, got {len(tasks)} tasks for {len(episodes)} episodes")
@@ -86,7 +88,8 @@ def open_lerobot_dataset(repo_id: str, root: str | os.PathLike | None = None):
         ...
         OSError: could not load the LeRobot dataset 'local/none' from /nonexistent/ds ...
     """
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    with optional_stack("smolvla", "LeRobot datasets"):
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     where = "the hub" if root is None else str(root)
     try:

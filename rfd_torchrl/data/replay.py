@@ -83,11 +83,11 @@ class DemoWindowStorage(TensorStorage):
     * handoff tuples (``base=False``, :mod:`rfd_torchrl.data.handoff`): ``o- = obs[w_1]``,
       ``o+ = obs[w_{H+1}]``, ``d = w_{H+1} - w_1``, ``B_D = action[w_{1..H}]``,
       ``P[i] = action[w_{min(i + 1, d)}]``, ``DEMO_IS_PAD[i] = i > L_e - 1 - t + d``
-      (``t - d + i >= L_e``), ``"episode"`` and ``"step"`` (``e``, ``t``);
+      (``t - d + i >= L_e``), ``keys.EPISODE`` and ``keys.STEP`` (``e``, ``t``);
     * base-policy batches (``base=True``, windows drawn with ``d = 0``):
       :data:`~rfd_torchrl.keys.OBSERVATION` ``= o_t``,
       :data:`~rfd_torchrl.keys.ACTION_CHUNK` ``= a_{t:t+H}`` (padded by repeating the
-      last action), :data:`~rfd_torchrl.keys.ACTION_IS_PAD`, ``"episode"``, ``"step"``.
+      last action), :data:`~rfd_torchrl.keys.ACTION_IS_PAD`, ``keys.EPISODE``, ``keys.STEP``.
 
     It gathers only the rows a batch reads, one row gather per entry (the observation at
     one or two columns, the actions over the window, ``(e, t, L_e - 1 - t)`` of ``o+``
@@ -119,7 +119,7 @@ class DemoWindowStorage(TensorStorage):
         base: base-policy batches instead of handoff tuples.
         obs_key: the observation entry to serve (default ``demos.obs_keys[0]``).
         cut_key: base batches only: a recorded boolean entry (an event flag, e.g.
-            ``("info", "event")``) that ends the chunks. An event fires on the step whose
+            ``keys.EVENT``) that ends the chunks. An event fires on the step whose
             transition brought it, so the actions after it answer something ``o_t`` does
             not show: a chunk ``a_{t:t+H}`` keeps its actions up to the next flagged step
             ``t_e >= t`` and is padded beyond it, like a chunk running past its episode's
@@ -186,7 +186,7 @@ class DemoWindowStorage(TensorStorage):
         ``t`` is the step within the episode (that of ``o+``); each pair must satisfy
         ``d <= t < L_episode`` and ``0 <= d <= d_max`` (``d = 0`` for base batches). The
         window is :class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`'s, so a sampled
-        batch equals ``at`` of its own ``"episode"``, ``"step"`` and delays.
+        batch equals ``at`` of its own ``keys.EPISODE``, ``keys.STEP`` and delays.
 
         Example:
             >>> ep = TensorDict({"observation": torch.zeros(3, 1), "action": torch.arange(3.0)[:, None]}, [3])
@@ -267,14 +267,14 @@ class TeacherChunkTransform(Transform):
     For each example, ``B_V = bank.sample(index, generator=self.generator,
     num_samples=num_samples)`` at the flat storage index ``index`` of ``o+`` (one of the
     first ``m`` bank chunks of that observation, uniformly), written to
-    :data:`~rfd_torchrl.keys.TEACHER_CHUNK` ``[B, H, A]``: the draw of ``fit_student``'s
-    batch function, so a generator seeded alike gives the same chunks (a test pins it;
-    the rows are gathered with one ``index_select`` rather than ``bank.sample``'s
-    two-index gather and clone, 2.5x faster). The bank holds one row per stored step
+    :data:`~rfd_torchrl.keys.TEACHER_CHUNK` ``[B, H, A]``, so a generator seeded alike
+    gives the chunks of :meth:`TeacherBank.sample` (a test pins it; the rows are gathered
+    with one ``index_select`` rather than ``bank.sample``'s two-index gather and clone).
+    The bank holds one row per stored step
     (built at ``demos.data[obs_key]``). The draw uses the transform's own generator: a
     replay buffer's ``generator`` does not reach its transforms.
 
-    ``index = starts[episode] + step``, from the batch's ``"episode"`` and ``"step"``
+    ``index = starts[episode] + step``, from the batch's ``keys.EPISODE`` and ``keys.STEP``
     (those of ``o+`` in handoff and base batches alike): it equals the window's last
     column, since :class:`~rfd_torchrl.data.demos.Demonstrations` stores its episodes
     contiguously in order (checked when it is built), and unlike the window it is in
@@ -333,7 +333,7 @@ class TeacherChunkTransform(Transform):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         index = self.starts[tensordict.get(keys.EPISODE)] + tensordict.get(keys.STEP)  # flat index of o+
         # TeacherBank.sample's draw (the same randint), gathered with one index_select of rows index * M + pick
-        # rather than its two-index advanced indexing and clone (2.5x faster; a test pins the equality).
+        # rather than its two-index advanced indexing and clone (a test pins the equality).
         pick = torch.randint(0, self._m, (index.numel(),), generator=self.generator)
         tensordict.set(self.out_key, self._rows.index_select(0, index * self._M + pick))
         return tensordict

@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.sampler import sample_chunks
+from rfd_torchrl.utils.checks import check_int
 from rfd_torchrl.utils.distributed import barrier, world
 from rfd_torchrl.utils.io import atomic_write_json
 
@@ -116,13 +117,14 @@ class TeacherBank:
         ``b``'s noise comes from its own seed, so the bank is the single-process one), and
         all return once every batch is written.
         """
-        if int(num_samples) != num_samples or num_samples < 1:
-            raise ValueError(f"num_samples (M) must be a positive integer, got {num_samples!r}")
-        if int(batch_size) != batch_size or batch_size < 1:
-            raise ValueError(f"batch_size must be a positive integer, got {batch_size!r}")
+        check_int("num_samples (M)", num_samples, 1)  # validated only: the values name the bank's folder
+        check_int("batch_size", batch_size, 1)
+        if max_batches is not None:
+            check_int("max_batches", max_batches, 0)
         num_obs = len(observations)
         if num_obs < 1:
-            raise ValueError("need at least one observation")
+            raise ValueError(f"need at least one observation to build a teacher bank, got {num_obs} (observations of "
+                             f"type {type(observations).__name__})")
         path = Path(root) / cls.folder_name(teacher, num_obs, num_samples, num_steps, seed)
         num_batches = -(-num_obs // batch_size)
         shape = [num_obs, int(num_samples), teacher.horizon, teacher.action_dim]
@@ -169,8 +171,9 @@ class TeacherBank:
         """
         if not self.complete:
             raise RuntimeError(f"teacher bank at {self.path} is incomplete; finish it with TeacherBank.build(...)")
-        m = self.chunks.shape[1] if num_samples is None else int(num_samples)
-        if not 1 <= m <= self.chunks.shape[1]:
-            raise ValueError(f"num_samples must be in [1, M={self.chunks.shape[1]}], got {num_samples!r}")
+        m = self.chunks.shape[1] if num_samples is None else check_int("num_samples", num_samples, 1)
+        if m > self.chunks.shape[1]:
+            raise ValueError(f"num_samples must be in [1, M={self.chunks.shape[1]}], got {num_samples!r}; a bank "
+                             f"cannot serve more chunks per observation than it holds")
         pick = torch.randint(0, m, (len(index),), generator=generator)
         return self.chunks[index.cpu(), pick].clone()

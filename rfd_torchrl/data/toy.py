@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDict
 
 from rfd_torchrl import keys
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["two_mode_chunks", "mode_of"]
 
@@ -30,17 +31,21 @@ def two_mode_chunks(
 ) -> TensorDict:
     """Draws ``num`` examples ``{"observation": [num, 1], ("vla_action", "chunk"): [num, H, 2], "mode": [num]}``.
 
-    ``mode`` is ``True`` for the right mode (probability ``weight``).
+    ``mode`` is ``True`` for the right mode (probability ``weight``); ``horizon`` is the
+    chunk length ``H >= 2``.
 
     Example:
         >>> td = two_mode_chunks(1000, 8, generator=torch.Generator().manual_seed(0))
         >>> td["vla_action", "chunk"].shape, round(float(td["mode"].float().mean()), 1)
         (torch.Size([1000, 8, 2]), 0.7)
+        >>> two_mode_chunks(10, 1)
+        Traceback (most recent call last):
+        ...
+        ValueError: horizon (H) must be an integer >= 2, got 1
     """
     if not 0.0 <= weight <= 1.0:
-        raise ValueError(f"weight must lie in [0, 1], got {weight}")
-    if horizon < 2:
-        raise ValueError(f"horizon must be >= 2, got {horizon}")
+        raise ValueError(f"weight must lie in [0, 1] (the right mode's probability), got {weight!r}")
+    num, horizon = check_int("num", num, 1), check_int("horizon (H)", horizon, 2)  # H >= 2: i / (H - 1) is defined
     obs = torch.rand(num, 1, generator=generator) * 2 - 1
     mode = torch.rand(num, generator=generator) < weight
     sign = torch.where(mode, 1.0, -1.0)

@@ -1,4 +1,4 @@
-"""Per-step sampling weights for the demonstration samplers (:class:`~rfd_torchrl.data.handoff.HandoffIndexSampler`)."""
+"""Per-step sampling weights of ``o+`` for the training buffer (:func:`~rfd_torchrl.data.make_training_buffer`)."""
 from __future__ import annotations
 
 import torch
@@ -10,14 +10,17 @@ from rfd_torchrl.utils.checks import check_int
 from rfd_torchrl.data.demos import Demonstrations
 
 __all__ = ["event_window_weights"]
+
+
 def event_window_weights(demos: Demonstrations, key: NestedKey, *, window: int, boost: float) -> Tensor:
     """Per-step sampling weights ``[num_steps]``: ``1 + boost`` on the ``window`` steps after each event, else 1.
 
     ``key`` is a recorded boolean entry that fires on the step whose transition brought
-    the event (the embedded env's ``("info", "event")``: the hazard is in the
-    observations from the next step on), so steps ``t + 1 .. t + window`` of the same
-    episode are the reaction window. Used as the ``weights`` of the samplers above, it
-    trains every policy more often on the states that ask for a reaction.
+    the event (the embedded env's ``keys.EVENT``: the hazard is in the observations
+    from the next step on), so steps ``t + 1 .. t + window`` of the same episode are the
+    reaction window. Used as the ``weights`` of
+    :func:`~rfd_torchrl.data.make_training_buffer`, it trains every policy more often on
+    the states that ask for a reaction.
 
     Example:
         >>> ev = torch.tensor([False, True, False, False, False])

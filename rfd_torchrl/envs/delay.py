@@ -1,4 +1,4 @@
-"""The delay transform: a control-rate env seen at handoff level (method.md, "Execution timeline"; paper Sec. 2).
+"""The delay transform: a control-rate env seen at handoff level (paper Sec. 2, the execution timeline).
 
 One macro-step of the transformed env is one handoff. The actor writes a full chunk
 ``B~`` at :data:`keys.ACTION_CHUNK` ``[*B, H, A]``; with ``d`` the delay of the current
@@ -63,7 +63,7 @@ def window_key(info_key: NestedKey) -> NestedKey:
 
     ``("handoff", "window", name)`` is ``True`` when the entry fired on one of the steps
     executed after ``o-`` was recorded: an event no generator conditioned on ``(o-, P)``
-    could have seen (issue 3: "the evaluation reports how often they occur").
+    could have seen (the evaluation reports how often they occur).
 
     Example:
         >>> window_key(("info", "event"))
@@ -99,7 +99,7 @@ def _bcast(mask: torch.Tensor, value: torch.Tensor) -> torch.Tensor:
 
 
 class DelayTransform(Transform):
-    """Turns a control-rate env into the handoff-level env of method.md's execution timeline.
+    """Turns a control-rate env into the handoff-level env of the paper's execution timeline (Sec. 2).
 
     Args:
         delay: a :class:`~rfd_torchrl.envs.delay_strategies.DelayStrategy`, or an int for
@@ -112,7 +112,7 @@ class DelayTransform(Transform):
         action_key: the base env's one-step action key (default: its only action key).
         obs_keys: base observation keys copied to ``o-``/``o+`` (default
             ``"observation"`` when present; when ``"observation"`` is a composite (cameras,
-            state, tokens: LIBERO), its entries, under their names inside it; otherwise
+            state, tokens), its entries, under their names inside it; otherwise
             every ``"last"``-aggregated entry).
         aggregation: ``{key: mode}`` overriding :func:`default_aggregation` for
             observation, reward or done entries; modes in :data:`AGGREGATIONS`.

@@ -137,13 +137,14 @@ def checked_delays(delays, strategy: DelayStrategy, batch: torch.Size, d_max: in
         >>> checked_delays(torch.tensor([1.7, 1.0]), FixedDelay(2), torch.Size([2]), 2)
         Traceback (most recent call last):
         ...
-        ValueError: the delay strategy FixedDelay(2) returned non-integral delays [1.7000000476837158, 1.0]; a delay is a whole number of control steps: return a long tensor (round a latency up with torch.ceil, as TraceDelay does)
+        ValueError: the delay strategy FixedDelay(2) returned non-integral delays [1.7, 1]; a delay is a whole number of control steps: return a long tensor (round a latency up with torch.ceil, as TraceDelay does)
     """
     where = f"the delay strategy {strategy!r}"
     if not isinstance(delays, torch.Tensor):
         raise TypeError(f"{where} returned {delays!r}; sample must return a long tensor of shape {tuple(batch)}")
     if delays.is_floating_point() and not bool((delays == delays.round()).all()):
-        raise ValueError(f"{where} returned non-integral delays {delays.tolist()}; a delay is a whole number of "
+        shown = "[" + ", ".join(f"{v:g}" for v in delays.flatten().tolist()) + "]"
+        raise ValueError(f"{where} returned non-integral delays {shown}; a delay is a whole number of "
                          "control steps: return a long tensor (round a latency up with torch.ceil, as TraceDelay "
                          "does)")
     delays = delays.to(device=device, dtype=torch.long)

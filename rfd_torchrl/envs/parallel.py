@@ -1,7 +1,7 @@
 """One batch of ``N`` envs simulated by several processes: TorchRL's ``ParallelEnv`` over slices of the batch.
 
 Closed-loop evaluation and rollout states batch the policy over ``N`` envs in the main
-process; with simulators whose step is Python-bound (robosuite, LIBERO) the simulation
+process; with simulators whose step is Python-bound (MuJoCo through Python) the simulation
 is the bottleneck. :func:`sharded_env` spreads the ``N`` envs over ``W`` TorchRL
 :class:`~torchrl.envs.ParallelEnv` workers, worker ``w`` holding the slice
 ``make_slice(N / W, first_index=w * N / W)``, and presents them as one env of
@@ -10,10 +10,9 @@ flattens the workers' ``[W, N / W]``), so :class:`~rfd_torchrl.envs.delay.DelayT
 :func:`~rfd_torchrl.eval.closed_loop.evaluate` and the collectors see the same env
 as with one process.
 
-Pairing: the library's envs draw each episode from ``(seed, global env index, episode
-number)`` (:class:`~rfd_torchrl.tasks.embedded.env.EmbeddedEnv`,
-:meth:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv.episode_seed`), and every worker is
-seeded with the *same* seed (TorchRL's ``ParallelEnv.set_seed`` would give each worker
+Pairing: the tiers' envs (:mod:`rfd_torchrl.tasks`) draw each episode from ``(seed,
+global env index, episode number)``, the global index starting at the slice's
+``first_index``, and every worker is seeded with the *same* seed (TorchRL's ``ParallelEnv.set_seed`` would give each worker
 its own seed: :class:`SameSeedParallelEnv` does not), so the episodes, and the outcomes
 of a policy, are the same with 1, 2 or 4 workers.
 
@@ -263,7 +262,7 @@ class _Slice:
     def __call__(self) -> EnvBase:
         from threadpoolctl import threadpool_limits
 
-        # one BLAS thread in the worker (robosuite's controllers call numpy's linear algebra):
+        # one BLAS thread in the worker (a simulator's controllers may call numpy's linear algebra):
         # W workers with one multi-threaded OpenBLAS each oversubscribe the cores
         threadpool_limits(1)
         env = self.make_slice(self.n, first_index=self.first)

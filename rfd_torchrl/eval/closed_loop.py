@@ -1,4 +1,4 @@
-"""Closed-loop evaluation of an actor through the delay transform (paper Sec. 4.2; method.md, Execution timeline).
+"""Closed-loop evaluation of an actor through the delay transform (paper Sec. 4.2).
 
 :func:`evaluate` builds one batch of ``E`` control-rate envs seeded with ``seed``, wraps
 it in a :class:`~rfd_torchrl.envs.delay.DelayTransform` at delay ``d`` (also seeded with
@@ -99,7 +99,7 @@ class DelayedRollout:
     :class:`~torchrl.envs.transforms.RewardSum` over the env's ``reward_keys``; the
     actor runs through TorchRL's :class:`~torchrl.collectors.Collector`, which resets
     finished envs on its own. One collected batch is one macro-step (a handoff followed
-    by the ``s`` executed actions, method.md "Execution timeline").
+    by the ``s`` executed actions, the paper's execution timeline, Sec. 2).
 
     Args:
         env: a control-rate env with ``batch_size [num_envs]``, or a factory

@@ -1,8 +1,7 @@
-"""Wall-clock latency of one call: mean and p99 after warm-up (paper App. D.4, "Timing attribution").
+"""Wall-clock latency of one call: mean and p99 after warm-up (the paper's App. E.4, "Timing Attribution").
 
 The paper times proposal generation and resolution separately, each "including
-preprocessing, CPU-GPU transfers, model computation, and CPU outputs" (method.md,
-Latency). :func:`measure_latency` does the same for any zero-argument callable: it
+preprocessing, CPU-GPU transfers, model computation, and CPU outputs" (App. E.4). :func:`measure_latency` does the same for any zero-argument callable: it
 runs ``warmup`` untimed calls, then ``repeats`` timed ones, and every call -- timed or
 not -- ends with a host read of the result (:func:`host_read`), so asynchronous device
 work is inside the measured interval. Per timed call ``i`` the latency is

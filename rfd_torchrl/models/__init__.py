@@ -1,6 +1,8 @@
 """The policy interface (:class:`FlowPolicy`), the built-in backbones and the SmolVLA adapter.
 
-:class:`SmolVLAFlowPolicy` imports LeRobot only when one is built.
+:class:`SmolVLAFlowPolicy` imports LeRobot only when one is built (without it: an ``ImportError``
+naming the install step, ``make setup`` or the ``smolvla`` pip extra), so this package imports with
+torch, torchrl and tensordict alone.
 """
 from rfd_torchrl.models.interface import FlowPolicy, expand_context
 from rfd_torchrl.models.layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding

@@ -54,6 +54,7 @@ from torch.nn import functional as F
 
 from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.utils.optional import missing_stack
 
 __all__ = ["SmolVLAFlowPolicy", "TRAINABLE", "load_tokenizer"]
 
@@ -73,10 +74,8 @@ def _lerobot():
             make_smolvla_pre_post_processors,
         )
         from lerobot.processor import TokenizerProcessorStep
-    except ImportError as err:  # pragma: no cover - the project installs LeRobot
-        raise ImportError(
-            "SmolVLAFlowPolicy needs LeRobot 0.4.4 (installed by `make setup`; see ../shared/docs/stack.md)"
-        ) from err
+    except ImportError as err:
+        raise missing_stack("smolvla", "SmolVLAFlowPolicy", err) from err
     return dict(modeling=modeling_smolvla, expert=smolvlm_with_expert, newline=SmolVLANewLineProcessor,
                 tokenizer=TokenizerProcessorStep, make_processors=make_smolvla_pre_post_processors)
 

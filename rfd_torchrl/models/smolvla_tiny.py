@@ -4,7 +4,7 @@
 and 4 layers, a 2-layer SigLIP vision tower of width 32 on 64-pixel images, a byte-level
 BPE tokenizer with SmolVLM's special tokens, the processor files; about 40 KB) and builds a
 LeRobot ``SmolVLAPolicy`` on it with ``load_vlm_weights=False``, so nothing is downloaded
-(``../shared/docs/stack.md``). It is the real LeRobot code path at a size that runs in
+(LeRobot's versions: ``requirements/lerobot.txt``). It is the real LeRobot code path at a size that runs in
 milliseconds on a CPU. :func:`smolvla_base_config` is the full-size ``smolvla_base``
 architecture written out by hand, for benchmarks with random weights on a GPU.
 """
@@ -18,6 +18,8 @@ from pathlib import Path
 
 import torch
 from tensordict import NonTensorStack, TensorDict
+
+from rfd_torchrl.utils.optional import optional_stack
 
 __all__ = ["write_tiny_vlm", "tiny_smolvla", "tiny_observation", "save_smolvla", "smolvla_base_config",
            "write_smolvlm2_500m_config", "TASKS"]
@@ -37,9 +39,10 @@ def write_tiny_vlm(directory: str | os.PathLike, *, hidden: int = 64, layers: in
         >>> sorted(p.name for p in d.iterdir())[:2]
         ['config.json', 'preprocessor_config.json']
     """
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-    from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
-    from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
+    with optional_stack("smolvla", "write_tiny_vlm"):
+        from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+        from transformers import PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor
+        from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
 
     directory = Path(directory)
     if (directory / "config.json").exists():
@@ -88,10 +91,11 @@ def tiny_smolvla(directory: str | os.PathLike, *, state_dim: int = 6, action_dim
         >>> policy.config.action_feature.shape
         (3,)
     """
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-    from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
+    with optional_stack("smolvla", "tiny_smolvla"):
+        from lerobot.configs.types import FeatureType, PolicyFeature
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+        from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors
 
     directory = Path(directory)
     vlm = write_tiny_vlm(directory / "vlm", image_size=image_size)  # kept if already written (e.g. full size)

@@ -77,7 +77,7 @@ class Check:
     Example:
         >>> c = Check(StateMean("rtc", "recall"), LEVEL, "<=", 0.1)
         >>> c.describe()
-        '95% interval <= 10% (straddling it: consistent, not decided)'
+        'level: 95% interval <= 10%'
     """
 
     quantity: Quantity
@@ -123,9 +123,9 @@ class Check:
         return "0" if self.threshold == 0 else f"{100 * self.threshold:g}%"
 
     def describe(self) -> str:
-        """The rule in words, e.g. ``"95% interval > 0"`` (a level adds what a straddling interval means)."""
+        """The rule in words: ``"95% interval > 0"``, for a level ``"level: 95% interval >= 90%"``."""
         text = f"95% interval {self.op} {self.threshold_text()}"
-        return text + " (straddling it: consistent, not decided)" if self.rule == LEVEL else text
+        return f"level: {text}" if self.rule == LEVEL else text
 
 
 @dataclass(frozen=True)
@@ -287,7 +287,7 @@ def evaluate_claims(results: Results, controls: Mapping[str, Results] | None = N
     Example:
         >>> out = evaluate_claims(Results.empty())
         >>> out[0].id, out[0].verdict, out[0].note
-        ('a_rfd_recall', 'not measured', '95% interval >= 90% (straddling it: consistent, not decided); not measured: RFD alignment')
+        ('a_rfd_recall', 'not measured', 'level: 95% interval >= 90%; not measured: RFD alignment')
         >>> out[7].note.split("; ")[-1], out[7].paper
         ("run the markovian control: the task's switches set to {'non_markovian': False, 'events': True}", '')
         >>> libero = dataclasses.replace(Results.empty(size="smoke", benchmark="libero"), env={})

@@ -11,10 +11,11 @@ one-thread processes (several tasks' jobs may share the lanes, e.g. Lift and Squ
 randomness (:meth:`~.store.StageStore.run`), so the outputs are those of the sequential
 job whatever the schedule.
 
-``cfg`` is the recipe's composed config as plain containers, in the layout of
-``recipes/config/rfd_pr.yaml`` (``chunk``, ``demos``, ``base``, ``sampling``, ``banks``,
-``students``, ``delays``, ``resolver``, ``alignment``, ``closed_loop``, ``methods``,
-``latency``, ``seed``, ``progress``).
+``cfg`` is the recipe's composed config as plain containers (``chunk``, ``demos``,
+``base``, ``sampling``, ``banks``, ``students``, ``delays``, ``resolver``, ``alignment``,
+``closed_loop``, ``methods``, ``latency``, ``seed``, ``progress``), checked against
+:func:`~.config.job_schema` by the recipe body (:mod:`~.recipe`); the shared sections are the
+groups of ``recipes/config/common/``.
 """
 from __future__ import annotations
 

@@ -277,7 +277,8 @@ def _controls(res: Results, controls: Mapping[str, Results]) -> list[str]:
     out += ["Relative precision / recall (%, demo states, each run's d_max):", "", table(header, rows), ""]
     for name, cmd in commands.items():
         if name not in controls and name != res.variant:
-            out.append(f"- {name}: {NOT_MEASURED}; run `{cmd}` and pass its results as `controls['{name}']`.")
+            out.append(f"- {name}: {NOT_MEASURED}; run `{cmd}`, then this run's command again (its stages are "
+                       f"cached) to read `{name}/results.json` next to this run's folder into this report.")
     return out + [""]
 
 

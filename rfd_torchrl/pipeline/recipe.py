@@ -22,7 +22,6 @@ pulling the shared groups of ``recipes/config/common/``) and a recipe file with 
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -145,25 +144,6 @@ def validated(tier: Tier, cfg) -> dict:
     return plain
 
 
-def _size() -> str:
-    """The ``size`` option hydra composed (``default`` outside a hydra app)."""
-    from hydra.core.hydra_config import HydraConfig
-
-    if not HydraConfig.initialized():
-        return "default"
-    return str(HydraConfig.get().runtime.choices.get("size") or "default")
-
-
-def _report_options(**options) -> dict:
-    """The options of :func:`~.report.finish_job` it accepts (the report's size, recipe and switches)."""
-    from rfd_torchrl.pipeline.report import finish_job
-
-    params = inspect.signature(finish_job).parameters
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return options
-    return {k: v for k, v in options.items() if k in params}
-
-
 def run_recipe(tier: Tier, cfg) -> dict:
     """Runs one recipe: validate ``cfg``, plan the tier's tasks, run their jobs, write their reports.
 
@@ -206,12 +186,12 @@ def run_recipe(tier: Tier, cfg) -> dict:
     if not where.main:
         return {}
     versions = library_versions() if plan.versions else None
-    options = _report_options(size=_size(), recipe=f"python {tier.recipe}", switches=dict(plan.switches))
     results = {}
     for (run, store, task, task_cfg, _), out in zip(jobs, outputs):
         controls = load_control_results(Path(plain["out_root"]), plan.variant) if plan.controls else None
         res, report = finish_job(run.out_dir, out, cfg=task_cfg, variant=plan.variant, store=store, lanes=lanes,
-                                 start=start, task=run.label, versions=versions, controls=controls, **options)
+                                 start=start, task=run.label, versions=versions, controls=controls,
+                                 recipe=f"python {tier.recipe}", switches=dict(plan.switches), settings=task.settings)
         if run.finish is not None:
             run.finish(res, report, task, task_cfg)
         results[run.name] = res

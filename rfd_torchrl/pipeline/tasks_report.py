@@ -33,21 +33,25 @@ def write_tasks_report(results: Mapping[str, Results], out_dir: str | os.PathLik
 
     Example:
         >>> import tempfile
-        >>> p = write_tasks_report({"Lift": Results.empty()}, tempfile.mkdtemp())
-        >>> "[Lift](Lift/report.md)" in p.read_text()
-        True
+        >>> p = write_tasks_report({"Lift": Results.empty(size="smoke")}, tempfile.mkdtemp())
+        >>> "[Lift](Lift/report.md)" in p.read_text(), p.read_text().splitlines()[0].endswith("(not evidence for the paper)")
+        (True, True)
     """
     if not results:
         raise ValueError("no task results to report")
     out = Path(out_dir)
     first = next(iter(results.values()))
-    lines = ["# Real-time execution on RoboMimic tasks (robosuite): the tasks side by side", ""]
+    title = "# Real-time execution on RoboMimic tasks (robosuite): the tasks side by side"
+    if not first.evidence:
+        title += f", size={first.size} (not evidence for the paper)"
+    lines = [title, ""]
     if wall_seconds is not None:
         lines.append(f"- elapsed: {wall_seconds / 60:.1f} min")
     if first.versions:
         lines.append("- versions: " + ", ".join(f"{k} {v}" for k, v in first.versions.items()
                                                 if v is not None and k != "platform"))
-    lines += [f"- variant: **{first.variant}**; chunk: H = {first.chunk.H}, s = {first.chunk.s}", "",
+    lines += [f"- variant: **{first.variant}**; size: **{first.size}**; chunk: H = {first.chunk.H}, "
+              f"s = {first.chunk.s}", "",
               "Success rate (95% Wilson interval) at each task's largest delay; every method of a task runs on "
               "the same episodes (paired comparisons in the task's report).", ""]
     rows = []

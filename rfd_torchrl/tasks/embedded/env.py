@@ -1,7 +1,7 @@
 """The embedded benchmark env: a batched 2-D point robot with goals, hazards and a rate-limited controller.
 
 :class:`EmbeddedEnv` is the default environment of the main job and of the tests
-(issue 3, part 3; design and rationale in ``docs/embedded_env.md``). It is pure torch,
+(design and rationale in ``docs/embedded_env.md``). It is pure torch,
 batch-locked with ``batch_size [N]``, and has the two properties under which the
 paper's analysis says asynchronous execution fails, each switchable off:
 

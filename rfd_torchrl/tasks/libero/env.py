@@ -1,7 +1,7 @@
 """LIBERO task suites as one batched TorchRL env, built from TorchRL's own ``LiberoEnv``.
 
-The closed-loop protocol of method.md ("Metrics"): initial states shared across methods,
-delays and the synchronous reference.
+The closed-loop protocol of the paper's real-time evaluation (Sec. 5.2; ``docs/method.md``,
+"Metrics"): initial states shared across methods, delays and the synchronous reference.
 
 :func:`libero_env` returns an env of ``batch_size [N]`` whose env ``i`` (global index
 ``g = first_index + i``) is one :class:`LiberoTaskEnv`, a thin subclass of
@@ -55,6 +55,7 @@ from torchrl.envs import EnvBase, LiberoEnv
 from rfd_torchrl import keys
 from rfd_torchrl.tasks._sim import quiet
 from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.optional import missing_stack, optional_stack
 
 __all__ = ["LIBERO_SUITES", "LIBERO_FEATURES", "WRIST_CAMERA", "check_libero_tasks", "libero_instruction",
            "libero_schedule", "libero_env", "suites_env", "libero_state", "quat2axisangle", "libero_still_action",
@@ -128,7 +129,7 @@ def prepare_libero() -> str:
     global _prepared
     spec = importlib.util.find_spec("libero")
     if spec is None or not spec.submodule_search_locations:
-        raise ImportError("LIBERO (the rpent-libero distribution) is not installed: run `make setup`")
+        raise missing_stack("libero", "a LIBERO env")
     root = os.path.join(list(spec.submodule_search_locations)[0], "libero")
     config_dir = os.environ.get("LIBERO_CONFIG_PATH")
     own = config_dir is None
@@ -142,7 +143,7 @@ def prepare_libero() -> str:
     if not os.path.isdir(os.path.join(root, "assets")):
         raise RuntimeError(f"LIBERO's assets are missing at {os.path.join(root, 'assets')!r}: run "
                            "`python requirements/libero_assets.py` (part of `make setup`)")
-    with quiet(stderr=True):
+    with quiet(stderr=True), optional_stack("libero", "a LIBERO env"):
         from libero.libero.envs.robots.on_the_ground_panda import OnTheGroundPanda
     if OnTheGroundPanda.default_base.fget(None) is None:
         OnTheGroundPanda.default_base = property(lambda self: "NullMount", doc="mended by rfd_torchrl (robosuite 1.5)")

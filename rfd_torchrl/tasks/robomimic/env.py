@@ -21,7 +21,9 @@ robosuite's gymnasium wrapper (both pass ``check_env_specs``): the direct env st
 simulators without a vectorised-gym layer, reseeds robosuite's placement RNG per episode,
 reads success and applies events between steps.
 
-Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``../shared/docs/stack.md``).
+Versions: robosuite 1.5.2 needs MuJoCo 3.9.0 exactly (``requirements/robosuite.txt``). robosuite
+and MuJoCo are imported when an env is built; without them that raises an ``ImportError``
+naming the install step (:mod:`rfd_torchrl.utils.optional`).
 """
 from __future__ import annotations
 
@@ -37,6 +39,8 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from rfd_torchrl.tasks._sim import quiet
+from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.optional import optional_stack
 from rfd_torchrl.tasks.robomimic.control import absolute_to_robosuite, action_bounds, check_control, controller_config
 
 __all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
@@ -127,7 +131,8 @@ def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon:
     if task not in TASKS:
         raise ValueError(f"unknown RoboMimic task {task!r}; expected one of {sorted(TASKS)}")
     spec = TASKS[task]
-    import robosuite
+    with optional_stack("robomimic", f"the robosuite env {task!r}"):
+        import robosuite
 
     options = dict(robots=list(spec.robots) if len(spec.robots) > 1 else spec.robots[0], has_renderer=False,
                    has_offscreen_renderer=bool(cameras), use_camera_obs=bool(cameras), use_object_obs=True,
@@ -234,15 +239,13 @@ class RobosuiteEnv(EnvBase):
                  terminate_on_success: bool = True, events=None, miss_fails: bool = False, miss_width: float = 0.01,
                  control: str = "delta", control_freq: int = 20, seed: int = 0, first_index: int = 0, device=None,
                  **robosuite_kwargs):
-        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        check_int("num_envs", num_envs, 1)
         if task not in TASKS:
             raise ValueError(f"unknown RoboMimic task {task!r}; expected one of {sorted(TASKS)}")
         super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
         self.task, self.spec = task, TASKS[task]
         self.num_envs = int(num_envs)
-        if isinstance(first_index, bool) or int(first_index) != first_index or first_index < 0:
-            raise ValueError(f"first_index must be an integer >= 0, got {first_index!r}")
+        self.first_index = check_int("first_index", first_index, 0)
         self.first_index = int(first_index)
         self.horizon = int(horizon or self.spec.horizon)
         self.terminate_on_success = bool(terminate_on_success)
