@@ -42,7 +42,7 @@ EPISODE, STEP = keys.EPISODE, keys.STEP
 
 
 def _prefix_from_window(actions: Tensor, d: Tensor, d_max: int) -> Tensor:
-    """``P[i] = window[1 + min(i, d - 1)]``, ``i < d_max``, from window actions ``[B, >= H + 1, A]`` (column 0 at d = 0)."""
+    """``P[i] = window[1 + min(i, d - 1)]``, ``i < d_max`` (column 0 at d = 0), from actions ``[B, >= H + 1, A]``."""
     columns = 1 + torch.minimum(torch.arange(d_max, device=d.device), (d - 1)[:, None])
     return torch.gather(actions, 1, columns[..., None].expand(-1, -1, actions.shape[-1]))
 
@@ -78,9 +78,9 @@ class HandoffWindowTransform(Transform):
     and needs a window of ``T >= H`` steps of every entry, while a handoff batch needs one
     chunk per example at a random start; the window above holds exactly those ``H``
     clamped indices, with the same convention (repeat the last in-episode action, flag
-    it in the padding mask). Chunking gathered ``H``-step windows with it gave 0.08-0.18x
-    the batches/s of :class:`HandoffSampler` for the chunk alone (7-d observations;
-    ``benchmarks/bench_handoff.py``); ``tests/test_handoff_data.py`` checks that the library's chunks agree with it.
+    it in the padding mask); ``benchmarks/bench_handoff.py`` times chunking gathered
+    windows with it, and ``tests/test_handoff_data.py`` checks that the library's chunks
+    agree with it.
 
     Keyword Args:
         horizon: ``H``. d_max: width of :data:`~rfd_torchrl.keys.PREFIX`.
@@ -185,11 +185,8 @@ class HandoffSampler:
     ``*obs`` is the shape of the stored observation (a sub-tensordict works too). The
     sampler gathers only these entries from the stored tensors (two observation rows and
     ``H + 1`` action rows per example; memmap pages are read on demand). It was the
-    library's default route until :func:`~rfd_torchrl.data.make_training_buffer`:
-    ``python benchmarks/bench_handoff.py`` measured the replay-buffer route (:func:`make_handoff_buffer`, same batches) at
-    0.69-1.06x its batches/s with the main job's 7-d observations (RAM and memmap, 1 and
-    2 threads) and at 0.03x with ``3 x 64 x 64`` camera images, since a replay buffer's
-    storage gathers every stored entry over the whole ``H + 2`` window.
+    library's default route until :func:`~rfd_torchrl.data.make_training_buffer`
+    (measurements: ``python benchmarks/bench_handoff.py``).
 
     Args:
         demos: the demonstration set.
@@ -371,7 +368,7 @@ class HandoffSampler:
 
 
 class BaseBatchSampler:
-    """Base-policy batches ``(o_t, B_D = a_{t:t+H}, action_is_pad)`` at the root keys (the base policy's training pairs).
+    """Base-policy batches ``(o_t, B_D = a_{t:t+H}, action_is_pad)`` at the root keys (base policy).
 
     ``(e, t)`` is uniform over every stored step (the ``d = 0`` law of
     :class:`HandoffIndexSampler`); the chunk starts at ``o_t``'s own time, so

@@ -164,3 +164,13 @@ def test_the_recorder_refuses_what_it_cannot_record():
 
     with pytest.raises(NotImplementedError, match="NoEvents cannot tell events apart"):
         LateReactionRecorder(NoEvents(), max_lag=3)(TensorDict({}, batch_size=[3]))
+
+
+def test_a_robosuite_demonstrator_without_an_object_pose_is_refused():
+    from types import SimpleNamespace
+
+    from rfd_torchrl.tasks.robomimic.demonstrators import LiftDemonstrator, RobosuiteDemonstrator
+
+    with pytest.raises(ValueError, match="SimpleNamespace does not say where its object's pose is"):
+        RobosuiteDemonstrator.check_late_reactions(SimpleNamespace(object_pose=None))
+    LiftDemonstrator.check_late_reactions(SimpleNamespace(object_pose=LiftDemonstrator.object_pose))

@@ -65,7 +65,8 @@ def test_a_smoke_report_says_smoke_in_its_title_and_judges_no_claim(example):
         if default[cid].verdict == NOT_MEASURED:
             assert c.verdict == NOT_MEASURED
         else:  # the note keeps what the numbers say, the measurement is unchanged
-            assert c.verdict == NOT_EVIDENCE and c.note.startswith(f"size=smoke: the numbers say {default[cid].verdict!r}")
+            assert c.verdict == NOT_EVIDENCE
+            assert c.note.startswith(f"size=smoke: the numbers say {default[cid].verdict!r}")
             assert c.measured == default[cid].measured
     text = _report(smoke, arrays)
     assert text.splitlines()[0] == ("# Real-time execution report: RFD + Propose-Resolve on embedded, size=smoke "
@@ -204,7 +205,9 @@ def test_assemble_results_records_the_tasks_switches_or_none(tmp_path):
     common = dict(variant="default", store=store, demos=demos, alignment={}, closed_loop=loop, latency=None,
                   wall_seconds=1.0, peak_memory_mb=1.0, versions={})
     cfg = {"seed": 0, "chunk": {"H": 10, "s": 4}}
-    res, _ = assemble_results(cfg=cfg, **common, size="smoke", benchmark="libero", settings={"suites": ["g"]})
-    assert (res.env, res.size, res.benchmark, res.settings) == ({}, "smoke", "libero", {"suites": ["g"]})
+    res, _ = assemble_results(cfg=cfg, **common, size="smoke", benchmark="libero",
+                              settings={"suites": ("g",), "root": Path("/data")})
+    assert (res.env, res.size, res.benchmark) == ({}, "smoke", "libero")
+    assert res.settings == {"suites": ["g"], "root": "/data"}  # JSON values, as results.json holds them
     res, _ = assemble_results(cfg={**cfg, "env": {"non_markovian": True, "events": True}}, **common)
     assert res.env == {"non_markovian": True, "events": True} and res.size == "default" and res.benchmark is None

@@ -59,6 +59,7 @@ def demonstration_states(demos: Demonstrations, *, delay: int, horizon: int, num
     chunk ``B_D = a_{t-d : t-d+H}`` (:data:`keys.DEMO_CHUNK`), whose first ``d`` actions
     are ``P``: the plan the demonstrator was executing; it is valid
     (:data:`keys.PREV_VALID`) where it is not padding (:data:`keys.DEMO_IS_PAD`).
+    ``horizon`` is the chunk length ``H`` (``> d``).
 
     Example:
         >>> demos = Demonstrations.from_episodes([TensorDict({"observation": torch.randn(30, 3),
@@ -136,7 +137,8 @@ def rollout_states(
     whose episode goes on after the macro-step (the env's ``done_keys``), until at least
     ``num_states`` are collected (or ``max_handoffs`` macro-steps ran). Returns
     ``num_states`` of them, chosen at random with ``seed``: a tensordict
-    ``[num_states]`` with :data:`HANDOFF_KEYS`. ``num_steps``: the VLA's Euler steps ``N``.
+    ``[num_states]`` with :data:`HANDOFF_KEYS`. ``num_steps``: the VLA's Euler steps ``N``;
+    ``horizon``: the chunk length ``H``; ``s``: the actions executed per chunk.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy

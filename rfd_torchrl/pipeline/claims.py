@@ -50,7 +50,7 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.stats import Interval  # noqa: F401  (doctest namespace)
 from rfd_torchrl.pipeline.quantities import (  # noqa: F401  (re-exported: the claims' vocabulary)
-    RUNS, GainGap, LatencyGap, Measurement, Quantity, Runs, RunShift, StateMean, SuccessGap, SuccessRatio,
+    GainGap, LatencyGap, Measurement, Quantity, Runs, RunShift, StateMean, SuccessGap, SuccessRatio,
     _check_name, config_label, format_measurement,
 )
 from rfd_torchrl.pipeline.schema import BENCHMARKS, VARIANTS, Results

@@ -34,7 +34,12 @@ def _identity(v):
 
 @dataclass(frozen=True)
 class Codec:
-    """How one field is checked/converted (``decode(value, path)``) and written to JSON (``encode``)."""
+    """How one field is checked/converted (``decode(value, path)``) and written to JSON (``encode``).
+
+    Example:
+        >>> SCALAR.decode(np.float32(0.5), "env.p"), NAME.decode("no_events", "variant")
+        (0.5, 'no_events')
+    """
 
     decode: Callable[[Any, str], Any]
     encode: Callable[[Any], Any] = _identity
@@ -164,7 +169,20 @@ def _f(codec: Codec, **default):
 
 
 class Record:
-    """Exact-field records: fields checked and converted at construction, ``to_dict`` / ``from_dict`` for JSON."""
+    """Exact-field records: fields checked and converted at construction, ``to_dict`` / ``from_dict`` for JSON.
+
+    Example:
+        >>> @dataclass(frozen=True)
+        ... class Pair(Record):
+        ...     a: int = _f(INTEGER)
+        ...     b: float = _f(NUMBER, default=0.0)
+        >>> Pair.from_dict({"a": 1}).to_dict()
+        {'a': 1, 'b': 0.0}
+        >>> Pair.from_dict({"a": 1.5})
+        Traceback (most recent call last):
+        ...
+        rfd_torchrl.pipeline.codecs.SchemaError: Pair.a: expected an integer, got 1.5
+    """
 
     def __post_init__(self):
         for f in fields(self):

@@ -2,12 +2,13 @@
 
 :func:`render_markdown` lays out the title (a run at a non-default size says so), the
 header (task, variant and the task's switches, size, the command that reruns it, seed,
-geometry, stage times, memory, the task's own settings), the claims table (:mod:`.claims`), distribution alignment, closed-loop
-success, the component ablation, latency, the control experiments, how to read the
-report and the figures. Numbers are printed as given (x100 for rates, one decimal); the
-only statistic applied here is the paired PR-gain interval of the ablation table, from
-:func:`rfd_torchrl.eval.stats.compare_success`. "not measured" marks what the run did not
-do (a section without data, a control not run).
+geometry, stage times, memory, the task's own settings), the claims table
+(:mod:`.claims`), distribution alignment, closed-loop success, the component ablation,
+latency, the control experiments, how to read the report and the figures. Numbers are
+printed as given (x100 for rates, one decimal); the only statistic applied here is the
+paired PR-gain interval of the ablation table, from
+:func:`rfd_torchrl.eval.stats.compare_success`. "not measured" marks what the run did
+not do (a section without data, a control not run).
 """
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.stats import compare_success
 
-from rfd_torchrl.pipeline.claims import CONSISTENT, NOT_EVIDENCE, NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement
+from rfd_torchrl.pipeline.claims import (
+    CONSISTENT, NOT_EVIDENCE, NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement,
+)
 from rfd_torchrl.pipeline.schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
 __all__ = ["render_markdown", "table", "format_state", "format_record", "title", "flat_settings"]

@@ -28,7 +28,7 @@ _BENCHMARK_OF_TASK = {"libero": "libero", **dict.fromkeys(
 
 
 def run_size(cfg: Mapping[str, Any]) -> str:
-    """The run's size: ``cfg["size"]`` if the config records it, else the ``size`` group hydra composed, else ``"default"``.
+    """The run's size: ``cfg["size"]`` if the config has it, else the ``size`` group hydra composed, else ``"default"``.
 
     Example:
         >>> run_size({"size": "smoke"}), run_size({})

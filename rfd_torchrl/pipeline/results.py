@@ -7,6 +7,7 @@ closed-loop stage's ``per_episode.pt``; the report's statistics are applied late
 """
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 from typing import Mapping
@@ -192,7 +193,7 @@ def assemble_results(
         "size": size,
         "benchmark": benchmark,
         "recipe": recipe,
-        "settings": dict(settings or {}),
+        "settings": json.loads(json.dumps(dict(settings or {}), default=str)),  # JSON values (paths as text)
         "control_commands": dict(control_commands or {}),
     })
     return results, ReportArrays(handoff, note)

@@ -22,14 +22,13 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
 from rfd_torchrl.metrics.support import SUPPORT_METRICS
 
 from rfd_torchrl.pipeline.codecs import (  # noqa: F401  (SchemaError is part of this module's interface)
-    BOOLEAN, INTEGER, NAME, NUMBER, SCALAR, STRING, Codec, SchemaError, _choice, _f, _int_key, _mapping, _optional,
+    INTEGER, NAME, NUMBER, SCALAR, STRING, Codec, SchemaError, _choice, _f, _int_key, _mapping, _optional,
     _plain_mapping, _record, _sequence, _number, _integer, _boolean,
 )
 from rfd_torchrl.pipeline.codecs import Record as _Record

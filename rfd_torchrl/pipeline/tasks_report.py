@@ -34,7 +34,8 @@ def write_tasks_report(results: Mapping[str, Results], out_dir: str | os.PathLik
     Example:
         >>> import tempfile
         >>> p = write_tasks_report({"Lift": Results.empty(size="smoke")}, tempfile.mkdtemp())
-        >>> "[Lift](Lift/report.md)" in p.read_text(), p.read_text().splitlines()[0].endswith("(not evidence for the paper)")
+        >>> text = p.read_text()
+        >>> "[Lift](Lift/report.md)" in text, text.splitlines()[0].endswith("(not evidence for the paper)")
         (True, True)
     """
     if not results:
