@@ -370,7 +370,7 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
 def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver,
                   deps: Sequence[Stage], demos: Stage, *, method: str, ks: Sequence[int], delay: int, s: int,
                   horizon: int, num_steps: int, repeats: int, seed: int, warmup: int = 3) -> Stage:
-    """Mean and p99 latency of one proposal (each ``K``) and of one resolution (paper App. D.4).
+    """Mean and p99 latency of one proposal (each ``K``) and of one resolution (paper App. E.4).
 
     Timed by :func:`~rfd_torchrl.eval.latency.measure_latency` after ``warmup`` calls:
     each call starts from the handoff tensordict of one demonstration state (a copy:
