@@ -332,3 +332,20 @@ def test_unmeasured_seams_survive_the_results_file_and_read_not_measured_in_the_
     assert row.count("not measured") >= 3, row
     sync_row = next(line for line in text.splitlines() if line.startswith("| VLA (sync) | 1 | 0 |"))
     assert "0.050 | 0.300 | 1.0" in sync_row, sync_row
+
+
+# -- the env layer is generic ---------------------------------------------------------------------------------
+def test_the_env_layer_is_generic_and_holds_no_test_helpers():
+    """``rfd_torchrl/envs`` names no tier outside its docstring examples; the test env lives in ``tests/envs.py``."""
+    import importlib.util
+    from pathlib import Path
+
+    import rfd_torchrl.envs
+
+    tiers = re.compile(r"robosuite|libero|embedded", re.IGNORECASE)
+    hits = [f"{path.name}:{i + 1}: {line.strip()}" for path in sorted(Path(rfd_torchrl.envs.__file__).parent.glob("*.py"))
+            for i, line in enumerate(path.read_text().splitlines())
+            if tiers.search(line) and not line.strip().startswith((">>>", "...", "Example"))]
+    assert not hits, "\n".join(hits)
+    assert importlib.util.find_spec("rfd_torchrl.envs.testing") is None
+    assert "IntegratorEnv" not in rfd_torchrl.envs.__all__ and not hasattr(rfd_torchrl.envs, "IntegratorEnv")

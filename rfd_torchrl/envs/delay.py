@@ -133,7 +133,7 @@ class DelayTransform(Transform):
     :meth:`~rfd_torchrl.envs.delay_strategies.DelayStrategy.on_reset` with the mask of the
     envs that reset.
 
-    Example (the embedded tier's 2-D robot, ``A = 2``; the chunk's position ``i`` holds ``(i + 1) / 4``):
+    Example (a 2-D point robot, ``A = 2``; the chunk's position ``i`` holds ``(i + 1) / 4``):
         >>> from torchrl.envs import TransformedEnv
         >>> from rfd_torchrl.tasks.embedded import EmbeddedEnv
         >>> env = TransformedEnv(EmbeddedEnv(num_envs=2, seed=0), DelayTransform(1, s=2, H=4))

@@ -210,13 +210,21 @@ class EmbeddedDemonstrator(ScriptedDemonstrator):
             >>> demo.act(td).shape
             torch.Size([3, 2])
         """
-        state = self.env.privileged_state()
+        return self._act(self.env.privileged_state(), noise, ignore_hazard)
+
+    def _act(self, state: TensorDictBase, noise: bool, ignore_hazard: bool) -> Tensor:
         active = torch.zeros_like(state["hazard_active"]) if ignore_hazard else state["hazard_active"]
         action = self.nominal(state["position"], state["goal"], state["hazard"], active, self.curvature_sign)
         if noise:
             action = action + self._noise(action.shape)
         b = self.env.config.action_bound
         return action.clamp(-b, b)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes the demonstrator's ``"action"`` (:meth:`refresh`, then :meth:`act`, reading the env's state once)."""
+        state = self.env.privileged_state()
+        self._refresh_latent(state["reset_count"])
+        return tensordict.set("action", self._act(state, True, False))
 
     def events(self, tensordict: TensorDictBase | None = None) -> Tensor:
         """``[N, 1]``: a new hazard appeared (active, at other coordinates than at the previous call).

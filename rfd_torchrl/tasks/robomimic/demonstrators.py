@@ -163,6 +163,13 @@ class RobosuiteDemonstrator(ScriptedDemonstrator):
     the demonstrator's action for the observation with the object put back at its pose
     before the event (``object_pose``, set by the subclass), as a plan made before it
     would go on.
+
+    Example:
+        >>> from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
+        >>> env = RobosuiteEnv("Lift", 2, seed=0); td = env.reset()
+        >>> demo = LiftDemonstrator(env); demo.refresh()
+        >>> demo.act(td).shape, demo.events(td).flatten().tolist(), demo.episode_index().flatten().tolist()
+        (torch.Size([2, 7]), [False, False], [1, 1])
     """
 
     in_keys = ["observation", "step_count"]
