@@ -142,3 +142,28 @@ def test_main_job_recipe_under_torchrun(tmp_path):
     assert len(trained) == 5 and all(summaries[k]["world_size"] == 2 for k in trained)
     assert "world_size" not in summaries["demonstrations"]  # rank 0 alone
     assert run.stdout.count("report: ") == 1  # one writer
+
+
+def test_the_reduction_under_data_parallelism_is_a_context_the_trainer_enters():
+    """No module flag: a masked mean changes only inside ``masked_mean_reduction``, which the DDP trainer enters."""
+    import inspect
+
+    from rfd_torchrl.objectives.common import masked_mean, masked_mean_reduction
+    from rfd_torchrl.training.trainer import StepTrainer
+    from rfd_torchrl.utils import distributed
+
+    assert not hasattr(distributed, "_GLOBAL_MEANS") and not hasattr(distributed, "global_masked_means")
+    values, valid = torch.tensor([[1.0, 3.0, 5.0]]), torch.tensor([[True, True, False]])
+    assert float(masked_mean(values, valid)) == 2.0
+    with pytest.raises(RuntimeError, match="boom"):
+        with masked_mean_reduction(lambda count: 4 * count):
+            assert float(masked_mean(values, valid)) == 0.5
+            with masked_mean_reduction(lambda count: count / 2):  # nested: the inner one holds
+                assert float(masked_mean(values, valid)) == 4.0
+            assert float(masked_mean(values, valid)) == 0.5
+            raise RuntimeError("boom")
+    assert float(masked_mean(values, valid)) == 2.0  # restored after an exception
+    with pytest.raises(TypeError, match="reduce_count must be callable.*got 3"):
+        with masked_mean_reduction(3):
+            pass
+    assert "masked_mean_reduction(all_reduce_mean)" in inspect.getsource(StepTrainer.compute_loss)

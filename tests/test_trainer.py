@@ -496,3 +496,23 @@ def test_loss_without_loss_entries_is_refused():
 
 if __name__ == "__main__" and sys.argv[1:2] == ["child"]:
     _child(sys.argv[2])
+
+
+def test_a_loss_generator_is_checkpointed_with_the_trainer(tmp_path):
+    """A loss drawing its noise from its own ``torch.Generator``: the trainer checkpoints it, a resume is bit-identical."""
+    td = TensorDict({"observation": torch.randn(8, 3), ("vla_action", "chunk"): torch.randn(8, 4, 2)}, [8])
+
+    def run(checkpoint_dir=None, stop_after=None):
+        loss = FlowMatchingLoss(_policy(), generator=torch.Generator().manual_seed(4))
+        trainer = make_trainer(loss, lambda step: td, steps=6, config=CFG, progress=False,
+                               checkpoint_dir=checkpoint_dir, checkpoint_every=2, stop_after=stop_after)
+        assert any(g is loss.generator for g in trainer._modules["batch_source"].generators)
+        torch.manual_seed(0)
+        trainer.train()
+        return loss.policy.state_dict()
+
+    reference = run()
+    run(tmp_path, stop_after=3)
+    torch.manual_seed(123)  # the global RNG plays no part in this loss's draws
+    resumed = run(tmp_path)
+    assert all(torch.equal(resumed[k], reference[k]) for k in reference)

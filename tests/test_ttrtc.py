@@ -193,3 +193,17 @@ def test_reads_demonstrated_chunk_of_a_sampled_handoff_batch():
     assert td[keys.DEMO_IS_PAD].any()  # some chunks run past their episode's end
     policy = make_policy()
     torch.testing.assert_close(TTRTCLoss(policy)(td)["loss_ttrtc"], reference_loss(policy, td), rtol=1e-5, atol=1e-6)
+
+
+def test_seeded_generator_draws_noise_time_and_delay_whatever_the_global_seed():
+    policy = make_policy()
+    td = batch().exclude(keys.DELAY)  # the delay is drawn too
+    values = []
+    for global_seed in (0, 1):
+        torch.manual_seed(global_seed)
+        before = torch.get_rng_state()
+        loss = TTRTCLoss(policy, delay_distribution=DelayDistribution.uniform(3),
+                         generator=torch.Generator().manual_seed(5))
+        values.append(loss(td)["loss_ttrtc"].detach())
+        assert torch.equal(torch.get_rng_state(), before)
+    assert torch.equal(values[0], values[1])
