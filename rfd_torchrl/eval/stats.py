@@ -1,4 +1,4 @@
-"""Every interval and test of the evaluation and the report (paper Sec. 5; method.md "Metrics").
+"""Every interval and test of the evaluation and the report (paper Sec. 5; docs/method.md "Metrics").
 
 One configuration:
 

@@ -1,4 +1,4 @@
-"""Real-Time Chunking's guided sampling (Black, Galliker, Levine 2025) as pure functions (method.md, Baselines).
+"""Real-Time Chunking's guided sampling (Black, Galliker, Levine 2025) as pure functions (docs/method.md, Baselines).
 
 RTC samples the base VLA at ``o-`` (uniform flow time) and, at every Euler step, pulls
 the predicted endpoint ``B_hat = z - tau v`` towards the previous plan ``Y``
@@ -37,7 +37,7 @@ RTC_SCHEDULES = ("exp", "linear", "ones", "zeros")
 
 
 def rtc_prefix_weights(d, H: int, s: int, schedule: str = "exp") -> Tensor:
-    """RTC's per-position guidance weights ``w`` ``[*B, H]`` (method.md, Baselines).
+    """RTC's per-position guidance weights ``w`` ``[*B, H]`` (docs/method.md, Baselines).
 
     With ``start = min(d, end)`` and ``end = H - s``:
 

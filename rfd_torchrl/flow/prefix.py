@@ -58,7 +58,7 @@ def segment_at(x: Tensor, start: Tensor, length: int) -> Tensor:
 
     Extra dimensions ``S`` between the batch and the chunk (for example ``K``
     proposals) share their example's start. The executed continuation of a proposal is
-    ``segment_at(chunks, d, s)``, i.e. ``B~[d:d+s]`` (method.md, timeline).
+    ``segment_at(chunks, d, s)``, i.e. ``B~[d:d+s]`` (docs/method.md, timeline).
 
     Example:
         >>> x = torch.arange(6.).view(1, 1, 6, 1)

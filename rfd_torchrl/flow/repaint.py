@@ -1,4 +1,4 @@
-"""PAINT's inversion and repainting (Ho et al. 2026) as a pure function (method.md, Baselines).
+"""PAINT's inversion and repainting (Ho et al. 2026) as a pure function (docs/method.md, Baselines).
 
 PAINT makes a frozen VLA continue a committed prefix without retraining: generate a
 chunk, write the prefix into it, invert the ODE to the noise that would have produced

@@ -2,7 +2,7 @@
 
 Sampling integrates ``dz/dtau = v(z, tau)`` from noise at ``tau = 1`` to data at
 ``tau = 0`` in ``N`` uniform steps, ``z <- z - v(z, tau_k) / N`` with
-``tau_k = 1 - k / N`` (method.md, "Notation and conventions"). Prefix conditioning
+``tau_k = 1 - k / N`` (docs/method.md, "Notation and conventions"). Prefix conditioning
 (TT-RTC's inference, paper Sec. 2) writes the committed actions into positions
 ``0:d`` with flow time ``0`` before every step and once more at the end, so those
 positions equal the prefix bit for bit.
@@ -120,7 +120,7 @@ def euler_invert(velocity_fn: VelocityFn, data: Tensor, num_steps: int) -> Tenso
     """Integrates the flow backwards from ``tau = 0`` (``data``) to ``tau = 1`` (noise).
 
     ``z <- z + v(z, tau_k) / N`` with ``tau_k = k / N``, ``k = 0 .. N-1``: the explicit
-    Euler inversion PAINT uses to recover the noise of a chunk (method.md, PAINT).
+    Euler inversion PAINT uses to recover the noise of a chunk (docs/method.md, PAINT).
 
     Example:
         >>> c = torch.randn(2, 4, 3)

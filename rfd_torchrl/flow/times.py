@@ -2,7 +2,7 @@
 
 Prefix-conditioned networks (TT-RTC, TSS, RFD students) take one flow time per chunk
 position: the ``d`` committed positions carry the clean prefix at ``tau = 0``, the
-rest carry the shared ``tau`` (method.md, "Per-position flow time"). The base policy
+rest carry the shared ``tau`` (docs/method.md, "Per-position flow time"). The base policy
 is the same network called with a uniform time.
 """
 from __future__ import annotations

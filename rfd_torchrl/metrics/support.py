@@ -271,7 +271,7 @@ Normalizer = Union[Callable[[Tensor], Tensor], object]
 
 
 def executed_segments(chunks: Tensor, delay: Union[Tensor, int], s: int, normalizer: Normalizer) -> Tensor:
-    """Policy-normalised executed segments ``normalize(B[d : d + s])`` of chunk sets (method.md, timeline).
+    """Policy-normalised executed segments ``normalize(B[d : d + s])`` of chunk sets (docs/method.md, timeline).
 
     For a method's proposals at delay ``d`` the executed continuation is ``B~[d:d+s]``
     (:func:`rfd_torchrl.flow.segment_at`); for VLA chunks drawn at ``o+`` it is

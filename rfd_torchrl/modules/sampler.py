@@ -2,7 +2,7 @@
 
 ``sample_chunks`` is the one sampler every proposer builds on: it encodes once,
 shares the context across ``K`` samples (:meth:`FlowPolicy.expand_context`), and
-integrates ``N`` Euler steps from ``tau = 1`` to ``0`` (paper Sec. 2; method.md),
+integrates ``N`` Euler steps from ``tau = 1`` to ``0`` (paper Sec. 2; docs/method.md),
 optionally clamping a committed prefix at flow time 0 (TT-RTC's inference).
 """
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 For a demonstrated chunk ``B`` at observation ``o``, noise ``eps`` and a flow time
 ``tau``, the loss regresses the policy's velocity at ``z = tau eps + (1 - tau) B``
-onto ``eps - B`` (method.md, conventions; SmolVLA's objective):
+onto ``eps - B`` (docs/method.md, conventions; SmolVLA's objective):
 
     L = E[ || v(z, tau | o) - (eps - B) ||^2 ]   (mean over valid positions and actions)
 

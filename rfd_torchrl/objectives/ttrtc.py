@@ -1,4 +1,4 @@
-"""TT-RTC (Black, Ren, Equi, Levine 2025): training-time prefix conditioning (method.md, Baselines).
+"""TT-RTC (Black, Ren, Equi, Levine 2025): training-time prefix conditioning (docs/method.md, Baselines).
 
 For a handoff example with observation ``o-``, delay ``d`` and demonstrated chunk
 ``B_D = a_{t-d : t-d+H}`` (:data:`~rfd_torchrl.keys.DEMO_CHUNK`; its first ``d`` actions

@@ -1,4 +1,4 @@
-"""The main job's report (paper Sec. 5, Fig. 3-5; method.md "Metrics" and "headline numbers").
+"""The main job's report (paper Sec. 5, Fig. 3-5; docs/method.md "Metrics" and "headline numbers").
 
 :func:`write_report` orchestrates: it draws the figures (:mod:`.figures`), judges the
 paper's claims (:mod:`.claims`, statistics from :mod:`rfd_torchrl.eval.stats`) and writes

@@ -1,4 +1,4 @@
-"""The typed results of one run of the main job (``results.json``; paper Sec. 5, method.md "Metrics").
+"""The typed results of one run of the main job (``results.json``; paper Sec. 5, docs/method.md "Metrics").
 
 :class:`Results` holds what the stages measured: alignment statistics per
 ``(split, d, method, metric)`` with the per-state values behind them
@@ -230,7 +230,7 @@ class ClosedLoopRecord(_Record):
 
 @dataclass(frozen=True)
 class Timing(_Record):
-    """Mean and p99 latency (ms) of ``repeats`` timed calls after ``warmup`` untimed ones (method.md "Latency").
+    """Mean and p99 latency (ms) of ``repeats`` timed calls after ``warmup`` untimed ones (docs/method.md "Latency").
 
     The latency stage's :class:`~rfd_torchrl.eval.latency.LatencyStats`.
 
@@ -247,7 +247,7 @@ class Timing(_Record):
 
 @dataclass(frozen=True)
 class Latency(_Record):
-    """The latency stage: one proposal per ``K`` and one resolution, on ``device`` for ``method`` (method.md "Latency").
+    """The latency stage: one proposal per ``K`` and one resolution, on ``device`` for ``method`` (docs/method.md "Latency").
 
     Example:
         >>> t = {"repeats": 30, "warmup": 3}
@@ -281,7 +281,7 @@ class DemoSummary(_Record):
 
 @dataclass(frozen=True)
 class Chunk(_Record):
-    """Chunk geometry: chunk length ``H`` and execution horizon ``s`` (method.md, timeline).
+    """Chunk geometry: chunk length ``H`` and execution horizon ``s`` (docs/method.md, timeline).
 
     Example:
         >>> Chunk(H=50, s=10).to_dict()

@@ -4,7 +4,7 @@ A proposer is a :class:`~tensordict.nn.TensorDictModuleBase` that, at one handof
 reads what is available when inference starts -- ``o-``, the committed prefix ``P``,
 the delay ``d`` and (RTC) the previous plan ``Y`` with its validity -- and writes ``K``
 proposed chunks ``[*B, K, H, A]`` in physical units to
-:data:`~rfd_torchrl.keys.PROPOSALS` (method.md, "Execution timeline" and "Baselines").
+:data:`~rfd_torchrl.keys.PROPOSALS` (docs/method.md, "Execution timeline" and "Baselines").
 It encodes the observation once and integrates the ``K`` samples as one batch (shared
 context, paper Sec. 4.2), so the closed-loop evaluation, the resolver and the metrics
 consume every method alike. No asynchronous proposer lists

@@ -17,7 +17,7 @@ __all__ = ["TTRTCProposer", "RFDProposer"]
 
 
 class TTRTCProposer(Proposer):
-    """TT-RTC inference: prefix-clamped sampling of a prefix-conditioned network (method.md, Baselines).
+    """TT-RTC inference: prefix-clamped sampling of a prefix-conditioned network (docs/method.md, Baselines).
 
     Before every Euler step positions ``i < d`` are set to ``P`` with flow time
     ``tau_i = 0``, the rest carry the shared ``tau``:

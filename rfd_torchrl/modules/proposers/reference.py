@@ -1,7 +1,7 @@
 """The two references that ignore the prefix: the synchronous VLA and naive asynchronous execution.
 
 Both sample the base VLA with :func:`~rfd_torchrl.modules.sampler.sample_chunks`; they
-differ only in the observation they read (method.md, "Execution timeline" and
+differ only in the observation they read (docs/method.md, "Execution timeline" and
 "Baselines"): ``o+`` for the synchronous reference (the robot waits, equivalent to
 ``d = 0``), ``o-`` for naive asynchronous execution (the lower bound).
 """
@@ -15,7 +15,7 @@ __all__ = ["SynchronousProposer", "NaiveAsyncProposer"]
 
 
 class SynchronousProposer(Proposer):
-    """The synchronous reference: ``K`` chunks from ``pi_VLA(. | o+)`` (method.md, timeline).
+    """The synchronous reference: ``K`` chunks from ``pi_VLA(. | o+)`` (docs/method.md, timeline).
 
     The robot waits for inference, so this is the only module that reads ``o+``
     (default key :data:`~rfd_torchrl.keys.OBS_PLUS`); it ignores ``P`` and ``d``
@@ -39,7 +39,7 @@ class SynchronousProposer(Proposer):
 
 
 class NaiveAsyncProposer(Proposer):
-    """Naive asynchronous execution: ``B~ ~ pi_VLA(. | o-)``, ignoring ``P`` (method.md, Baselines).
+    """Naive asynchronous execution: ``B~ ~ pi_VLA(. | o-)``, ignoring ``P`` (docs/method.md, Baselines).
 
     Reads only ``o-``; the lower bound among the asynchronous methods.
 

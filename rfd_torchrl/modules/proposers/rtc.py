@@ -2,7 +2,7 @@
 
 The sampler itself is pure and lives in :mod:`rfd_torchrl.flow.guidance`
 (:func:`~rfd_torchrl.flow.rtc_sample`); this module holds its settings and the thin
-proposer that feeds it the handoff's ``Y``, weights and validity (method.md, Baselines).
+proposer that feeds it the handoff's ``Y``, weights and validity (docs/method.md, Baselines).
 """
 from __future__ import annotations
 
