@@ -1,4 +1,4 @@
-"""RFD's costs, measured side by side in one run (issue 5).
+"""RFD's costs, measured side by side in one run.
 
     python benchmarks/bench_rfd.py [--repeats 30] [--threads 2]
 

@@ -1,6 +1,6 @@
 """What limits RFD's relative precision? Training steps, teacher-bank size, and the metric's own ceiling.
 
-    python benchmarks/rfd_precision.py env.events=false      # the no-events control (issue 10, part 4)
+    python benchmarks/rfd_precision.py env.events=false      # the no-events control
     python benchmarks/rfd_precision.py                       # the default run
 
 Proposition 2: with ``(o-, P)`` determining ``o+`` (no events), RFD's target equals the

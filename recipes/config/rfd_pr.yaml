@@ -1,5 +1,5 @@
 # The main job: the paper's analysis end to end on the embedded env (tier: rfd_torchrl/tasks/embedded).
-#   python recipes/rfd_pr.py                      # default run (~24 min on this 2-core machine)
+#   python recipes/rfd_pr.py                      # default run (15-20 min on a quiet 2-core machine)
 #   python recipes/rfd_pr.py size=smoke           # reduced sizes for CI (~2 min)
 #   python recipes/rfd_pr.py env.non_markovian=false   # control: Markovian demonstrator
 #   python recipes/rfd_pr.py env.events=false          # control: no handoff-time events

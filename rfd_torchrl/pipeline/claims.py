@@ -11,20 +11,9 @@ which statistic of :mod:`rfd_torchrl.eval.stats` applies to them) and a rule:
   difference and threshold 0 this is "the paired interval excludes 0", the rule of every
   "A beats B" claim.
 
-Quantities (all at the run's largest delay ``d_max``; defined in :mod:`.quantities`):
-
-* :class:`StateMean`: an alignment metric's mean across states (the stage's own
-  interval), or with ``minus`` its paired per-state difference to each rival
-  (:func:`~rfd_torchrl.eval.stats.paired_mean_difference`);
-* :class:`RunShift`: a :class:`StateMean` in one variant's run minus the same in another
-  (independent runs: :func:`~rfd_torchrl.eval.stats.independent_difference`);
-* :class:`SuccessGap`: paired difference of success rates to each rival configuration
-  (Newcombe interval and exact McNemar test, :func:`~rfd_torchrl.eval.stats.compare_success`);
-* :class:`SuccessRatio`: paired ratio of success rates
-  (:func:`~rfd_torchrl.eval.stats.bonett_price_ratio_interval`);
-* :class:`GainGap`: Propose-Resolve's gain for one method minus another's, paired over
-  episodes (:func:`~rfd_torchrl.eval.stats.success_contrast`);
-* :class:`LatencyGap`: mean resolution latency minus a proposal's (point values).
+Quantities (all at the run's largest delay ``d_max``): :class:`StateMean`, :class:`RunShift`,
+:class:`SuccessGap`, :class:`SuccessRatio`, :class:`GainGap` and :class:`LatencyGap`, each
+defined, with the interval it uses, in :mod:`rfd_torchrl.pipeline.quantities`.
 
 Verdict (:func:`evaluate_claims`): ``"not reproduced"`` when a measured comparison fails
 (for an interval rule this can mean "not significant"; the note says so); otherwise

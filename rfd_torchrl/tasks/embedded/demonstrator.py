@@ -50,7 +50,7 @@ class DemonstratorConfig:
         pass_side: ``"goal"``: a hazard is passed on the side of the goal (a smooth
             function of the observation); ``"route"``: on the side the current route
             leans to, which for a hazard placed on the route is decided by its few-degree
-            lateral offset and the heading's noise (``docs/embedded_env.md``, diagnosis).
+            lateral offset and the heading's noise (``docs/embedded_env.md``, "The demonstrator").
 
     Example:
         >>> DemonstratorConfig().speed

@@ -1,7 +1,7 @@
 """How a chunking policy reacts to events: reaction lags, swerves, failure timing, feature probes.
 
-These are the measurements behind ``docs/embedded_env.md`` ("Why the learned VLA
-failed"): they explain a closed-loop success rate by what happens between a hazard's
+These are the measurements behind ``docs/embedded_env.md`` ("The fix: why the learned VLA
+is competent"; the diagnosis itself is in ``docs/results.md``): they explain a closed-loop success rate by what happens between a hazard's
 appearance and the policy's first avoiding command. They work on any env whose
 observation and ``("info", "event" | "failure")`` entries are those of
 :class:`~rfd_torchrl.tasks.embedded.env.EmbeddedEnv` (position at ``obs[..., 0:2]``, hazard
