@@ -45,13 +45,17 @@ def _run(recipe: str, *overrides: str, cwd: Path, timeout: int = 300) -> subproc
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 def test_unknown_keys_on_the_command_line_exit_non_zero_naming_them(recipe, tmp_path):
-    for override, key, section in (("+students.stepz=5", "'stepz'", "'students'"), ("+chunk.M=3", "'M'", "'chunk'")):
-        proc = _run(recipe, "size=smoke", override, f"out_root={tmp_path / 'out'}", cwd=tmp_path, timeout=120)
-        assert proc.returncode != 0, proc.stdout[-2000:]
-        assert f"unknown key {key} in section {section}" in proc.stderr, proc.stderr[-2000:]
-    # without '+', hydra itself refuses the key and names it
-    proc = _run(recipe, "size=smoke", "students.stepz=5", f"out_root={tmp_path / 'out'}", cwd=tmp_path, timeout=120)
-    assert proc.returncode != 0 and "students.stepz" in proc.stderr
+    # One process per recipe (each costs an interpreter start); the other sections' keys are checked in
+    # process by the schema tests below, hydra's own refusal once (it is hydra's behaviour, not a recipe's).
+    override, key, section = {"rfd_pr": ("+chunk.M=3", "'M'", "'chunk'")}.get(
+        recipe, ("+students.stepz=5", "'stepz'", "'students'"))
+    proc = _run(recipe, "size=smoke", override, f"out_root={tmp_path / 'out'}", cwd=tmp_path, timeout=120)
+    assert proc.returncode != 0, proc.stdout[-2000:]
+    assert f"unknown key {key} in section {section}" in proc.stderr, proc.stderr[-2000:]
+    if recipe == "rfd_pr":  # without '+', hydra itself refuses the key and names it
+        proc = _run(recipe, "size=smoke", "students.stepz=5", f"out_root={tmp_path / 'out'}", cwd=tmp_path,
+                    timeout=120)
+        assert proc.returncode != 0 and "students.stepz" in proc.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # nothing else in the working directory
 
 
@@ -65,6 +69,18 @@ def test_every_composed_size_validates(recipe):
         assert cfg["resolver"]["hidden"] and cfg["chunk"]["N"] >= 1
         if size == "default":  # the paper's defaults, stated once in recipes/config/common/
             assert cfg["chunk"]["N"] == 10 and cfg["resolver"]["hidden"] == [754, 512, 256]
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_unknown_keys_in_every_section_are_named_in_process(recipe):
+    """The same validation as at recipe start, for every shared section of every recipe (no interpreter start)."""
+    tier = _tier(recipe)
+    for override, key, section in (("+students.stepz=5", "stepz", "students"), ("+chunk.M=3", "M", "chunk"),
+                                   ("+closed_loop.episodez=3", "episodez", "closed_loop"),
+                                   ("+methods.latencyy=rfd", "latencyy", "methods"), ("+seeed=1", "seeed", "<top level>")):
+        cfg = compose_recipe(RECIPES[recipe], recipe, ["size=smoke", override])
+        with pytest.raises(ConfigError, match=f"unknown key '{key}' in section '{section}'"):
+            validated(tier, cfg)
 
 
 def test_a_misspelt_key_in_a_size_file_names_it_and_its_section(tmp_path):
