@@ -28,6 +28,7 @@ from torch import Tensor
 from rfd_torchrl.flow.path import predicted_endpoint
 from rfd_torchrl.flow.solver import VelocityFn, time_grid
 from rfd_torchrl.flow.times import as_delay
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["RTC_SCHEDULES", "rtc_prefix_weights", "rtc_guidance_weight", "rtc_guided_velocity", "rtc_sample"]
 
@@ -61,9 +62,8 @@ def rtc_prefix_weights(d, H: int, s: int, schedule: str = "exp") -> Tensor:
     """
     if schedule not in RTC_SCHEDULES:
         raise ValueError(f"unknown RTC prefix-weight schedule {schedule!r}; expected one of {list(RTC_SCHEDULES)}")
-    if isinstance(H, bool) or int(H) != H or H < 1:
-        raise ValueError(f"chunk length H must be a positive integer, got {H!r}")
-    if isinstance(s, bool) or int(s) != s or not 1 <= s <= H:
+    check_int("chunk length H", H, 1)
+    if check_int("execution horizon s", s, 1) > H:
         raise ValueError(f"execution horizon s must be an integer in [1, H={H}], got {s!r}")
     dd = as_delay(d, d.shape if isinstance(d, Tensor) else ())
     end = int(H) - int(s)

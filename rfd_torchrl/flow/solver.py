@@ -17,6 +17,8 @@ from typing import Callable
 import torch
 from torch import Tensor
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = ["VelocityFn", "time_grid", "align_prefix", "euler_integrate", "euler_invert"]
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
@@ -29,8 +31,7 @@ def time_grid(num_steps: int) -> list[float]:
         >>> time_grid(4)
         [1.0, 0.75, 0.5, 0.25]
     """
-    if int(num_steps) != num_steps or num_steps < 1:
-        raise ValueError(f"num_steps must be a positive integer, got {num_steps!r}")
+    check_int("num_steps", num_steps, 1)
     return [1.0 - k / num_steps for k in range(int(num_steps))]
 
 

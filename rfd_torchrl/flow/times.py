@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = [
     "TimeSampler",
     "BetaTime",
@@ -168,8 +170,7 @@ def as_delay(d: int | Tensor, batch_shape: torch.Size | tuple[int, ...], device=
         if d.is_floating_point():
             raise TypeError(f"delay must be an integer tensor, got dtype {d.dtype}")
         return d.to(device=device, dtype=torch.long).expand(tuple(batch_shape))
-    if int(d) != d or d < 0:
-        raise ValueError(f"delay d must be a non-negative integer, got {d!r}")
+    check_int("delay d", d, 0)
     return torch.full(tuple(batch_shape), int(d), dtype=torch.long, device=device)
 
 

@@ -19,6 +19,8 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor, nn
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = ["FlowPolicy", "expand_context"]
 
 
@@ -34,8 +36,7 @@ def expand_context(context: TensorDictBase, num_samples: int) -> TensorDictBase:
         >>> expand_context(ctx, 5)["embedding"].shape
         torch.Size([2, 5, 8])
     """
-    if int(num_samples) != num_samples or num_samples < 1:
-        raise ValueError(f"num_samples (K) must be a positive integer, got {num_samples!r}")
+    check_int("num_samples (K)", num_samples, 1)
     return context.unsqueeze(-1).expand(*context.batch_size, int(num_samples))
 
 
@@ -70,10 +71,8 @@ class FlowPolicy(nn.Module, abc.ABC):
 
     def __init__(self, *, horizon: int, action_dim: int):
         super().__init__()
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon H must be a positive integer, got {horizon!r}")
-        if int(action_dim) != action_dim or action_dim < 1:
-            raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}")
+        check_int("horizon H", horizon, 1)
+        check_int("action_dim", action_dim, 1)
         self.horizon = int(horizon)
         self.action_dim = int(action_dim)
         self.register_buffer("action_loc", torch.zeros(self.action_dim))

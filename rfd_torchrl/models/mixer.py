@@ -15,6 +15,7 @@ from torch import Tensor, nn
 
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.models.layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["MixerBlock", "MixerFlowPolicy"]
 
@@ -108,9 +109,8 @@ class MixerFlowPolicy(FlowPolicy):
     ):
         super().__init__(horizon=horizon, action_dim=action_dim)
         for name, value in dict(obs_dim=obs_dim, width=width, depth=depth, time_dim=time_dim).items():
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if int(patch) != patch or patch < 1 or self.horizon % patch:
+            check_int(name, value, 1)
+        if check_int("patch", patch, 1) and self.horizon % patch:
             raise ValueError(f"patch must be a positive divisor of horizon H={self.horizon}, got {patch!r}")
         if time_conditioning not in ("input", "token_adaln"):
             raise ValueError(f"time_conditioning must be 'input' or 'token_adaln', got {time_conditioning!r}")

@@ -25,6 +25,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.flow import segment_at
 from rfd_torchrl.modules.keyed import KeyedModule
 from rfd_torchrl.modules.resolver import Resolver, gaussian_log_density
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["ActorKeys", "ProposeResolveActor", "TakeProposal", "select_proposals"]
 
@@ -122,8 +123,7 @@ class ProposeResolveActor(KeyedModule):
         tensor_keys: ActorKeys | None = None,
     ):
         super().__init__()
-        if isinstance(s, bool) or int(s) != s or s < 1:
-            raise ValueError(f"execution horizon s must be a positive integer, got {s!r}")
+        s = check_int("execution horizon s", s, 1)
         if resolver is not None and resolver.s != s:
             raise ValueError(f"resolver predicts segments of {resolver.s} actions, but s={s}")
         self.proposer = proposer
@@ -187,8 +187,7 @@ class TakeProposal(KeyedModule):
 
     def __init__(self, index: int = 0, *, tensor_keys: ActorKeys | None = None):
         super().__init__()
-        if isinstance(index, bool) or int(index) != index or index < 0:
-            raise ValueError(f"index must be a non-negative integer, got {index!r}")
+        check_int("index", index, 0)
         self.index = int(index)
         self._init_keys(tensor_keys)
 

@@ -22,6 +22,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.models.layers import ObservationEncoder
 from rfd_torchrl.modules.keyed import KeyedModule
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["GaussianHead", "Resolver", "ResolverKeys", "gaussian_log_density", "standardized_distance"]
 
@@ -78,8 +79,7 @@ class GaussianHead(nn.Module):
     ):
         super().__init__()
         for name, value in dict(feature_dim=feature_dim, s=s, action_dim=action_dim).items():
-            if int(value) != value or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            check_int(name, value, 1)
         if min_log_scale >= max_log_scale:
             raise ValueError(f"need min_log_scale < max_log_scale, got {min_log_scale} >= {max_log_scale}")
         self.s, self.action_dim = int(s), int(action_dim)
@@ -160,7 +160,7 @@ class Resolver(KeyedModule):
         super().__init__()
         if not isinstance(vla, FlowPolicy):
             raise TypeError(f"vla must implement rfd_torchrl.models.FlowPolicy, got {type(vla).__name__}")
-        if isinstance(s, bool) or int(s) != s or not 1 <= s <= vla.horizon:
+        if check_int("execution horizon s", s, 1) > vla.horizon:
             raise ValueError(f"execution horizon s must be an integer in [1, H={vla.horizon}], got {s!r}")
         # Kept out of the module tree: the VLA is frozen and owned elsewhere.
         object.__setattr__(self, "_vla", vla)

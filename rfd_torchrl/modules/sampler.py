@@ -18,6 +18,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.flow import euler_integrate, time_grid
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.keyed import KeyedModule
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["sample_chunks", "ChunkSampler", "ChunkSamplerKeys"]
 
@@ -106,8 +107,8 @@ class ChunkSampler(KeyedModule):
         if not isinstance(policy, FlowPolicy):
             raise TypeError(f"policy must implement rfd_torchrl.models.FlowPolicy, got {type(policy).__name__}")
         time_grid(num_steps)
-        if num_samples is not None and (int(num_samples) != num_samples or num_samples < 1):
-            raise ValueError(f"num_samples (K) must be a positive integer or None, got {num_samples!r}")
+        if num_samples is not None:
+            check_int("num_samples (K)", num_samples, 1)
         self.policy = policy
         self.num_steps = int(num_steps)
         self.num_samples = None if num_samples is None else int(num_samples)

@@ -40,6 +40,8 @@ from typing import Any, Callable, Sequence
 
 import torch
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = ["StageLanes", "StageFuture"]
 
 _PENDING, _RUNNING, _DONE = "pending", "running", "done"
@@ -121,8 +123,9 @@ class StageLanes:
 
     def __init__(self, workers: int = 1, *, store=None, log_dir: str | Path | None = None,
                  log: Callable[[str], None] = print, poll: float = 0.1):
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+        if not isinstance(workers, int):
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        check_int("workers", workers, 1)
         if workers > 1 and not hasattr(os, "fork"):
             raise ValueError(f"workers={workers} needs os.fork (POSIX); use workers=1 on this platform")
         if workers > 1 and log_dir is None:

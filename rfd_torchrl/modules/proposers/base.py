@@ -29,6 +29,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.flow import align_prefix, as_delay, prefix_mask, time_grid
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules.keyed import KeyedModule
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["ProposerKeys", "Conditioning", "Proposer", "positive_int"]
 
@@ -95,8 +96,7 @@ def positive_int(name: str, value) -> int:
         >>> positive_int("K", 4)
         4
     """
-    if isinstance(value, bool) or int(value) != value or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    check_int(name, value, 1)
     return int(value)
 
 

@@ -13,6 +13,7 @@ from torch import Tensor
 
 from rfd_torchrl.flow import RTC_SCHEDULES, rtc_prefix_weights, rtc_sample
 from rfd_torchrl.modules.proposers.base import Proposer
+from rfd_torchrl.utils.checks import check_int
 
 __all__ = ["RTCConfig", "RTCProposer"]
 
@@ -39,8 +40,7 @@ class RTCConfig:
 
     def __post_init__(self):
         s = self.s
-        if isinstance(s, bool) or int(s) != s or s < 1:
-            raise ValueError(f"execution horizon s must be a positive integer, got {s!r}")
+        check_int("execution horizon s", s, 1)
         if self.schedule not in RTC_SCHEDULES:
             raise ValueError(f"unknown RTC prefix-weight schedule {self.schedule!r}; expected one of {list(RTC_SCHEDULES)}")
         if not self.max_guidance_weight > 0:

@@ -38,6 +38,8 @@ from torch import Tensor, nn
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from rfd_torchrl.utils.checks import check_int
+
 __all__ = ["EmbeddedEnvConfig", "EmbeddedEnv", "RelativeFeatures", "controller_step", "integrate_position", "OBS_DIM"]
 
 #: Observation width: position (2), goal (2), hazard centre (2), hazard flag (1).
@@ -113,8 +115,9 @@ class EmbeddedEnvConfig:
                 raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
         for name in ("max_steps", "num_events"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "max_steps" else 0):
+            if not isinstance(v, int):
                 raise ValueError(f"{name} must be an integer >= {1 if name == 'max_steps' else 0}, got {v!r}")
+            check_int(name, v, 1 if name == "max_steps" else 0)
         for name in ("dt", "action_bound", "rate_limit", "arena", "spawn", "goal_box", "goal_radius",
                      "hazard_radius"):
             v = getattr(self, name)
@@ -289,10 +292,8 @@ class EmbeddedEnv(EnvBase):
         config = EmbeddedEnvConfig() if config is None else config
         if not isinstance(config, EmbeddedEnvConfig):
             raise TypeError(f"config must be an EmbeddedEnvConfig, got {type(config).__name__}")
-        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
-        if isinstance(first_index, bool) or int(first_index) != first_index or first_index < 0:
-            raise ValueError(f"first_index must be an integer >= 0, got {first_index!r}")
+        check_int("num_envs", num_envs, 1)
+        check_int("first_index", first_index, 0)
         super().__init__(batch_size=torch.Size([int(num_envs)]), device=device)
         self.config = config
         self.first_index = int(first_index)
@@ -329,8 +330,7 @@ class EmbeddedEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
             seed = int(torch.randint(0, 2**62, (1,)).item())
-        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        check_int("seed", seed, 0)
         self._seed = int(seed)
         self._episode.fill_(-1)  # the next reset starts episode 0 of every env
 
