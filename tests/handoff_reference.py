@@ -168,19 +168,9 @@ class HandoffSampler:
 
     The sampling law is :class:`HandoffIndexSampler`'s (``d ~ delays``, then ``(e, t)``
     uniform over the ``N_d`` valid pairs). Every batch is a
-    :class:`~tensordict.TensorDict` of batch ``[batch_size]`` with
-
-    ==================================  =====================  =============================
-    key                                 shape                  content
-    ==================================  =====================  =============================
-    ``keys.OBS_MINUS``                  ``[B, *obs]``          ``o_{t-d}``
-    ``keys.OBS_PLUS``                   ``[B, *obs]``          ``o_t``
-    ``keys.PREFIX``                     ``[B, d_max, A]``      ``P``, padded (module doc)
-    ``keys.DELAY``                      ``[B]`` long           ``d``
-    ``keys.DEMO_CHUNK``                 ``[B, H, A]``          ``B_D``, padded (module doc)
-    ``keys.DEMO_IS_PAD``                ``[B, H]`` bool        ``t - d + i >= L_e``
-    ``"episode"``, ``"step"``           ``[B]`` long           ``e`` and ``t``
-    ==================================  =====================  =============================
+    :class:`~tensordict.TensorDict` of batch ``[batch_size]`` with the entries of a handoff batch of
+    :func:`~rfd_torchrl.data.make_training_buffer` (the table in
+    :class:`~rfd_torchrl.data.replay.DemoWindowStorage`'s docstring), ``"episode"`` and ``"step"`` included.
 
     ``*obs`` is the shape of the stored observation (a sub-tensordict works too). The
     sampler gathers only these entries from the stored tensors (two observation rows and
