@@ -34,6 +34,16 @@ Two independent runs (a control experiment against the default run):
 * :func:`independent_difference`: ``a - b`` of two independent normal-approximation
   estimates, half-width ``sqrt(h_a^2 + h_b^2)``.
 
+Pooled over a delay grid: closed-loop runs every method at every delay of a grid on the
+same episodes, so one method's outcomes are a ``[D, n]`` array and episode ``i`` is one
+cluster across delays and methods. :func:`pooled_difference`, :func:`pooled_contrast` and
+:func:`pooled_retention` estimate one pre-registered comparison pooled over the grid (the
+mean over strata), with an episode (or stratified) bootstrap interval and a sign-flip
+randomization test over episodes (or, for independent strata, McNemar on the pooled
+discordant pairs); :func:`mcnemar_sample_size` and :func:`sign_flip_power` size the episodes
+per cell from a pilot. They live in :mod:`rfd_torchrl.eval.pooled` (which imports this
+module) and are re-exported here on first access.
+
 No SciPy: binomial tails are exact integer sums, normal quantiles come from
 :class:`statistics.NormalDist`.
 """
@@ -65,7 +75,25 @@ __all__ = [
     "compare_success",
     "paired_bootstrap",
     "success_contrast",
+    # rfd_torchrl.eval.pooled, loaded on first access (see __getattr__)
+    "PooledComparison",
+    "pooled_difference",
+    "pooled_contrast",
+    "pooled_retention",
+    "episode_differences",
+    "mcnemar_sample_size",
+    "sign_flip_power",
 ]
+_POOLED = frozenset(__all__[__all__.index("PooledComparison"):])
+
+
+def __getattr__(name: str):
+    """The pooled comparisons of :mod:`rfd_torchrl.eval.pooled`, imported lazily (that module imports this one)."""
+    if name in _POOLED:
+        from rfd_torchrl.eval import pooled
+
+        return getattr(pooled, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ----------------------------------------------------------------------------- results

@@ -11,7 +11,8 @@ its own sections (:class:`~rfd_torchrl.pipeline.recipe.Tier`).
 
 A schema is a mapping from key to its rule: ``ANY`` (any value), a set of keys (a section
 whose values are free), a nested mapping (a section with its own schema) or
-:class:`EachOf` (a mapping from free names, e.g. task names, to one schema).
+:class:`EachOf` (a mapping from free names, e.g. task names, to one schema) or :class:`Check`
+(a leaf whose value a function checks, e.g. ``closed_loop.preregistered``).
 """
 from __future__ import annotations
 
@@ -19,11 +20,11 @@ import functools
 import inspect
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from rfd_torchrl.utils.checks import check_chunk_geometry
 
-__all__ = ["ConfigError", "ANY", "EachOf", "validate_config", "train_keys", "policy_keys", "job_schema",
+__all__ = ["ConfigError", "ANY", "EachOf", "Check", "validate_config", "train_keys", "policy_keys", "job_schema",
            "check_geometry", "register_common", "share_common", "compose_recipe"]
 
 #: Any value (a leaf of a schema).
@@ -43,6 +44,30 @@ class EachOf:
     """
 
     schema: Any
+
+
+@dataclass(frozen=True)
+class Check:
+    """A leaf whose value ``check(value)`` validates: a ``ValueError`` it raises becomes a :class:`ConfigError`.
+
+    Example:
+        >>> def positive(v):
+        ...     if v <= 0:
+        ...         raise ValueError(f"need a positive number, got {v!r}")
+        >>> validate_config({"loop": {"episodes": -2}}, {"loop": {"episodes": Check(positive)}})
+        Traceback (most recent call last):
+        ...
+        rfd_torchrl.pipeline.config.ConfigError: loop.episodes: need a positive number, got -2
+    """
+
+    check: Callable[[Any], Any]
+
+
+def _preregistered(names) -> None:
+    """``closed_loop.preregistered``: a list of :data:`~.comparisons.PREREGISTERED` names."""
+    from rfd_torchrl.pipeline.comparisons import check_preregistered
+
+    check_preregistered(names)
 
 
 def _known(schema) -> list[str]:
@@ -73,6 +98,12 @@ def validate_config(cfg: Mapping[str, Any], schema: Mapping[str, Any], *, sectio
                               f"(known: {_known(rules)}); check its spelling or remove it")
         rule = rules[key]
         if rule is ANY or value is None:
+            continue
+        if isinstance(rule, Check):
+            try:
+                rule.check(value)
+            except ValueError as err:
+                raise ConfigError(f"{where}: {err}") from None
             continue
         if isinstance(rule, EachOf):
             if not isinstance(value, Mapping):
@@ -132,7 +163,8 @@ def job_schema() -> Mapping[str, Any]:
         "delays": {"train_max", "law"},
         "resolver": train_keys(*RESOLVER_KEYS),
         "alignment": {"delays", "states", "rollout_states", "samples", "k"},
-        "closed_loop": {"delays", "episodes", "K", "pr_every_delay", "ablation_delay"},
+        "closed_loop": {**dict.fromkeys(("delays", "episodes", "K", "pr_every_delay", "ablation_delay"), ANY),
+                        "preregistered": Check(_preregistered)},  # rfd_torchrl/pipeline/comparisons.py
         "methods": {"alignment", "closed_loop", "latency"},
         "latency": {"ks", "repeats", "warmup"},
     }

@@ -62,6 +62,10 @@ def _ks(results: Results) -> tuple[int, ...]:
 def plot_success_vs_delay(results: Results, arrays: ReportArrays | None, path: Path) -> Path | None:
     """Closed-loop success (%) vs delay per method and ``K`` with 95% Wilson intervals (Fig. 5 top).
 
+    Every method's ``K = 1`` row (dashed) and Propose-Resolve row (solid, same colour) is drawn at
+    every delay it was run: a PR row run at several delays (``closed_loop.pr_every_delay``) is a
+    line, one run only at the ablation's delay a single point. Points are offset slightly in ``d``.
+
     Example:
         >>> import tempfile
         >>> print(plot_success_vs_delay(Results.empty(), None, Path(tempfile.mkdtemp()) / "s.png"))  # nothing run
@@ -74,10 +78,12 @@ def plot_success_vs_delay(results: Results, arrays: ReportArrays | None, path: P
     ax = fig.add_subplot()
     delays = list(results.delays)
     width = 0.08 * (max(delays) - min(delays) or 1)
+    slots = len(methods) * len(_ks(results))  # K = 1 and PR of a method side by side, so their intervals show
     for i, m in enumerate(methods):
-        for K in _ks(results):
+        for j, K in enumerate(_ks(results)):
+            slot = i * len(_ks(results)) + j
             pts = [(d, results.record(m, d, K)) for d in delays]
-            pts = [(d + (i - len(methods) / 2) * width / len(methods), r) for d, r in pts if r is not None]
+            pts = [(d + (slot - slots / 2) * width / slots, r) for d, r in pts if r is not None]
             if not pts:
                 continue
             recs = [r for _, r in pts]

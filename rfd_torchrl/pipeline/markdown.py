@@ -3,11 +3,13 @@
 :func:`render_markdown` lays out the title (a run at a non-default size says so), the
 header (task, variant and the task's switches, size, the command that reruns it, seed,
 geometry, stage times, memory, the task's own settings), the claims table
-(:mod:`.claims`), distribution alignment, closed-loop success, the component ablation,
+(:mod:`.claims`), distribution alignment, closed-loop success with the pre-registered
+comparisons pooled over the delay grid (:mod:`.comparisons`), the component ablation,
 latency, the control experiments, how to read the report and the figures. Numbers are
-printed as given (x100 for rates, one decimal); the only statistic applied here is the
+printed as given (x100 for rates, one decimal); the only statistics applied here are the
 paired PR-gain interval of the ablation table, from
-:func:`rfd_torchrl.eval.stats.compare_success`. "not measured" marks what the run did
+:func:`rfd_torchrl.eval.stats.compare_success`, and the pooled comparisons when the caller
+passes none. "not measured" marks what the run did
 not do (a section without data, a control not run).
 """
 from __future__ import annotations
@@ -20,6 +22,7 @@ from rfd_torchrl.eval.stats import compare_success
 from rfd_torchrl.pipeline.claims import (
     CONSISTENT, NOT_EVIDENCE, NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement,
 )
+from rfd_torchrl.pipeline.comparisons import comparisons_markdown, preregistered_comparisons
 from rfd_torchrl.pipeline.schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
 __all__ = ["render_markdown", "table", "format_state", "format_record", "title", "flat_settings"]
@@ -301,9 +304,22 @@ _GUIDE = ("Precision is the fraction of a method's proposals inside the VLA's su
           "pipeline: its claims read 'not evidence at this size'.")
 
 
+def _comparisons(res: Results, entries: Sequence[Mapping] | None) -> list[str]:
+    """The pre-registered comparisons pooled over the delay grid (:mod:`.comparisons`), after the closed-loop tables."""
+    if entries is None:
+        entries = preregistered_comparisons(res)
+    note = "" if res.evidence else (f"size={res.size}: these numbers are no evidence for or against the paper's "
+                                    "claims.")
+    return [comparisons_markdown(entries, size_note=note)]
+
+
 def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls: Mapping[str, Results],
-                    figures: Mapping[str, tuple[str, Path | None]]) -> str:
+                    figures: Mapping[str, tuple[str, Path | None]],
+                    comparisons: Sequence[Mapping] | None = None) -> str:
     """The whole ``report.md`` text; ``figures`` maps file names to ``(title, path or None if not drawn)``.
+
+    ``comparisons`` are the entries of :func:`~.comparisons.preregistered_comparisons` shown right
+    after the closed-loop tables (``None``: computed here from ``results``).
 
     Example:
         >>> from rfd_torchrl.pipeline.claims import evaluate_claims
@@ -315,7 +331,7 @@ def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls
         (True, '# Real-time execution report: RFD + Propose-Resolve on embedded')
     """
     lines = _header(results) + _claims(results, claims) + _paired(claims) + _alignment(results) + _closed_loop(results)
-    lines += _ablation(results)
+    lines += _comparisons(results, comparisons) + _ablation(results)
     lines += _latency(results) + _controls(results, controls) + ["## How to read this report", "", _GUIDE, ""]
     for name, (title, path) in figures.items():
         shown = f"![{title}]({name})" if path is not None else f"- {title} (`{name}`): {NOT_MEASURED} (no data)."

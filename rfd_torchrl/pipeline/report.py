@@ -16,6 +16,7 @@ from typing import Any, Mapping
 from rfd_torchrl.utils.io import atomic_write_json, atomic_write_text
 
 from rfd_torchrl.pipeline.claims import evaluate_claims
+from rfd_torchrl.pipeline.comparisons import preregistered_comparisons
 from rfd_torchrl.pipeline.figures import FIGURES
 from rfd_torchrl.pipeline.markdown import render_markdown
 from rfd_torchrl.pipeline.schema import BENCHMARKS, DEFAULT_SIZE, ReportArrays, Results
@@ -65,13 +66,17 @@ def write_report(results: Results, arrays: ReportArrays | None, out_dir: str | o
     ``success_vs_delay.png`` (Fig. 5 top), ``ablation.png`` (Fig. 5 bottom),
     ``precision_recall_hist.png`` (Fig. 4 left), ``handoff_pca.png`` (Fig. 3); a figure
     whose data is absent is skipped (an older file of that name is removed) and the report
-    says so. Every file goes through a temporary file and a rename; ``report.md`` is last.
+    says so. ``comparisons.json`` holds the pre-registered comparisons pooled over the delay
+    grid (:func:`~.comparisons.preregistered_comparisons`), shown after the closed-loop
+    tables. Every file goes through a temporary file and a rename; ``report.md`` is last.
 
     Example:
         >>> import tempfile
         >>> p = write_report(Results.empty(), None, tempfile.mkdtemp())
         >>> p.name, "## Paper claims vs this run" in p.read_text(), (p.parent / "ablation.png").exists()
         ('report.md', True, False)
+        >>> (p.parent / "comparisons.json").exists()
+        True
     """
     if not isinstance(results, Results):
         raise TypeError(f"results must be a Results (see Results.from_dict), got {type(results).__name__}")
@@ -89,7 +94,10 @@ def write_report(results: Results, arrays: ReportArrays | None, out_dir: str | o
         if spec.filename == "handoff_pca.png" and arrays is not None and arrays.handoff_note:
             title = f"{title} ({arrays.handoff_note})"
         drawn[spec.filename] = (title, path)
-    text = render_markdown(results, evaluate_claims(results, controls), controls=controls, figures=drawn)
+    comparisons = preregistered_comparisons(results)
+    atomic_write_json(out / "comparisons.json", comparisons)
+    text = render_markdown(results, evaluate_claims(results, controls), controls=controls, figures=drawn,
+                           comparisons=comparisons)
     return atomic_write_text(out / "report.md", text)
 
 

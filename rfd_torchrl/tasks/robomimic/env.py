@@ -42,8 +42,9 @@ from rfd_torchrl.tasks._sim import quiet
 from rfd_torchrl.utils.checks import check_int
 from rfd_torchrl.utils.optional import optional_stack
 from rfd_torchrl.tasks.robomimic.control import absolute_to_robosuite, action_bounds, check_control, controller_config
+from rfd_torchrl.tasks.robomimic.fast_control import accelerate, share_compiled_models
 
-__all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "reseed"]
+__all__ = ["TASKS", "TaskSpec", "RobosuiteEnv", "make_robosuite", "one_collection", "release_simulators", "reseed"]
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,47 @@ def one_collection():
         if real is not None:
             binding_utils.gc = real
         gc.collect()
+
+
+#: Closed simulators kept for reuse (``RobosuiteEnv(reuse_simulators=True)``): settings -> (simulators, observation).
+_POOL: dict[tuple, list] = {}
+_POOL_OBSERVATION: dict[tuple, dict] = {}
+
+
+def _take_simulators(key: tuple, n: int, build) -> tuple[list, dict]:
+    """``n`` simulators of the setting ``key`` (pooled ones first, then new), and a reset observation of one.
+
+    Simulators pooled under other settings are freed first, so the pool holds one setting.
+    """
+    others = [k for k in _POOL if k != key]
+    if others:
+        with one_collection():
+            for k in others:
+                for sim in _POOL.pop(k):
+                    sim.close()
+                _POOL_OBSERVATION.pop(k, None)
+    pooled = _POOL.get(key, [])
+    sims, _POOL[key] = pooled[:n], pooled[n:]
+    sims += [build(i) for i in range(len(sims), n)]
+    if key not in _POOL_OBSERVATION:
+        _POOL_OBSERVATION[key] = sims[0].reset()
+    return sims, _POOL_OBSERVATION[key]
+
+
+def release_simulators() -> int:
+    """Frees every simulator of this process's reuse pool (``RobosuiteEnv(reuse_simulators=True)``); returns how many.
+
+    Example:
+        >>> env = RobosuiteEnv("Lift", 2, reuse_simulators=True)
+        >>> env.close(); release_simulators()
+        2
+    """
+    sims = [sim for key in list(_POOL) for sim in _POOL.pop(key)]
+    _POOL_OBSERVATION.clear()
+    with one_collection():
+        for sim in sims:
+            sim.close()
+    return len(sims)
 
 
 def make_robosuite(task: str, *, seed: int = 0, control_freq: int = 20, horizon: int | None = None,
@@ -222,6 +264,18 @@ class RobosuiteEnv(EnvBase):
             the robot's base frame, the rotation in 6D; 10 entries per arm:
             :mod:`~rfd_torchrl.tasks.robomimic.control`).
         seed: seeds the episode seeds (:meth:`episode_seed`).
+        fast_control: swap robosuite's controllers for their exact fast paths after every
+            reset (:mod:`~rfd_torchrl.tasks.robomimic.fast_control`: the same simulation to the
+            bit, about a third less time per control step, and hard resets that copy an earlier
+            compile of the same model instead of recompiling it:
+            :func:`~rfd_torchrl.tasks.robomimic.fast_control.share_compiled_models`); ``False`` runs
+            robosuite's own.
+        reuse_simulators: take the simulators from this process's pool of closed ones built with
+            the same settings, and give them back to it at :meth:`close` instead of freeing them
+            (:func:`release_simulators` frees the pool). Every episode starts with a reseed and a
+            hard reset, which rebuild the model, the robots and the controllers, so an episode is
+            the same on a reused simulator as on a new one (tested); building one costs about
+            0.2 s. The pool keeps the simulators of one setting (another setting frees them).
         first_index: the global index of this batch's first env (a slice of a larger
             batch in another process, :func:`~rfd_torchrl.envs.parallel.sharded_env`).
 
@@ -238,7 +292,7 @@ class RobosuiteEnv(EnvBase):
                  cameras: tuple[str, ...] = (), image_size: int = 84, horizon: int | None = None,
                  terminate_on_success: bool = True, events=None, miss_fails: bool = False, miss_width: float = 0.01,
                  control: str = "delta", control_freq: int = 20, seed: int = 0, first_index: int = 0, device=None,
-                 **robosuite_kwargs):
+                 fast_control: bool = True, reuse_simulators: bool = False, **robosuite_kwargs):
         check_int("num_envs", num_envs, 1)
         if task not in TASKS:
             raise ValueError(f"unknown RoboMimic task {task!r}; expected one of {sorted(TASKS)}")
@@ -252,12 +306,22 @@ class RobosuiteEnv(EnvBase):
         self.cameras, self.image_size = tuple(cameras), int(image_size)
         self.miss_fails, self.miss_width = bool(miss_fails), float(miss_width)
         self.control = check_control(control)
+        self.fast_control = bool(fast_control)
         self.events = None if events is None else [events() for _ in range(int(num_envs))]
-        self.sims = [make_robosuite(task, seed=i, control_freq=control_freq, horizon=self.horizon + 1,
-                                    cameras=self.cameras, image_size=self.image_size, control=control,
-                                    **robosuite_kwargs)
-                     for i in range(self.num_envs)]
-        raw = self.sims[0].reset()
+        self.reuse_simulators = bool(reuse_simulators)
+        self._pool_key = (task, int(control_freq), self.horizon + 1, self.cameras, self.image_size, self.control,
+                          repr(sorted(robosuite_kwargs.items())))
+        build = lambda i: make_robosuite(task, seed=i, control_freq=control_freq, horizon=self.horizon + 1,  # noqa: E731
+                                         cameras=self.cameras, image_size=self.image_size, control=control,
+                                         **robosuite_kwargs)
+        if self.reuse_simulators:
+            self.sims, raw = _take_simulators(self._pool_key, self.num_envs, build)
+        else:
+            self.sims = [build(i) for i in range(self.num_envs)]
+            raw = self.sims[0].reset()
+        if self.fast_control:
+            for sim in self.sims:
+                share_compiled_models(sim)
         self.obs_keys = tuple(obs_keys or self.spec.low_dim_keys)
         missing = [k for k in self.obs_keys if k not in raw]
         if missing:
@@ -347,6 +411,8 @@ class RobosuiteEnv(EnvBase):
                 reseed(self.sims[i], seed)
                 self._rngs[i] = np.random.default_rng([seed, 1])
                 self._read(i, _reset_observation(self.sims[i]))
+                if self.fast_control:  # robosuite built new robots and controllers: swap in the exact fast paths
+                    accelerate(self.sims[i])
                 if self.events is not None:
                     self.events[i].reset(self._rngs[i])
                 self.last_episode_seeds[i] = seed
@@ -401,8 +467,11 @@ class RobosuiteEnv(EnvBase):
         return min(widths) < self.miss_width
 
     def close(self, *, raise_if_closed: bool = True):
-        with one_collection():
-            for sim in getattr(self, "sims", []):
-                sim.close()
-            self.sims = []
+        sims, self.sims = getattr(self, "sims", []), []
+        if getattr(self, "reuse_simulators", False) and sims:
+            _POOL.setdefault(self._pool_key, []).extend(sims)
+        else:
+            with one_collection():
+                for sim in sims:
+                    sim.close()
         return super().close(raise_if_closed=raise_if_closed)

@@ -18,7 +18,7 @@ __all__ = ["robosuite_task", "robomimic_dataset_task"]
 def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any], *, horizon: int,
                    max_steps: int, event_prob: float | None = None, miss_width: float = 0.01,
                    noise_std: float = 0.05, max_envs: int | None = 16, features: str = "raw",
-                   recording: Mapping[str, Any] | None = None, control: str = "delta") -> Task:
+                   recording: Mapping[str, Any] | None = None, control: str = "delta", fast: bool = True) -> Task:
     """A RoboMimic task in robosuite (:class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv`) with its scripted demonstrator.
 
     ``name`` is a task of :data:`~rfd_torchrl.tasks.robomimic.demonstrators.DEMONSTRATORS` (Lift,
@@ -36,7 +36,11 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
     demonstrator moves the same way in both). ``recording`` (``late_lag``,
     ``late_prob``) records the demonstrations with late reactions to the events
     (:class:`~rfd_torchrl.tasks.demonstrator.LateReactionRecorder`; ``late_lag: 0``, the
-    default, records the demonstrator as it is).
+    default, records the demonstrator as it is). ``fast`` (default) simulates with the exact
+    fast paths and reuses each process's simulators
+    (:class:`~rfd_torchrl.tasks.robomimic.env.RobosuiteEnv`'s ``fast_control`` and
+    ``reuse_simulators``: the same episodes, bit for bit); ``False`` runs robosuite's own path
+    (``benchmarks/bench_robosuite_eval.py`` compares them).
 
     Example:
         >>> task = robosuite_task("Lift", {"events": False}, {"width": 16, "depth": 1, "patch": 5}, horizon=10,
@@ -69,8 +73,8 @@ def robosuite_task(name: str, env: Mapping[str, Any], policy: Mapping[str, Any],
 
     def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
         return RobosuiteEnv(name, num_envs, seed=0 if seed is None else seed, first_index=first_index,
-                            horizon=max_steps, miss_fails=True, control=control,
-                            miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
+                            horizon=max_steps, miss_fails=True, control=control, fast_control=fast,
+                            reuse_simulators=fast, miss_width=miss_width, events=(lambda: dataclasses.replace(event)) if events else None)
 
     def make_demonstrator(env_: EnvBase, seed: int = 0):
         return with_late_reactions(LateReactionRecorder, demo_cls(env_, non_markovian=non_markovian, noise_std=noise_std,

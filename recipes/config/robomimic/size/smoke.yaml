@@ -11,7 +11,13 @@ students: {steps: 30, batch_size: 64, warmup_steps: 5}
 banks: {rfd_samples: 2, resolver_samples: 8, resolver_observations: 128, batch_size: 256}
 resolver: {steps: 30, batch_size: 64, warmup_steps: 5, hidden: [64]}
 alignment: {delays: [10], states: 4, rollout_states: 4, samples: 16, k: 5}
-closed_loop: {delays: [10], episodes: 4, K: 8, pr_every_delay: [rfd]}
+closed_loop:
+  delays: [10]
+  episodes: 4
+  K: 8
+  pr_every_delay: [rfd]
+  # pre-registered 2026-12-24, before the grid run: docs/robomimic.md
+  preregistered: [rfd_pr_vs_best_single, rfd_pr_vs_ttrtc_pr, rfd_pr_vs_naive_pr, pr_gain_rfd_vs_rtc, rfd_pr_retention]
 latency: {ks: [1, 8], repeats: 3, warmup: 1}
 methods:
   alignment: [ttrtc, rfd]

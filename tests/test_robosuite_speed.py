@@ -1,0 +1,102 @@
+"""The RoboMimic tier's faster episodes change no simulation: exact controller fast paths, shared compiled
+models and reused simulators give the same observations bit for bit, and the same per-episode outcomes
+through the closed-loop evaluation a user runs (docs/robomimic.md, "Where the time goes")."""
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+
+from rfd_torchrl.eval import evaluate
+from rfd_torchrl.tasks.robomimic import robosuite_task
+from rfd_torchrl.tasks.robomimic import env as env_module
+from rfd_torchrl.tasks.robomimic.demonstrators import DEMONSTRATORS
+from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv, release_simulators
+from rfd_torchrl.tasks.robomimic.fast_control import accelerate, is_accelerated
+from envs import lift_servo
+
+CONTROL = {"Lift": "delta", "NutAssemblySquare": "absolute"}
+
+
+def _trace(task: str, steps: int, *, episodes: int = 2, **kwargs) -> torch.Tensor:
+    """Observations of the scripted demonstrator with events, ``episodes`` episodes of ``steps`` steps on 2 envs."""
+    demo_cls, event = DEMONSTRATORS[task]
+    env = RobosuiteEnv(task, 2, seed=3, horizon=steps, control=CONTROL[task], events=event, miss_fails=True,
+                       **kwargs)
+    out = []
+    for _ in range(episodes):
+        demo = demo_cls(env, seed=0)
+        td = env.reset()
+        out.append(td["observation"])
+        for _ in range(steps):
+            td = env.step(demo(td))["next"]
+            out.append(td["observation"])
+    env.close()
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("task", ["Lift", "NutAssemblySquare"])
+def test_fast_control_and_shared_models_simulate_the_same_bits(task):
+    slow = _trace(task, 25, fast_control=False)
+    fast = _trace(task, 25, fast_control=True)
+    assert torch.equal(slow, fast)
+    assert slow[1:].diff(dim=0).abs().sum() > 0  # the arm moved: a trace that can differ
+
+
+def test_fast_paths_are_swapped_in_after_every_reset_and_only_once():
+    env = RobosuiteEnv("Lift", 1, seed=0)
+    env.reset()
+    robot = env.sims[0].robots[0]
+    assert is_accelerated(robot) and is_accelerated(robot.composite_controller)
+    assert not accelerate(env.sims[0])  # already applied
+    env.reset()  # a hard reset builds new robots: swapped in again
+    assert env.sims[0].robots[0] is not robot and is_accelerated(env.sims[0].robots[0])
+    assert not is_accelerated(RobosuiteEnv("Lift", 1, seed=0, fast_control=False).sims[0].robots[0])
+
+
+def test_square_resets_copy_one_compile_of_its_model(monkeypatch):
+    from rfd_torchrl.tasks.robomimic import fast_control
+
+    compiles = []
+    real = fast_control._compile
+    monkeypatch.setattr(fast_control, "_compile", lambda xml: compiles.append(len(xml)) or real(xml))
+    env = RobosuiteEnv("NutAssemblySquare", 1, seed=0, control="absolute")
+    for _ in range(3):
+        env.reset()
+    assert len(compiles) <= 1  # NutAssemblySquare's model draws nothing: one compile at most, then copies
+    lift = RobosuiteEnv("Lift", 1, seed=0)
+    compiles.clear()
+    for _ in range(2):
+        lift.reset()
+    assert len(compiles) == 2  # Lift draws its cube's size into the model: every reset compiles
+
+
+def test_reused_simulators_replay_the_episodes_of_new_ones():
+    release_simulators()
+    fresh = _trace("Lift", 15, episodes=1)
+    first = _trace("Lift", 15, episodes=1, reuse_simulators=True)  # builds, then pools at close
+    assert sum(len(v) for v in env_module._POOL.values()) == 2
+    again = _trace("Lift", 15, episodes=1, reuse_simulators=True)  # the same simulators, after an episode
+    assert sum(len(v) for v in env_module._POOL.values()) == 2
+    assert torch.equal(fresh, first) and torch.equal(fresh, again)
+    RobosuiteEnv("Lift", 1, seed=0, horizon=7, reuse_simulators=True).close()  # another setting frees the others
+    assert [len(v) for v in env_module._POOL.values()] == [1]
+    assert release_simulators() == 1 and not env_module._POOL
+
+
+def test_closed_loop_outcomes_are_identical_on_the_fast_path():
+    """From reset through evaluate's waves (the second wave reuses the first's simulators)."""
+    release_simulators()
+    outcomes = {}
+    for fast in (False, True):
+        run = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
+                             max_steps=60, miss_width=0.03, max_envs=3, fast=fast)
+        result = evaluate(functools.partial(run.eval_env, seed=0), lift_servo, episodes=5, delay=2, s=5, H=10,
+                          seed=0, progress=False, batch_size=3)
+        outcomes[fast] = result.per_episode
+    assert outcomes[False].keys() == outcomes[True].keys()
+    for key, value in outcomes[False].items():
+        assert torch.equal(value, outcomes[True][key]), key
+    assert outcomes[True]["length"].float().std() > 0  # episodes that differ from one another
+    release_simulators()
