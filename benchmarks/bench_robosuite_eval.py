@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 #: The conditions each path evaluates, in order: a cross-section of a default run's closed-loop stages.
-CONDITIONS = (("sync", 0, 1), ("naive", 10, 1), ("rfd", 10, 1), ("rfd", 10, 32))
+CONDITIONS = (("sync", 0, 1), ("naive", 10, 1), ("rfd", 10, 1), ("rtc", 10, 32), ("rfd", 10, 32))
 
 WORKER = r"""
 import functools, json, sys, time, torch

@@ -152,7 +152,7 @@ def test_proposers_and_actors_integrate_with_the_given_steps():
 
 
 def test_help_describes_the_sizes(tmp_path):
-    for recipe, sizes in (("rfd_pr", ("default", "smoke", "tiny")), ("rfd_pr_robomimic", ("default", "smoke")),
+    for recipe, sizes in (("rfd_pr", ("default", "smoke", "tiny")), ("rfd_pr_robomimic", ("default", "smoke", "paper")),
                           ("rfd_pr_libero", ("default", "smoke"))):
         proc = _run(recipe, "--help", cwd=tmp_path, timeout=120)
         assert proc.returncode == 0, proc.stderr[-2000:]

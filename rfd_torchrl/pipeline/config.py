@@ -165,7 +165,7 @@ def job_schema() -> Mapping[str, Any]:
         "alignment": {"delays", "states", "rollout_states", "samples", "k"},
         "closed_loop": {**dict.fromkeys(("delays", "episodes", "K", "pr_every_delay", "ablation_delay"), ANY),
                         "preregistered": Check(_preregistered)},  # rfd_torchrl/pipeline/comparisons.py
-        "methods": {"alignment", "closed_loop", "latency"},
+        "methods": {"alignment", "closed_loop", "latency", "students"},
         "latency": {"ks", "repeats", "warmup"},
     }
 

@@ -96,6 +96,36 @@ def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
     return out
 
 
+def trained_students(cfg: Mapping) -> tuple[str, ...]:
+    """The students the job trains: ``methods.students`` (default all of :data:`STUDENTS`), checked against the methods.
+
+    A method evaluated with its own student (TT-RTC, TSS, RFD) needs that student trained;
+    leaving some out (``'methods.students=[rfd]'``) saves their training in a study of one
+    method.
+
+    Example:
+        >>> trained_students({"methods": {"students": ["rfd"], "alignment": ["rtc", "rfd"], "closed_loop": ["rfd"]}})
+        ('rfd',)
+        >>> trained_students({"methods": {"students": ["rfd"], "alignment": ["ttrtc"], "closed_loop": []}})
+        Traceback (most recent call last):
+        ...
+        ValueError: methods.alignment evaluates ['ttrtc'], whose students methods.students=['rfd'] does not train; add them to methods.students
+    """
+    methods = cfg["methods"]
+    kinds = tuple(methods.get("students") or STUDENTS)
+    unknown = [k for k in kinds if k not in STUDENTS]
+    if unknown:
+        raise ValueError(f"methods.students has unknown students {unknown}; expected some of {list(STUDENTS)}")
+    for section in ("alignment", "closed_loop", "latency"):
+        used = methods.get(section) or []
+        used = [used] if isinstance(used, str) else list(used)
+        missing = [m for m in used if m in STUDENTS and m not in kinds]
+        if missing:
+            raise ValueError(f"methods.{section} evaluates {missing}, whose students methods.students={list(kinds)} "
+                             "does not train; add them to methods.students")
+    return kinds
+
+
 #: The groups of stages :func:`submit_job` can run in the main process (``here=``).
 GROUPS = ("demonstrations", "base_policy", "teacher_banks", "students", "resolver", "evaluation", "latency")
 
@@ -137,6 +167,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
     unknown = sorted(set(here) - set(GROUPS))
     if unknown:
         raise ValueError(f"unknown stage groups {unknown} in here=; expected some of {list(GROUPS)}")
+    trained_students(cfg)  # a method without its student: an error before any stage runs
     seed, H, s, N, progress = cfg["seed"], cfg["chunk"]["H"], cfg["chunk"]["s"], cfg["chunk"]["N"], cfg["progress"]
     sampling = dict(cfg.get("sampling") or {})
 
@@ -171,7 +202,8 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                                      progress=progress, logger=logger)
 
     students = {kind: submit(f"student_{kind}", student(kind), after=[demos, vla, banks],
-                             priority=1.0 + int(kind == "rfd"), group="students") for kind in STUDENTS}  # RFD (the longest) first
+                             priority=1.0 + int(kind == "rfd"), group="students")
+                for kind in trained_students(cfg)}  # RFD (the longest) first
     # 5. The resolver: a diagonal Gaussian of the VLA's executed segment at o+.
     resolver = submit("resolver", lambda: stage_resolver(
         store, task, demos.result(), vla.result(), banks.result(), cfg["resolver"], s=s, seed=seed,

@@ -64,6 +64,9 @@ VARIANTS = {"default": {"non_markovian": True, "events": True}, "markovian": {"n
 BENCHMARKS = ("robomimic", "libero")
 #: The size the paper's claims are judged at; any other (``size=smoke``, ``size=tiny``) is not evidence.
 DEFAULT_SIZE = "default"
+#: The sizes whose numbers count as evidence: the default run and the larger ``size=paper`` (RoboMimic's
+#: delay grid at the episodes a power computation chose); the reduced sizes only check the pipeline.
+EVIDENCE_SIZES = (DEFAULT_SIZE, "paper")
 #: Display names of the methods (``vla``: the VLA's own samples at ``o+``).
 METHOD_LABELS = {"sync": "VLA (sync)", "naive": "Naive", "rtc": "RTC", "ttrtc": "TT-RTC", "paint": "PAINT",
                  "tss": "TSS", "rfd": "RFD", "vla": "VLA"}
@@ -378,8 +381,8 @@ class Results(_Record):
 
     @property
     def evidence(self) -> bool:
-        """Whether the run's size is the one the paper's claims are judged at (:data:`DEFAULT_SIZE`)."""
-        return self.size == DEFAULT_SIZE
+        """Whether the run's size is one the paper's claims are judged at (:data:`EVIDENCE_SIZES`)."""
+        return self.size in EVIDENCE_SIZES
 
     @property
     def d_max(self) -> int:

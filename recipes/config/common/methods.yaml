@@ -2,3 +2,4 @@
 alignment: [rtc, ttrtc, paint, tss, rfd]
 closed_loop: [naive, rtc, ttrtc, paint, rfd]
 latency: rfd
+students: [ttrtc, tss, rfd]       # students trained; a method evaluated with its own student needs it here

@@ -2,6 +2,7 @@
 # (tier: rfd_torchrl/tasks/robomimic).
 #   python recipes/rfd_pr_robomimic.py                       # default run: Lift and Square (52 min measured, 2 cores)
 #   python recipes/rfd_pr_robomimic.py size=smoke            # reduced sizes (CI; 75 s measured)
+#   python recipes/rfd_pr_robomimic.py size=paper            # the delay grid at the pre-registered size (hours)
 #   python recipes/rfd_pr_robomimic.py tasks=[Lift]          # one task
 #   python recipes/rfd_pr_robomimic.py env.events=false      # control: no handoff-time events
 #   python recipes/rfd_pr_robomimic.py env.non_markovian=false   # control: demonstrator without its route latent
@@ -57,6 +58,8 @@ hydra:
       Sizes (size=...):
         default   Lift and NutAssemblySquare (~52 min measured on 2 CPU cores)
         smoke     Lift only, every kind of stage through the real simulator (~75 s measured; CI); not evidence
+        paper     Lift and Square over the delay grid d = 5..10, PR at every delay for the pre-registered
+                  comparisons, episodes per cell from a power computation (hours; resumable)
 
       tasks=[Lift] runs one task; dataset=path/to/low_dim.hdf5 a downloaded RoboMimic file.
       Controls: env.non_markovian=false, env.events=false.
