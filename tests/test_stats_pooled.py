@@ -1,4 +1,4 @@
-"""Pooled comparisons over a delay grid (``rfd_torchrl.eval.pooled``, re-exported by ``stats``) against references.
+"""Pooled comparisons over a delay grid (``rfd_torchrl.eval.pooled``, exported by ``rfd_torchrl.eval``) against references.
 
 References: Agresti's (2002, Table 10.1) presidential-approval pairs with the exact binomial tail computed
 here; brute-force enumeration of every sign pattern and of every bootstrap resample; the Mantel-Haenszel
@@ -15,11 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from rfd_torchrl.eval import stats
-from rfd_torchrl.eval.stats import (
+from rfd_torchrl.eval.stats import mcnemar_exact
+from rfd_torchrl.eval.pooled import (
     PooledComparison,
     episode_differences,
-    mcnemar_exact,
     mcnemar_sample_size,
     pooled_contrast,
     pooled_difference,
@@ -210,7 +209,9 @@ def test_as_dict_is_plain():
     assert isinstance(r, PooledComparison) and json.loads(json.dumps(d)) == d
     assert d["discordant"] == [2, 0] and d["per_stratum"] == pytest.approx([1 / 3, 1 / 3])
     assert d["estimate"] == r.estimate and d["p_value"] == r.p_value and d["clusters"] == "episode"
-    assert set(stats.__all__) >= {"PooledComparison", "pooled_difference", "pooled_contrast", "pooled_retention",
+    import rfd_torchrl.eval as evaluation
+
+    assert set(evaluation.__all__) >= {"PooledComparison", "pooled_difference", "pooled_contrast", "pooled_retention",
                                   "mcnemar_sample_size", "sign_flip_power", "episode_differences"}
 
 

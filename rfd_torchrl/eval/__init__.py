@@ -5,7 +5,9 @@
 * :mod:`.alignment`: handoff states and support precision / recall against the VLA at ``o+``;
 * :mod:`.latency`: warm-up, mean and p99 of a call that ends with a host read;
 * :mod:`.stats`: every interval and paired test (Wilson, mean CIs, McNemar, Newcombe,
-  Bonett-Price, paired bootstrap).
+  Bonett-Price, paired bootstrap);
+* :mod:`.pooled`: comparisons pooled over a delay grid (episode-clustered bootstrap, sign-flip
+  and Mantel-Haenszel tests, retention) and the episodes a comparison needs.
 """
 from rfd_torchrl.eval.alignment import (
     HANDOFF_KEYS,
@@ -17,6 +19,15 @@ from rfd_torchrl.eval.alignment import (
 )
 from rfd_torchrl.eval.closed_loop import DelayedRollout, EvalResult, evaluate
 from rfd_torchrl.eval.latency import LatencyStats, host_read, measure_latency
+from rfd_torchrl.eval.pooled import (
+    PooledComparison,
+    episode_differences,
+    mcnemar_sample_size,
+    pooled_contrast,
+    pooled_difference,
+    pooled_retention,
+    sign_flip_power,
+)
 from rfd_torchrl.eval.stats import (
     Interval,
     McNemarResult,
@@ -49,6 +60,13 @@ __all__ = [
     "LatencyStats",
     "host_read",
     "measure_latency",
+    "PooledComparison",
+    "episode_differences",
+    "mcnemar_sample_size",
+    "pooled_contrast",
+    "pooled_difference",
+    "pooled_retention",
+    "sign_flip_power",
     "Interval",
     "McNemarResult",
     "SuccessComparison",

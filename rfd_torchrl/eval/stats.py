@@ -41,8 +41,7 @@ cluster across delays and methods. :func:`pooled_difference`, :func:`pooled_cont
 mean over strata), with an episode (or stratified) bootstrap interval and a sign-flip
 randomization test over episodes (or, for independent strata, McNemar on the pooled
 discordant pairs); :func:`mcnemar_sample_size` and :func:`sign_flip_power` size the episodes
-per cell from a pilot. They live in :mod:`rfd_torchrl.eval.pooled` (which imports this
-module) and are re-exported here on first access.
+per cell from a pilot. They live in :mod:`rfd_torchrl.eval.pooled` (which builds on this module).
 
 No SciPy: binomial tails are exact integer sums, normal quantiles come from
 :class:`statistics.NormalDist`.
@@ -75,25 +74,7 @@ __all__ = [
     "compare_success",
     "paired_bootstrap",
     "success_contrast",
-    # rfd_torchrl.eval.pooled, loaded on first access (see __getattr__)
-    "PooledComparison",
-    "pooled_difference",
-    "pooled_contrast",
-    "pooled_retention",
-    "episode_differences",
-    "mcnemar_sample_size",
-    "sign_flip_power",
 ]
-_POOLED = frozenset(__all__[__all__.index("PooledComparison"):])
-
-
-def __getattr__(name: str):
-    """The pooled comparisons of :mod:`rfd_torchrl.eval.pooled`, imported lazily (that module imports this one)."""
-    if name in _POOLED:
-        from rfd_torchrl.eval import pooled
-
-        return getattr(pooled, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ----------------------------------------------------------------------------- results
