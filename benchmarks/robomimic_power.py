@@ -38,7 +38,7 @@ def per_delay_differences(closed: dict, first: tuple[str, int], second: tuple[st
                           coefficients=(1.0, -1.0), more: tuple = ()) -> torch.Tensor:
     """``[D, n]`` per-(delay, episode) values of ``sum_k c_k x_k`` at the delays ``d > 0`` where every condition exists.
 
-    ``closed`` is ``results["closed_loop"]`` with integer keys (:func:`int_keys`); a condition is ``(method, K)``.
+    ``closed`` is :func:`int_keys` of a ``results.json``; a condition is ``(method, K)``.
     """
     conds = [first, second, *more]
     delays = sorted(set.intersection(*[{d for d, ks in closed.get(m, {}).items() if d > 0 and K in ks}
@@ -48,9 +48,13 @@ def per_delay_differences(closed: dict, first: tuple[str, int], second: tuple[st
     return torch.stack(rows) if rows else torch.zeros(0, 0)
 
 
-def int_keys(closed: dict) -> dict:
-    """``results.json``'s closed loop ``{method: {"d": {"K": record}}}`` with integer delays and K."""
-    return {m: {int(d): {int(k): r for k, r in ks.items()} for d, ks in by_d.items()} for m, by_d in closed.items()}
+def int_keys(results: dict) -> dict:
+    """``results.json``'s closed loop as ``{method: {d: {K: {"episode_success": [...]}}}}`` (the schema's decoding)."""
+    from rfd_torchrl.pipeline.schema import Results
+
+    closed = Results.from_dict(results).closed_loop
+    return {m: {d: {K: {"episode_success": list(r.episode_success)} for K, r in ks.items()} for d, ks in by_d.items()}
+            for m, by_d in closed.items()}
 
 
 def main(argv=None) -> dict:
@@ -61,7 +65,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--draws", type=int, default=2000)
     args = parser.parse_args(argv)
     results = json.loads(Path(args.results).read_text())
-    closed, K = int_keys(results["closed_loop"]), int(results["config"]["closed_loop"]["K"])
+    closed, K = int_keys(results), int(results["config"]["closed_loop"]["K"])
     k1 = [m for m in results["config"]["methods"]["closed_loop"] if m != "rfd"]
     pooled_single = {m: float(per_delay_differences(closed, (m, 1), (m, 1), (1.0, 0.0)).mean()) for m in k1
                      if m in closed}
