@@ -72,6 +72,20 @@ def test_square_resets_copy_one_compile_of_its_model(monkeypatch):
     assert len(compiles) == 2  # Lift draws its cube's size into the model: every reset compiles
 
 
+@pytest.mark.parametrize("task", ["Lift", "NutAssemblySquare"])
+def test_fixed_model_says_whether_the_model_xml_depends_on_the_episode(task):
+    """``TaskSpec.fixed_model`` (soft resets after the first) holds exactly when every seed builds the same XML."""
+    from rfd_torchrl.tasks.robomimic.env import TASKS, make_robosuite, reseed
+
+    env = make_robosuite(task, control=CONTROL[task])
+    xmls = set()
+    for seed in range(3):
+        reseed(env, seed)
+        env.reset()
+        xmls.add(env.model.get_xml())
+    assert (len(xmls) == 1) == TASKS[task].fixed_model
+
+
 def test_reused_simulators_replay_the_episodes_of_new_ones():
     release_simulators()
     fresh = _trace("Lift", 15, episodes=1)

@@ -62,6 +62,10 @@ class TaskSpec:
     robots: tuple[str, ...]
     object_key: str = "object-state"
     horizon: int = 400
+    #: The task draws nothing into its model: every reset builds the same XML, so after a reseed a soft
+    #: reset gives the hard reset's initial state (tested bit for bit for NutAssemblySquare; Lift draws its
+    #: cube's size). :class:`RobosuiteEnv` with ``fast_control`` then resets softly after the first reset.
+    fixed_model: bool = False
 
     @property
     def low_dim_keys(self) -> tuple[str, ...]:
@@ -75,7 +79,7 @@ class TaskSpec:
 TASKS = {
     "Lift": TaskSpec("Lift", ("Panda",), horizon=200),
     "PickPlaceCan": TaskSpec("PickPlaceCan", ("Panda",), horizon=400),
-    "NutAssemblySquare": TaskSpec("NutAssemblySquare", ("Panda",), horizon=400),
+    "NutAssemblySquare": TaskSpec("NutAssemblySquare", ("Panda",), horizon=400, fixed_model=True),
     "ToolHang": TaskSpec("ToolHang", ("Panda",), horizon=700),
     "TwoArmTransport": TaskSpec("TwoArmTransport", ("Panda", "Panda"), horizon=700),
 }
@@ -266,9 +270,10 @@ class RobosuiteEnv(EnvBase):
         seed: seeds the episode seeds (:meth:`episode_seed`).
         fast_control: swap robosuite's controllers for their exact fast paths after every
             reset (:mod:`~rfd_torchrl.tasks.robomimic.fast_control`: the same simulation to the
-            bit, about a third less time per control step, and hard resets that copy an earlier
-            compile of the same model instead of recompiling it:
-            :func:`~rfd_torchrl.tasks.robomimic.fast_control.share_compiled_models`); ``False`` runs
+            bit: a few percent less time per control step; hard resets that copy an earlier
+            compile of the same model instead of recompiling it,
+            :func:`~rfd_torchrl.tasks.robomimic.fast_control.share_compiled_models`; and soft resets
+            after the first for a task whose model is fixed, ``TaskSpec.fixed_model``); ``False`` runs
             robosuite's own.
         reuse_simulators: take the simulators from this process's pool of closed ones built with
             the same settings, and give them back to it at :meth:`close` instead of freeing them
@@ -408,9 +413,14 @@ class RobosuiteEnv(EnvBase):
             for i in torch.nonzero(mask).flatten().tolist():
                 seed = self.episode_seed(i, int(self._episode_index[i]))
                 self._episode_index[i] += 1
-                reseed(self.sims[i], seed)
+                sim = self.sims[i]
+                reseed(sim, seed)
                 self._rngs[i] = np.random.default_rng([seed, 1])
-                self._read(i, _reset_observation(self.sims[i]))
+                hard = sim.hard_reset
+                soft = self.fast_control and self.spec.fixed_model and getattr(sim, "_rfd_was_reset", False)
+                sim.hard_reset = hard and not soft  # the same model: a soft reset rebuilds nothing, starts the same
+                self._read(i, _reset_observation(sim))
+                sim.hard_reset, sim._rfd_was_reset = hard, True
                 if self.fast_control:  # robosuite built new robots and controllers: swap in the exact fast paths
                     accelerate(self.sims[i])
                 if self.events is not None:

@@ -6,7 +6,7 @@
 # Resumable: the stage cache keeps every finished stage (a cut run continues where it stopped).
 demos: {episodes: 64, num_envs: 16}
 base: {steps: 3000, batch_size: 256, warmup_steps: 200}
-students: {steps: 800, batch_size: 256, warmup_steps: 100}
+students: {steps: 3000, batch_size: 256, warmup_steps: 100}   # the training-length curve (docs/results.md, 2026-12-24)
 banks: {rfd_samples: 4, resolver_samples: 32, resolver_observations: 2048, batch_size: 512}
 resolver: {steps: 1000, batch_size: 256, warmup_steps: 100}
 alignment: {delays: [10], states: 32, rollout_states: 16, samples: 128, k: 5}
