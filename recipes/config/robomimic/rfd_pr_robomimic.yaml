@@ -1,6 +1,6 @@
 # The main job on RoboMimic tasks in robosuite (MuJoCo), low-dimensional observations, CPU
 # (tier: rfd_torchrl/tasks/robomimic).
-#   python recipes/rfd_pr_robomimic.py                       # default run: Lift and Square (52 min measured, 2 cores)
+#   python recipes/rfd_pr_robomimic.py                       # default run: Lift and Square (52-60 min measured, 2 cores)
 #   python recipes/rfd_pr_robomimic.py size=smoke            # reduced sizes (CI; 75 s measured)
 #   python recipes/rfd_pr_robomimic.py size=paper            # the delay grid at the pre-registered size (hours)
 #   python recipes/rfd_pr_robomimic.py tasks=[Lift]          # one task
@@ -56,7 +56,7 @@ hydra:
       index report.md in out_root/<variant>/.
 
       Sizes (size=...):
-        default   Lift and NutAssemblySquare (~52 min measured on 2 CPU cores)
+        default   Lift and NutAssemblySquare (52-60 min measured on 2 CPU cores)
         smoke     Lift only, every kind of stage through the real simulator (~75 s measured; CI); not evidence
         paper     Lift and Square over the delay grid d = 5..10, PR at every delay for the pre-registered
                   comparisons, episodes per cell from a power computation (hours; resumable)

@@ -1,6 +1,6 @@
 # @package _global_
-# Sizes of the default run: Lift and Square in 52.5 min measured on this 2-core machine, where a
-# robosuite control step costs about 25 ms (docs/robomimic.md, "Results of the default run").
+# Sizes of the default run: Lift and Square in 52-60 min measured on this 2-core machine (docs/results.md);
+# where a stage's time goes: docs/robomimic.md, "Where the time goes".
 demos: {episodes: 64, num_envs: 16}
 base: {steps: 3000, batch_size: 256, warmup_steps: 200}
 students: {steps: 800, batch_size: 256, warmup_steps: 100}
