@@ -2,8 +2,8 @@
 
 robosuite 1.5 runs its operational-space controller (OSC) in Python at every one of the 25
 physics substeps of a control step, and that Python, not MuJoCo, is most of a control
-step's time (``docs/robomimic.md``, "Where the time goes"). Much of it recomputes
-constants or repeats work within one substep:
+step's time (about 80% of it, ``docs/robomimic.md``, "Where the time goes"). A small part
+of that recomputes constants or repeats work within one substep (together 5-10% of a step):
 
 * ``Robot.action_dim`` concatenates the controllers' limit arrays on every call, and the
   substep asks for it three times (two assertions and the action's slice);
