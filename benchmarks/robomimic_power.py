@@ -32,29 +32,20 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from rfd_torchrl.eval.pooled import sign_flip_power  # noqa: E402
+from rfd_torchrl.pipeline.comparisons import common_delays, success_table  # noqa: E402
+from rfd_torchrl.pipeline.schema import Results  # noqa: E402
 
 
-def per_delay_differences(closed: dict, first: tuple[str, int], second: tuple[str, int],
+def per_delay_differences(table: dict, first: tuple[str, int], second: tuple[str, int],
                           coefficients=(1.0, -1.0), more: tuple = ()) -> torch.Tensor:
     """``[D, n]`` per-(delay, episode) values of ``sum_k c_k x_k`` at the delays ``d > 0`` where every condition exists.
 
-    ``closed`` is :func:`int_keys` of a ``results.json``; a condition is ``(method, K)``.
+    ``table`` is :func:`~rfd_torchrl.pipeline.comparisons.success_table` of a run; a condition is ``(method, K)``.
     """
     conds = [first, second, *more]
-    delays = sorted(set.intersection(*[{d for d, ks in closed.get(m, {}).items() if d > 0 and K in ks}
-                                        for m, K in conds]))
-    rows = [sum(c * torch.tensor(closed[m][d][K]["episode_success"], dtype=torch.float64)
-                for c, (m, K) in zip(coefficients, conds)) for d in delays]
+    rows = [sum(c * torch.tensor(table[(m, d, K)], dtype=torch.float64) for c, (m, K) in zip(coefficients, conds))
+            for d in common_delays(table, conds)]
     return torch.stack(rows) if rows else torch.zeros(0, 0)
-
-
-def int_keys(results: dict) -> dict:
-    """``results.json``'s closed loop as ``{method: {d: {K: {"episode_success": [...]}}}}`` (the schema's decoding)."""
-    from rfd_torchrl.pipeline.schema import Results
-
-    closed = Results.from_dict(results).closed_loop
-    return {m: {d: {K: {"episode_success": list(r.episode_success)} for K, r in ks.items()} for d, ks in by_d.items()}
-            for m, by_d in closed.items()}
 
 
 def main(argv=None) -> dict:
@@ -65,10 +56,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--draws", type=int, default=2000)
     args = parser.parse_args(argv)
     results = json.loads(Path(args.results).read_text())
-    closed, K = int_keys(results), int(results["config"]["closed_loop"]["K"])
+    closed, K = success_table(Results.from_dict(results)), int(results["config"]["closed_loop"]["K"])
     k1 = [m for m in results["config"]["methods"]["closed_loop"] if m != "rfd"]
     pooled_single = {m: float(per_delay_differences(closed, (m, 1), (m, 1), (1.0, 0.0)).mean()) for m in k1
-                     if m in closed}
+                     if common_delays(closed, [(m, 1)])}
     best = max(pooled_single, key=pooled_single.get) if pooled_single else None
     plans = {
         "rfd_pr_vs_best_single": dict(first=("rfd", K), second=(best, 1)),

@@ -8,6 +8,8 @@ import functools
 import pytest
 import torch
 
+from rfd_torchrl import keys
+
 from rfd_torchrl.eval import evaluate
 from rfd_torchrl.tasks.robomimic import robosuite_task
 from rfd_torchrl.tasks.robomimic import env as env_module
@@ -113,4 +115,30 @@ def test_closed_loop_outcomes_are_identical_on_the_fast_path():
     for key, value in outcomes[False].items():
         assert torch.equal(value, outcomes[True][key]), key
     assert outcomes[True]["length"].float().std() > 0  # episodes that differ from one another
+    release_simulators()
+
+
+def test_fast_path_is_exact_through_the_delay_transform_with_partial_resets_and_varying_delays():
+    """From reset, a varying delay per env and handoff, and the collector resetting each ended env on its own
+    (Square: its later episodes start with soft resets on the fast path)."""
+    from rfd_torchrl.envs.delay_strategies import RandomDelay
+    from rfd_torchrl.eval.closed_loop import DelayedRollout
+    from rfd_torchrl.delays import DelayDistribution
+
+    def lunge(td):  # a fixed chunk that closes the gripper early: episodes end (missed grasps) and reset
+        chunk = torch.zeros(td.shape[0], 10, 10)
+        chunk[..., 2], chunk[..., 3], chunk[..., 7], chunk[..., 9] = 0.9, 1.0, 1.0, 1.0  # absolute: z, x-axis, y-axis, close
+        return td.set(keys.ACTION_CHUNK, chunk)
+
+    traces = {}
+    for fast in (False, True):
+        task = robosuite_task("NutAssemblySquare", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
+                              max_steps=12, control="absolute", fast=fast)
+        rollout = DelayedRollout(functools.partial(task.eval_env, seed=1), num_envs=2,
+                                 delay=RandomDelay(DelayDistribution.uniform(3)), s=5, H=10, seed=1)
+        steps = list(rollout.steps(lunge, max_macro_steps=6))
+        rollout.close()
+        traces[fast] = (torch.stack([n["observation"] for n in steps]), torch.stack([rollout.done(n) for n in steps]))
+    assert torch.equal(traces[False][0], traces[True][0]) and torch.equal(traces[False][1], traces[True][1])
+    assert traces[True][1].any()  # some episode ended and its env was reset by the collector
     release_simulators()

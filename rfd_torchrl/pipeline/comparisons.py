@@ -29,7 +29,7 @@ from rfd_torchrl.eval.pooled import pooled_contrast, pooled_difference, pooled_r
 from rfd_torchrl.pipeline.methods import METHODS
 
 __all__ = ["PREREGISTERED", "PAPER_RETENTION", "check_preregistered", "preregistered_comparisons",
-           "comparisons_markdown"]
+           "comparisons_markdown", "success_table", "common_delays"]
 
 #: The pre-registered comparisons, in the report's order: name -> what is estimated.
 PREREGISTERED = {
@@ -71,8 +71,15 @@ def _int(key) -> int:
     return int(str(key).lstrip("K")) if not isinstance(key, int) else key
 
 
-def _table(results) -> dict[tuple[str, int, int], list[int]]:
-    """``{(method, d, K): [0/1 per episode]}`` of ``results.closed_loop``."""
+def success_table(results) -> dict[tuple[str, int, int], list[int]]:
+    """``{(method, d, K): [0/1 per episode]}`` of ``results.closed_loop`` (records or plain dicts).
+
+    Example:
+        >>> from types import SimpleNamespace
+        >>> r = SimpleNamespace(closed_loop={"rfd": {"10": {"K32": {"episode_success": [True, False]}}}})
+        >>> success_table(r)
+        {('rfd', 10, 32): [1, 0]}
+    """
     out = {}
     for method, per_d in (results.closed_loop or {}).items():
         for d, per_K in per_d.items():
@@ -97,8 +104,13 @@ def _method_order(results, table) -> list[str]:
     return [m for m in configured + present if m not in ("sync", "vla")]
 
 
-def _delays(table, conditions) -> list[int]:
-    """The delays ``d > 0`` at which every ``(method, K)`` of ``conditions`` was run, sorted."""
+def common_delays(table, conditions) -> list[int]:
+    """The delays ``d > 0`` at which every ``(method, K)`` of ``conditions`` was run, sorted (``table``: :func:`success_table`).
+
+    Example:
+        >>> common_delays({("rfd", 5, 32): [1], ("rfd", 10, 32): [0], ("rtc", 10, 1): [1]}, [("rfd", 32), ("rtc", 1)])
+        [10]
+    """
     sets = [{d for (m, d, k) in table if (m, k) == c and d > 0} for c in conditions]
     return sorted(set.intersection(*sets)) if sets else []
 
@@ -130,7 +142,7 @@ def _one(name: str, table, K: int | None, order: list[str], resamples: int, seed
         rivals = [m for m in order if m != "rfd" and any(mm == m and k == 1 for (mm, _, k) in table)]
         if not rivals:
             return _entry(name, [_label(*rfd)], [], reason="no asynchronous single-proposal competitor was run")
-        delays = _delays(table, [rfd] + [(m, 1) for m in rivals])
+        delays = common_delays(table, [rfd] + [(m, 1) for m in rivals])
         pooled = {m: sum(sum(table[(m, d, 1)]) / len(table[(m, d, 1)]) for d in delays) / len(delays)
                   for m in rivals} if delays else {}
         best = max(rivals, key=lambda m: pooled.get(m, -1.0))  # max keeps the first of ties (config order)
@@ -146,10 +158,10 @@ def _one(name: str, table, K: int | None, order: list[str], resamples: int, seed
         conditions = [rfd, ("sync", 1)]
     labels = [_label(*c) for c in conditions]
     if name == "rfd_pr_retention":
-        delays = _delays(table, [rfd])
+        delays = common_delays(table, [rfd])
         missing = [] if ("sync", 0, 1) in table else ["sync K=1 at d = 0"]
     else:
-        delays = _delays(table, conditions)
+        delays = common_delays(table, conditions)
         missing = [lab for c, lab in zip(conditions, labels) if not any((m, k) == c for (m, _, k) in table)]
     if missing or not delays:
         why = (f"not run: {', '.join(missing)}" if missing else
@@ -211,7 +223,7 @@ def preregistered_comparisons(results, names=None, *, resamples: int = 10_000, s
         names = ((results.config or {}).get("closed_loop") or {}).get("preregistered")
         names = list(PREREGISTERED) if names is None else names
     names = check_preregistered(names)
-    table = _table(results)
+    table = success_table(results)
     K, order = _run_K(results, table), _method_order(results, table)
     return [_one(name, table, K, order, resamples, seed) for name in names]
 
