@@ -15,6 +15,7 @@ defaults:
   - /common/methods@methods
   - /common/latency@latency
   - /common/resolver@resolver
+  - /common/baselines@_global_
   - /common/optim@_global_
   - _self_
   - size: default                 # after _self_: a size file may also shorten the method lists

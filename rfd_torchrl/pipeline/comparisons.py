@@ -26,10 +26,11 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.eval.pooled import pooled_contrast, pooled_difference, pooled_retention
 
-from rfd_torchrl.pipeline.methods import METHODS
+from rfd_torchrl.pipeline.methods import BASELINES, METHODS
 
 __all__ = ["PREREGISTERED", "PAPER_RETENTION", "check_preregistered", "preregistered_comparisons",
-           "comparisons_markdown", "success_table", "common_delays"]
+           "comparisons_markdown", "success_table", "common_delays", "baseline_comparisons",
+           "baselines_markdown"]
 
 #: The pre-registered comparisons, in the report's order: name -> what is estimated.
 PREREGISTERED = {
@@ -292,4 +293,76 @@ def comparisons_markdown(entries: Sequence[Mapping], *, size_note: str = "") -> 
     out = ["### Pre-registered comparisons, pooled over the delay grid", "", *lines, "", text]
     if size_note:
         out[-1] += " " + size_note
+    return "\n".join(out + [""])
+
+
+# ----------------------------------------------------------------------------- the baselines
+def baseline_comparisons(results, *, resamples: int = 10_000, seed: int = 0) -> list[dict]:
+    """Each baseline configuration (``docs/baselines.md``) against RFD+PR, paired and pooled over their common delays.
+
+    One entry per ``(baseline, K)`` run (``bid``, ``bid_rfd``, ``a2c2``, ``a2c2_rfd``):
+    ``mean_d (p_{rfd,K_PR}(d) - p_{baseline,K}(d))`` over the delays ``d > 0`` where both ran,
+    bootstrap over whole episodes and a sign-flip test (:func:`~rfd_torchrl.eval.pooled.pooled_difference`),
+    as the pre-registered comparisons; positive: RFD+PR ahead. These comparisons were not
+    written down before the RoboMimic runs; they are reported as measured. Fields as
+    :func:`preregistered_comparisons` (``name`` is ``"rfd_pr_vs_<baseline>"``).
+
+    Example (one delay, 4 episodes: RFD+PR wins 2, loses none against BID with K = 8):
+        >>> from types import SimpleNamespace
+        >>> rec = lambda *ep: {"episode_success": list(ep)}
+        >>> loop = {"rfd": {10: {8: rec(1, 1, 0, 1)}}, "bid": {10: {8: rec(1, 0, 0, 0)}}}
+        >>> e = baseline_comparisons(SimpleNamespace(closed_loop=loop, config={"closed_loop": {"K": 8}}), resamples=200)
+        >>> e[0]["name"], e[0]["conditions"], e[0]["estimate"], e[0]["decided"]
+        ('rfd_pr_vs_bid', ['rfd K=8', 'bid K=8'], 0.5, 'not decided')
+    """
+    table = success_table(results)
+    K = _run_K(results, table)
+    runs = sorted({(m, k) for (m, _, k) in table if m in BASELINES}, key=lambda c: (list(BASELINES).index(c[0]), c[1]))
+    out = []
+    for m, k in runs:
+        labels = [_label("rfd", K), _label(m, k)]
+        base = {"name": f"rfd_pr_vs_{m}", "description": f"RFD+PR minus {m} (K = {k})", "conditions": labels,
+                "delays": [], "episodes": [], "estimate": None, "low": None, "high": None, "level": None,
+                "p_value": None, "test": None, "decided": "not measured"}
+        delays = common_delays(table, [("rfd", K), (m, k)]) if K is not None and K > 1 else []
+        if not delays:
+            out.append({**base, "reason": f"no delay d > 0 at which both {labels[0]} and {labels[1]} were run"})
+            continue
+        try:
+            r = pooled_difference({d: table[("rfd", d, K)] for d in delays}, {d: table[(m, d, k)] for d in delays},
+                                  clusters="episode", resamples=resamples, seed=seed).as_dict()
+        except ValueError as err:
+            out.append({**base, "reason": str(err)})
+            continue
+        out.append({**base, "delays": delays, "episodes": [len(table[(m, d, k)]) for d in delays],
+                    "estimate": r["estimate"], "low": r["low"], "high": r["high"], "level": r["level"],
+                    "p_value": r["p_value"], "test": r["test"], "interval": r["interval_method"],
+                    "per_delay": r["per_stratum"], "discordant": r["discordant"],
+                    "decided": _decision(base["name"], r["low"], r["high"])})
+    return out
+
+
+def baselines_markdown(entries: Sequence[Mapping], *, size_note: str = "") -> str:
+    """The report's section "Baselines against RFD+PR" for :func:`baseline_comparisons`'s entries ("" when none).
+
+    Example:
+        >>> e = {"name": "rfd_pr_vs_bid", "conditions": ["rfd K=8", "bid K=16"], "delays": [10], "episodes": [4],
+        ...      "estimate": 0.25, "low": 0.0, "high": 0.5, "p_value": 0.5, "decided": "not decided"}
+        >>> print(baselines_markdown([e]).splitlines()[4])
+        | rfd K=8 vs bid K=16 | 10 | 4 | +25.0 [+0.0, +50.0] points | 0.5 | not decided |
+    """
+    if not entries:
+        return ""
+    rows = [[" vs ".join(e["conditions"]), ", ".join(str(d) for d in e.get("delays") or []) or "—",
+             ", ".join(str(n) for n in e.get("episodes") or []) or "—", _cell(e), _p(e),
+             e["decided"] if e.get("delays") else f"not measured: {e.get('reason', '')}"] for e in entries]
+    header = ["comparison", "delays", "episodes per delay", "RFD+PR minus baseline [95% CI]", "p", "decided"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    text = ("The baselines of docs/baselines.md on the same episodes as RFD+PR (shared seeds): BID selects among "
+            "its proposals at o- by backward coherence with the previous plan, A2C2 corrects every executed "
+            "action with a head that sees that step's observation. Each difference is pooled over the delays where "
+            "both ran, with a bootstrap over whole episodes and a sign-flip test, as above; these were added "
+            "after the pre-registration and are reported as measured.")
+    out = ["### Baselines against RFD+PR", "", *lines, "", text + (" " + size_note if size_note else "")]
     return "\n".join(out + [""])

@@ -148,7 +148,7 @@ def job_schema() -> Mapping[str, Any]:
         >>> sorted(job_schema()["chunk"])
         ['H', 'N', 's']
     """
-    from rfd_torchrl.pipeline.stages import RESOLVER_KEYS
+    from rfd_torchrl.pipeline.stages import A2C2_KEYS, RESOLVER_KEYS
 
     return {
         # the run itself
@@ -165,7 +165,10 @@ def job_schema() -> Mapping[str, Any]:
         "alignment": {"delays", "states", "rollout_states", "samples", "k"},
         "closed_loop": {**dict.fromkeys(("delays", "episodes", "K", "pr_every_delay", "ablation_delay"), ANY),
                         "preregistered": Check(_preregistered)},  # rfd_torchrl/pipeline/comparisons.py
-        "methods": {"alignment", "closed_loop", "latency", "students"},
+        "methods": {"alignment", "closed_loop", "latency", "students", "baselines"},
+        # the baselines (docs/baselines.md; rfd_torchrl/pipeline/methods.py)
+        "bid": {"K", "decay"},
+        "a2c2": set(A2C2_KEYS),
         "latency": {"ks", "repeats", "warmup"},
     }
 

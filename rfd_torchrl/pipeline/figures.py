@@ -25,6 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from rfd_torchrl.utils.io import _atomic  # temp file, fsync, usual permissions, rename
+from rfd_torchrl.pipeline.methods import METHODS
 
 from rfd_torchrl.pipeline.schema import ClosedLoopRecord, ReportArrays, Results, method_label, ordered_methods
 
@@ -71,7 +72,7 @@ def plot_success_vs_delay(results: Results, arrays: ReportArrays | None, path: P
         >>> print(plot_success_vs_delay(Results.empty(), None, Path(tempfile.mkdtemp()) / "s.png"))  # nothing run
         None
     """
-    methods = ordered_methods(results.closed_loop)
+    methods = [m for m in ordered_methods(results.closed_loop) if m in METHODS]  # the baselines: the tables
     if not methods:
         return None
     fig = Figure(figsize=(9, 4.5), layout="constrained")
@@ -109,7 +110,7 @@ def plot_ablation(results: Results, arrays: ReportArrays | None, path: Path) -> 
         None
     """
     d = results.d_max
-    methods = [m for m in ordered_methods(results.closed_loop) if any(results.record(m, d, K) for K in _ks(results))]
+    methods = [m for m in ordered_methods(results.closed_loop) if m in METHODS and any(results.record(m, d, K) for K in _ks(results))]
     if not methods:
         return None
     fig = Figure(figsize=(7, 4.2))

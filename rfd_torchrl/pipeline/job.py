@@ -23,9 +23,12 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
 from rfd_torchrl.pipeline.lanes import StageFuture, StageLanes
+from rfd_torchrl.pipeline.methods import BASELINES
 from rfd_torchrl.pipeline.stages import (
+    load_a2c2,
     load_policy,
     load_resolver,
+    stage_a2c2,
     stage_alignment,
     stage_banks,
     stage_base_policy,
@@ -38,7 +41,7 @@ from rfd_torchrl.pipeline.stages import (
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.base import Task
 
-__all__ = ["JobFutures", "submit_job", "submit_training", "closed_loop_conditions"]
+__all__ = ["JobFutures", "submit_job", "submit_training", "closed_loop_conditions", "baselines", "baseline_ks"]
 
 STUDENTS = ("ttrtc", "tss", "rfd")
 
@@ -62,6 +65,8 @@ class JobFutures:
     alignment: dict[tuple[str, int], StageFuture] = field(default_factory=dict)
     closed_loop: dict[tuple[str, int, int], StageFuture] = field(default_factory=dict)
     latency: StageFuture | None = None
+    #: A2C2's correction head, when a baseline uses it (``methods.baselines``).
+    a2c2: StageFuture | None = None
     #: ``() -> {"policies", "resolver", "trained"}``: the trained models, loaded once per process.
     models: Callable[[], dict] | None = field(default=None, repr=False)
 
@@ -95,7 +100,47 @@ def closed_loop_conditions(cfg: Mapping) -> list[tuple[str, int, int]]:
         for method in cfg["methods"]["closed_loop"]:
             with_pr = d == ablation or method in loop["pr_every_delay"]
             out += [(method, d, K) for K in ((1, loop["K"]) if with_pr else (1,))]
+    for d in loop["delays"]:  # the baselines where RFD+PR runs: paired with it
+        if d == ablation or "rfd" in loop["pr_every_delay"]:
+            out += [(m, d, K) for m in baselines(cfg) for K in baseline_ks(cfg, m)]
     return out
+
+
+def baselines(cfg: Mapping) -> list[str]:
+    """``methods.baselines`` (default none), checked against :data:`~.methods.BASELINES`.
+
+    Example:
+        >>> baselines({"methods": {"baselines": ["bid", "a2c2_rfd"]}})
+        ['bid', 'a2c2_rfd']
+        >>> baselines({"methods": {"baselines": ["bidd"]}})
+        Traceback (most recent call last):
+        ...
+        ValueError: methods.baselines has unknown baselines ['bidd']; expected some of ['bid', 'bid_rfd', 'a2c2', 'a2c2_rfd']
+    """
+    names = list((cfg.get("methods") or {}).get("baselines") or [])
+    unknown = [m for m in names if m not in BASELINES]
+    if unknown:
+        raise ValueError(f"methods.baselines has unknown baselines {unknown}; expected some of {list(BASELINES)}")
+    return names
+
+
+def baseline_ks(cfg: Mapping, method: str) -> list[int]:
+    """The ``K`` a baseline runs with: ``bid.K`` for ``bid``, ``closed_loop.K`` (PR's) for ``bid_rfd``, 1 for A2C2.
+
+    Example:
+        >>> cfg = {"bid": {"K": [16, 32]}, "closed_loop": {"K": 32}}
+        >>> baseline_ks(cfg, "bid"), baseline_ks(cfg, "bid_rfd"), baseline_ks(cfg, "a2c2")
+        ([16, 32], [32], [1])
+    """
+    if method == "bid":
+        ks = (cfg.get("bid") or {}).get("K") or []
+        ks = [ks] if isinstance(ks, int) else list(ks)
+        if not ks or not all(isinstance(k, int) and k >= 2 for k in ks):
+            raise ValueError(f"bid.K must be a list of proposal counts >= 2, got {ks!r}")
+        return ks
+    if method == "bid_rfd":
+        return [int(cfg["closed_loop"]["K"])]
+    return [1]
 
 
 def trained_students(cfg: Mapping) -> tuple[str, ...]:
@@ -264,15 +309,35 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 num_samples=align["samples"], k=align["k"], s=s, horizon=H, num_steps=N, seed=seed,
                 progress=progress),
                 after=[demos, *trained_f], priority=simulation_priority, group="evaluation")
-    # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR.
+    # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR,
+    #    and the baselines (docs/baselines.md) where RFD+PR runs; A2C2's needing its head, trained first.
     loop = cfg["closed_loop"]
+    a2c2_cfg = dict(cfg.get("a2c2") or {})
+    if any(BASELINES[m][1] == "a2c2" for m in baselines(cfg)):
+        job.a2c2 = submit("a2c2", lambda: stage_a2c2(
+            store, task, demos.result(), job.vla.result(), a2c2_cfg, s=s, d_max=cfg["delays"]["train_max"],
+            num_steps=N, seed=seed, progress=progress, logger=logger), after=[demos, job.vla], priority=1.0,
+            group="students")
+    head: dict = {}
+
+    def correction(method: str):
+        """A2C2's head and the stage it comes from, for an A2C2 baseline (loaded once per process)."""
+        if method not in BASELINES or BASELINES[method][1] != "a2c2":
+            return None, []
+        if not head:
+            head["head"] = load_a2c2(job.a2c2.result(), hidden=a2c2_cfg["hidden"])
+        return head["head"], [job.a2c2.result()]
+
     for method, d, K in closed_loop_conditions(cfg):
+        uses_head = method in BASELINES and BASELINES[method][1] == "a2c2"
         job.closed_loop[(method, d, K)] = submit(
             f"closed_loop_{method}_d{d}_K{K}", lambda method=method, d=d, K=K: stage_closed_loop(
                 store, task, models()["policies"], None if method == "sync" else models()["resolver"],
-                models()["trained"], method=method, delay=d, num_samples=K, episodes=loop["episodes"], s=s,
-                horizon=H, num_steps=N, seed=seed, progress=progress),
-            after=trained_f, priority=simulation_priority, group="evaluation")
+                models()["trained"] + correction(method)[1], method=method, delay=d, num_samples=K,
+                episodes=loop["episodes"], s=s, horizon=H, num_steps=N, seed=seed, progress=progress,
+                correction=correction(method)[0], correction_key=a2c2_cfg.get("observation_key") if uses_head else None,
+                bid={"decay": cfg["bid"]["decay"]} if method in ("bid", "bid_rfd") else None),
+            after=trained_f + ([job.a2c2] if uses_head else []), priority=simulation_priority, group="evaluation")
     # 8. Latency of proposal (K = 1 .. 32) and of resolution (after everything else: a quiet machine).
     lat = cfg["latency"]
     job.latency = submit("latency", lambda: stage_latency(
@@ -281,3 +346,4 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
         repeats=lat["repeats"], warmup=lat["warmup"], seed=seed),
         after=[demos, *trained_f, *job.alignment.values(), *job.closed_loop.values()], priority=-10.0)
     return job
+

@@ -22,7 +22,13 @@ from rfd_torchrl.eval.stats import compare_success
 from rfd_torchrl.pipeline.claims import (
     CONSISTENT, NOT_EVIDENCE, NOT_MEASURED, REPRODUCED, ClaimResult, format_measurement,
 )
-from rfd_torchrl.pipeline.comparisons import comparisons_markdown, preregistered_comparisons
+from rfd_torchrl.pipeline.comparisons import (
+    baseline_comparisons,
+    baselines_markdown,
+    comparisons_markdown,
+    preregistered_comparisons,
+)
+from rfd_torchrl.pipeline.methods import METHODS
 from rfd_torchrl.pipeline.schema import SPLITS, ClosedLoopRecord, Results, StateSummary, method_label, ordered_methods
 
 __all__ = ["render_markdown", "table", "format_state", "format_record", "title", "flat_settings"]
@@ -186,9 +192,18 @@ def _alignment(res: Results) -> list[str]:
 
 
 def _configurations(res: Results) -> list[tuple[str, int]]:
+    """The closed-loop rows: each method with ``K = 1`` and with PR's ``K``, then each baseline with every ``K`` run."""
     ks = (1,) if res.pr_K is None else (1, res.pr_K)
-    return [(m, K) for m in ordered_methods(res.closed_loop) for K in ks
-            if any(res.record(m, d, K) for d in res.delays)]
+    out = []
+    for m in ordered_methods(res.closed_loop):
+        mks = ks if m in METHODS else sorted({K for per_K in res.closed_loop[m].values() for K in per_K})
+        out += [(m, K) for K in mks if any(res.record(m, d, K) for d in res.delays)]
+    return out
+
+
+def _row_label(m: str, K: int) -> str:
+    """``"RFD+PR"`` for a paper method with ``K > 1``; a baseline's own name (BID's ``K`` is its own rule's)."""
+    return method_label(m) + ("+PR" if K > 1 and m in METHODS else "")
 
 
 def _detail_row(name: str, K: int, d: int, r: ClosedLoopRecord) -> list:
@@ -206,7 +221,7 @@ def _closed_loop(res: Results) -> list[str]:
     rows = [["VLA (sync, d = 0)", "1"] + [format_record(res.sync)] * len(res.delays)]
     detail = [] if res.sync is None else [_detail_row("VLA (sync)", 1, 0, res.sync)]
     for m, K in _configurations(res):
-        rows.append([method_label(m) + ("+PR" if K > 1 else ""), K] + [format_record(res.record(m, d, K))
+        rows.append([_row_label(m, K), K] + [format_record(res.record(m, d, K))
                                                                        for d in res.delays])
         for d in res.delays:
             r = res.record(m, d, K)
@@ -225,7 +240,7 @@ def _ablation(res: Results) -> list[str]:
     if K is None:
         return head + [f"{NOT_MEASURED} (no Propose-Resolve run).", ""]
     rows = []
-    for m in ordered_methods(res.closed_loop):
+    for m in (m for m in ordered_methods(res.closed_loop) if m in METHODS):
         r1, rk = res.record(m, d, 1), res.record(m, d, K)
         if r1 is None and rk is None:
             continue
@@ -310,7 +325,9 @@ def _comparisons(res: Results, entries: Sequence[Mapping] | None) -> list[str]:
         entries = preregistered_comparisons(res)
     note = "" if res.evidence else (f"size={res.size}: these numbers are no evidence for or against the paper's "
                                     "claims.")
-    return [comparisons_markdown(entries, size_note=note)]
+    out = [comparisons_markdown(entries, size_note=note)]
+    baselines = baselines_markdown(baseline_comparisons(res), size_note=note)
+    return out + ([baselines] if baselines else [])
 
 
 def render_markdown(results: Results, claims: Sequence[ClaimResult], *, controls: Mapping[str, Results],

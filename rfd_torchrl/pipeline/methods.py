@@ -14,6 +14,20 @@ name          proposer                                           network
 
 With ``K > 1`` the actor is Propose–Resolve (:class:`ProposeResolveActor` with the
 resolver); with ``K = 1`` it executes the single proposal.
+
+The baselines of ``docs/baselines.md`` (:data:`BASELINES`) wrap one of these proposers:
+
+============  =============================================================  ==================
+name          actor                                                          ``K``
+============  =============================================================  ==================
+``bid``       :class:`BIDActor` over the VLA's samples at ``o-`` (naive)     ``bid.K``
+``bid_rfd``   :class:`BIDActor` over RFD's proposals (PR's, another rule)    ``closed_loop.K``
+``a2c2``      naive's chunk + A2C2's per-step correction                     1
+``a2c2_rfd``  RFD's chunk + A2C2's per-step correction                       1
+============  =============================================================  ==================
+
+:func:`make_method_actor` builds any of :data:`ALL_METHODS` with what it adds to the delay
+transform (A2C2's ``step_module``).
 """
 from __future__ import annotations
 
@@ -23,6 +37,8 @@ import torch
 
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules import (
+    A2C2Correction,
+    CorrectionHead,
     BIDActor,
     NaiveAsyncProposer,
     PAINTProposer,
@@ -36,12 +52,18 @@ from rfd_torchrl.modules import (
     TTRTCProposer,
 )
 
-__all__ = ["METHODS", "ASYNC_METHODS", "make_proposer", "make_actor", "make_bid_actor"]
+__all__ = ["METHODS", "ASYNC_METHODS", "BASELINES", "ALL_METHODS", "make_proposer", "make_actor", "make_bid_actor",
+           "make_method_actor"]
 
 #: Every method name, in the paper's order.
 METHODS = ("sync", "naive", "rtc", "ttrtc", "paint", "tss", "rfd")
 #: The asynchronous proposers evaluated against the synchronous VLA.
 ASYNC_METHODS = ("naive", "rtc", "ttrtc", "paint", "tss", "rfd")
+
+#: The baselines: name -> (the method whose proposer they wrap, the wrapper: ``"bid"`` or ``"a2c2"``).
+BASELINES = {"bid": ("naive", "bid"), "bid_rfd": ("rfd", "bid"), "a2c2": ("naive", "a2c2"), "a2c2_rfd": ("rfd", "a2c2")}
+#: The paper's methods, then the baselines (the reports' order).
+ALL_METHODS = METHODS + tuple(BASELINES)
 
 _NETWORK = {"sync": "vla", "naive": "vla", "rtc": "vla", "paint": "vla", "ttrtc": "ttrtc", "tss": "tss", "rfd": "rfd"}
 
@@ -141,3 +163,52 @@ def make_bid_actor(
         weak_policies = dict(weak) if isinstance(weak, Mapping) else {name: weak for name in policies}
         weak_proposer = make_proposer(method, weak_policies, **kw)
     return BIDActor(proposer, s=s, weak_proposer=weak_proposer, **bid_kwargs)
+
+
+def make_method_actor(
+    method: str,
+    policies: Mapping[str, FlowPolicy],
+    *,
+    num_samples: int,
+    s: int,
+    resolver: Resolver | None = None,
+    correction: CorrectionHead | None = None,
+    correction_key=None,
+    num_steps: int = 10,
+    generator: torch.Generator | None = None,
+    **bid_kwargs,
+) -> tuple:
+    """``(actor, transform_kwargs)`` of any method of :data:`ALL_METHODS` with ``K = num_samples``.
+
+    The paper's methods are :func:`make_actor` (no extra transform arguments). ``bid`` and
+    ``bid_rfd`` are :func:`make_bid_actor` over naive's and RFD's proposers (backward
+    coherence only: no weak policy in the grid; ``bid_kwargs`` reach :class:`BIDActor`).
+    ``a2c2`` and ``a2c2_rfd`` execute naive's and RFD's chunks (``K = 1``; Propose-Resolve
+    with the resolver for ``K > 1``) with ``correction`` (a trained :class:`CorrectionHead`)
+    applied at every executed step: ``transform_kwargs = {"step_module":
+    A2C2Correction(correction)}``, reading the step's observation at ``correction_key``
+    (default ``"observation"``).
+
+    Example:
+        >>> from rfd_torchrl.models import MixerFlowPolicy
+        >>> vla = MixerFlowPolicy(obs_dim=3, action_dim=2, horizon=8, width=8, depth=1)
+        >>> actor, extra = make_method_actor("a2c2", {"vla": vla}, num_samples=1, s=3,
+        ...                                  correction=CorrectionHead(3, 2, 8, hidden=(8,)))
+        >>> type(actor.proposer).__name__, type(extra["step_module"]).__name__
+        ('NaiveAsyncProposer', 'A2C2Correction')
+        >>> type(make_method_actor("bid", {"vla": vla}, num_samples=4, s=3)[0]).__name__
+        'BIDActor'
+    """
+    kw = dict(num_samples=num_samples, s=s, num_steps=num_steps, generator=generator)
+    if method in METHODS:
+        return make_actor(method, policies, resolver=resolver, **kw), {}
+    if method not in BASELINES:
+        raise ValueError(f"unknown method {method!r}; expected one of {ALL_METHODS}")
+    base, wrapper = BASELINES[method]
+    if wrapper == "bid":
+        return make_bid_actor(base, policies, **kw, **bid_kwargs), {}
+    if correction is None:
+        raise ValueError(f"method {method!r} needs a trained A2C2 correction head (correction=)")
+    step = A2C2Correction(correction) if correction_key is None else A2C2Correction(correction,
+                                                                                   observation_key=correction_key)
+    return make_actor(base, policies, resolver=resolver, **kw), {"step_module": step}

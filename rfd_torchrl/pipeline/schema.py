@@ -32,7 +32,7 @@ from rfd_torchrl.pipeline.codecs import (  # noqa: F401  (SchemaError is part of
     _plain_mapping, _record, _sequence, _number, _integer, _boolean,
 )
 from rfd_torchrl.pipeline.codecs import Record as _Record
-from rfd_torchrl.pipeline.methods import METHODS
+from rfd_torchrl.pipeline.methods import ALL_METHODS, METHODS
 
 __all__ = [
     "SchemaError",
@@ -69,7 +69,8 @@ DEFAULT_SIZE = "default"
 EVIDENCE_SIZES = (DEFAULT_SIZE, "paper")
 #: Display names of the methods (``vla``: the VLA's own samples at ``o+``).
 METHOD_LABELS = {"sync": "VLA (sync)", "naive": "Naive", "rtc": "RTC", "ttrtc": "TT-RTC", "paint": "PAINT",
-                 "tss": "TSS", "rfd": "RFD", "vla": "VLA"}
+                 "tss": "TSS", "rfd": "RFD", "vla": "VLA",
+                 "bid": "BID", "bid_rfd": "BID over RFD", "a2c2": "A2C2", "a2c2_rfd": "A2C2 over RFD"}
 
 
 def method_label(method: str) -> str:
@@ -85,17 +86,17 @@ def method_label(method: str) -> str:
 
 
 def ordered_methods(names) -> list[str]:
-    """The asynchronous methods among ``names`` in the paper's order (``sync`` and ``vla`` left out).
+    """The asynchronous methods among ``names`` in the paper's order, then the baselines (``sync``, ``vla`` left out).
 
     Example:
-        >>> ordered_methods(["rfd", "sync", "rtc", "vla"])
-        ['rtc', 'rfd']
+        >>> ordered_methods(["bid", "rfd", "sync", "rtc", "vla"])
+        ['rtc', 'rfd', 'bid']
     """
     names = set(names)
-    return [m for m in METHODS if m in names and m != "sync"]
+    return [m for m in ALL_METHODS if m in names and m != "sync"]
 
 
-STR_KEY, DELAY_KEY, K_KEY, METHOD_KEY = STRING, _int_key(), _int_key("K"), _choice(METHODS)
+STR_KEY, DELAY_KEY, K_KEY, METHOD_KEY = STRING, _int_key(), _int_key("K"), _choice(ALL_METHODS)
 SWITCHES = _mapping(STR_KEY, SCALAR)
 
 

@@ -2,7 +2,8 @@
 
 The order follows the paper: (1) demonstrations, (2) base policy ("VLA"), (3) teacher
 banks, (4) TT-RTC / TSS / RFD students, (5) resolver, (6) distribution alignment,
-(7) closed-loop success, (8) latency. Every stage takes a :class:`Task` (any env and
+(7) closed-loop success, (8) latency; and A2C2's correction head (:func:`stage_a2c2`) for the
+baselines that use it. Every stage takes a :class:`Task` (any env and
 policy), its settings and its upstream stages, writes its outputs atomically into its
 own folder and returns the :class:`Stage`; ``load_*`` functions read them back.
 
@@ -40,10 +41,10 @@ from rfd_torchrl.eval.alignment import demonstration_states, rollout_states, sum
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.eval.latency import measure_latency
 from rfd_torchrl.models.interface import FlowPolicy
-from rfd_torchrl.modules import Resolver
+from rfd_torchrl.modules import CorrectionHead, Resolver
 from rfd_torchrl.utils.distributed import is_main, world
 from rfd_torchrl.utils.io import atomic_save
-from rfd_torchrl.pipeline.methods import make_actor, make_proposer
+from rfd_torchrl.pipeline.methods import BASELINES, make_actor, make_method_actor, make_proposer
 from rfd_torchrl.pipeline.store import Stage, StageStore, derive_seed
 from rfd_torchrl.tasks.base import Task
 from rfd_torchrl.training.fit import TrainSettings, fit_base_policy, fit_resolver, fit_student
@@ -53,8 +54,12 @@ __all__ = [
     "stage_base_policy", "stage_student", "load_policy",
     "stage_banks", "load_bank",
     "stage_resolver", "load_resolver",
+    "stage_a2c2", "load_a2c2",
     "stage_alignment", "stage_closed_loop", "stage_latency",
 ]
+
+#: The keys of the ``a2c2`` section (:func:`stage_a2c2`).
+A2C2_KEYS = ("steps", "batch_size", "lr", "hidden", "warmup_steps", "weight_decay", "grad_clip", "observation_key")
 
 
 #: Resolver settings that are not :class:`TrainSettings` fields: read by :func:`stage_resolver` itself.
@@ -283,6 +288,65 @@ def load_resolver(task: Task, stage: Stage, vla: FlowPolicy, *, s: int, hidden: 
     return resolver.eval()
 
 
+# (5b) --------------------------------------------------------------------------------
+def _nested(key) -> str | tuple[str, ...]:
+    """A config's key (``"observation"``, ``"observation.state"`` or a list) as a tensordict key."""
+    parts = tuple(key.split(".")) if isinstance(key, str) else tuple(str(k) for k in key)
+    if not parts or not all(parts):
+        raise ValueError(f"a2c2.observation_key must name an entry, e.g. 'observation' or 'observation.state'; "
+                         f"got {key!r}")
+    return parts[0] if len(parts) == 1 else parts
+
+
+def stage_a2c2(store: StageStore, task: Task, demos: Stage, vla: Stage, cfg: Mapping, *, s: int, d_max: int,
+               num_steps: int, seed: int, progress: bool = True, logger=None) -> Stage:
+    """A2C2's correction head (``docs/baselines.md``) trained on the demonstrations and the frozen VLA's chunks.
+
+    Pairs as :func:`~rfd_torchrl.training.a2c2.fit_a2c2` with positions ``k = d + j``
+    (``d`` uniform on ``0..d_max``, ``j`` on ``0..s-1``: the positions a delay-``d`` handoff
+    executes), the VLA's chunks sampled with ``num_steps`` Euler steps. ``cfg``: ``steps``,
+    ``batch_size``, ``lr``, ``hidden`` (the MLP's widths) and optionally ``warmup_steps``,
+    ``weight_decay``, ``grad_clip`` and ``observation_key`` (the head's observation: a
+    vector entry of the demonstrations and of the env's steps; default ``"observation"``).
+    """
+    from rfd_torchrl.training.a2c2 import fit_a2c2
+
+    unknown = sorted(set(cfg) - set(A2C2_KEYS))
+    missing = sorted({"steps", "batch_size", "lr", "hidden"} - set(cfg))
+    if unknown or missing:
+        raise ValueError(f"the a2c2 settings have unknown keys {unknown} and lack {missing}; known: {list(A2C2_KEYS)}")
+    obs_key = _nested(cfg.get("observation_key") or keys.OBSERVATION)
+    optional = {k: cfg[k] for k in ("warmup_steps", "weight_decay", "grad_clip") if cfg.get(k) is not None}
+
+    def run(path: Path) -> dict:
+        data = load_demonstrations(demos)
+        policy = load_policy(task, vla)
+        obs = data.data.get(obs_key)
+        if not isinstance(obs, torch.Tensor) or obs.dim() != 2:
+            raise ValueError(f"a2c2.observation_key {obs_key!r} must be a vector entry of the demonstrations, got "
+                             f"{type(obs).__name__} {tuple(getattr(obs, 'shape', ()))}")
+        torch.manual_seed(seed)
+        head = CorrectionHead(obs.shape[-1], data.actions.shape[-1], policy.horizon, hidden=tuple(cfg["hidden"]))
+        head, history = fit_a2c2(head, policy, data, horizon=policy.horizon, steps=int(cfg["steps"]),
+                                 batch_size=int(cfg["batch_size"]), lr=float(cfg["lr"]), seed=seed,
+                                 delays=range(d_max + 1), s=s, num_steps=num_steps, head_key=obs_key,
+                                 progress=progress, logger=logger, checkpoint_dir=path / CHECKPOINTS, **optional)
+        _save_trained(path, "head.pt", head.state_dict())
+        return {"final": history[-1], "seed": seed, "obs_dim": int(obs.shape[-1]),
+                "action_dim": int(data.actions.shape[-1]), "horizon": int(policy.horizon)}
+
+    return store.run("a2c2", {"cfg": dict(cfg), "s": s, "d_max": d_max, "num_steps": num_steps, "seed": seed}, run,
+                     deps=[demos, vla])
+
+
+def load_a2c2(stage: Stage, *, hidden: Sequence[int]) -> CorrectionHead:
+    """The correction head saved by :func:`stage_a2c2` (eval mode, no gradients)."""
+    summary = stage.summary
+    head = CorrectionHead(summary["obs_dim"], summary["action_dim"], summary["horizon"], hidden=tuple(hidden))
+    head.load_state_dict(torch.load(stage.path / "head.pt", weights_only=True))
+    return head.requires_grad_(False).eval()
+
+
 # (6) ---------------------------------------------------------------------------------
 def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], deps: Sequence[Stage],
                     demos: Stage, *, split: str, delay: int, methods: Sequence[str], num_states: int, num_samples: int,
@@ -335,8 +399,16 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
 # (7) ---------------------------------------------------------------------------------
 def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, FlowPolicy], resolver: Resolver | None,
                       deps: Sequence[Stage], *, method: str, delay: int, num_samples: int, episodes: int, s: int,
-                      horizon: int, num_steps: int, seed: int, progress: bool = True) -> Stage:
+                      horizon: int, num_steps: int, seed: int, progress: bool = True,
+                      correction: CorrectionHead | None = None, correction_key=None,
+                      bid: Mapping | None = None) -> Stage:
     """Closed-loop success of one (method, d, K); initial states and events shared through ``seed``.
+
+    ``method`` is any of :data:`~.methods.ALL_METHODS` (:func:`~.methods.make_method_actor`):
+    the A2C2 baselines need ``correction`` (:func:`load_a2c2`; its stage belongs in ``deps``)
+    and read the step's observation at ``correction_key`` (``a2c2.observation_key``; default
+    ``"observation"``); ``bid`` holds :class:`BIDActor`
+    settings of the BID baselines (``decay``), recorded in the stage's settings.
 
     With ``task.max_envs`` the episodes run in waves of at most that many envs
     (:func:`~rfd_torchrl.eval.closed_loop.evaluate`'s ``batch_size``), the same for every method.
@@ -347,20 +419,29 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
     stage_name = f"closed_loop_{method}_d{delay}_K{num_samples}"
 
     def run(path: Path) -> dict:
-        actor = make_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver, num_steps=num_steps,
-                           generator=_generator(policies["vla"], seed, stage_name))
+        actor, extra = make_method_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
+                                         correction=correction,
+                                         correction_key=None if correction_key is None else _nested(correction_key),
+                                         num_steps=num_steps, generator=_generator(policies["vla"], seed, stage_name),
+                                         **bid_kwargs)
         with torch.no_grad():
             result = evaluate(functools.partial(task.eval_env, seed=seed), actor, episodes=episodes,
                               delay=delay, s=s, H=horizon, seed=seed, progress=progress, batch_size=task.max_envs,
-                              index_waves=task.index_waves)
+                              index_waves=task.index_waves, transform_kwargs=extra or None)
         out = result.as_dict()
         out.pop("per_episode", None)
         out["handoffs"] = int(result.per_episode["handoffs"].sum())
         atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
+    wrapper = BASELINES.get(method, (None, None))[1]
+    bid_kwargs = dict(bid or {}) if wrapper == "bid" else {}
     settings = {"episodes": episodes, "seed": seed, "delay": delay, "K": num_samples, "s": s, "method": method,
                 "num_steps": num_steps}
+    if bid_kwargs:
+        settings["bid"] = bid_kwargs
+    if wrapper == "a2c2" and correction_key is not None:
+        settings["correction_key"] = list(correction_key) if isinstance(correction_key, tuple) else correction_key
     if task.max_envs is not None:  # episodes in waves (other seeds): part of what the stage computed
         settings["max_envs"] = task.max_envs
     return store.run(stage_name, settings, run, deps=list(deps))

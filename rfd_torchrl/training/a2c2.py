@@ -21,6 +21,7 @@ from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict
+from tensordict.utils import NestedKey
 from torch import Tensor
 
 from rfd_torchrl import keys
@@ -37,13 +38,16 @@ from rfd_torchrl.utils.checks import check_int
 __all__ = ["a2c2_pairs", "A2C2PairSampler", "vla_chunk_fn", "fit_a2c2"]
 
 
-def a2c2_pairs(demos: Demonstrations, starts: Tensor, positions: Tensor, chunks: Tensor) -> TensorDict:
+def a2c2_pairs(demos: Demonstrations, starts: Tensor, positions: Tensor, chunks: Tensor, *,
+               head_key: NestedKey | None = None) -> TensorDict:
     """The training pairs of windows starting at flat step indices ``starts`` ``[n]`` with chunks ``[n, H, A]``.
 
     Pair ``i``: observation ``o_{t0+k}``, base action ``chunks[i, k]``, position ``k``,
     target ``a_{t0+k}`` and ``valid`` (``t0 + k`` inside ``t0``'s episode; past the end the
     last step's entries are used and the pair is masked), with ``t0 = starts[i]``,
-    ``k = positions[i]``.
+    ``k = positions[i]``. The head's observation is the demonstrations' entry ``head_key``
+    (default their first observation key; a flat vector, e.g. ``("observation", "state")``
+    of an image-and-state observation), written at ``"observation"``.
 
     Example:
         >>> ep = TensorDict({"observation": torch.arange(3.0)[:, None], "action": 10 + torch.arange(3.0)[:, None]}, [3])
@@ -64,7 +68,11 @@ def a2c2_pairs(demos: Demonstrations, starts: Tensor, positions: Tensor, chunks:
     valid = step < ends
     step = torch.minimum(step, ends - 1)
     base = chunks.gather(1, positions.view(-1, 1, 1).expand(-1, 1, chunks.shape[-1])).squeeze(1)
-    return TensorDict({keys.OBSERVATION: data.get(demos.obs_keys[0])[step], A2C2_BASE_ACTION: base,
+    observation = data.get(demos.obs_keys[0] if head_key is None else head_key)[step]
+    if not isinstance(observation, Tensor):
+        raise ValueError(f"the head's observation {head_key or demos.obs_keys[0]!r} is a "
+                         f"{type(observation).__name__}, not a tensor; name a vector entry with head_key=")
+    return TensorDict({keys.OBSERVATION: observation, A2C2_BASE_ACTION: base,
                        keys.CHUNK_POSITION: positions, A2C2_TARGET: demos.actions[step].to(base.dtype),
                        A2C2_VALID: valid}, [starts.numel()])
 
@@ -90,8 +98,10 @@ def vla_chunk_fn(vla: FlowPolicy, *, num_steps: int = 10, generator: torch.Gener
 class A2C2PairSampler:
     """A batch source ``step -> TensorDict [batch_size]`` of A2C2 training pairs (see the module docstring).
 
-    ``chunk_fn(obs [n, O]) -> [n, H, A]`` gives the base chunks (physical), called once per
-    batch on the window starts' observations; ``generator`` draws ``t0`` and ``k``.
+    ``chunk_fn(obs) -> [n, H, A]`` gives the base chunks (physical), called once per batch on
+    the window starts' observations (the demonstrations' ``"observation"`` entry: a tensor
+    ``[n, O]`` or, for image-and-state observations, a tensordict); ``generator`` draws ``t0``
+    and ``k``; ``head_key`` is the head's observation (:func:`a2c2_pairs`).
 
     Example:
         >>> ep = TensorDict({"observation": torch.randn(6, 2), "action": torch.randn(6, 1)}, [6])
@@ -104,8 +114,9 @@ class A2C2PairSampler:
 
     def __init__(self, demos: Demonstrations, chunk_fn: Callable[[Tensor], Tensor], *, horizon: int, batch_size: int,
                  delays: Sequence[int] | None = None, s: int | None = None,
-                 generator: torch.Generator | None = None, episodes: Tensor | None = None):
-        self.demos, self.chunk_fn = demos, chunk_fn
+                 generator: torch.Generator | None = None, episodes: Tensor | None = None,
+                 head_key: NestedKey | None = None):
+        self.demos, self.chunk_fn, self.head_key = demos, chunk_fn, head_key
         self.horizon = check_int("horizon H", horizon, 1)
         self.batch_size = check_int("batch_size", batch_size, 1)
         self.generator = generator if generator is not None else torch.Generator().manual_seed(0)
@@ -136,7 +147,7 @@ class A2C2PairSampler:
         starts = self.steps[torch.randint(0, self.steps.numel(), (self.batch_size,), generator=g)]
         positions = self.positions(self.batch_size)
         chunks = self.chunk_fn(self.demos.data.get(self.demos.obs_keys[0])[starts])
-        return a2c2_pairs(self.demos, starts, positions, chunks)
+        return a2c2_pairs(self.demos, starts, positions, chunks, head_key=self.head_key)
 
 
 @_restores_global_rng
@@ -157,6 +168,7 @@ def fit_a2c2(
     grad_clip: float = 5.0,
     warmup_steps: int | None = None,
     episodes: Tensor | None = None,
+    head_key: NestedKey | None = None,
     log_every: int = 10,
     progress: bool = True,
     logger=None,
@@ -169,6 +181,7 @@ def fit_a2c2(
     ``obs [n, O] -> chunks [n, H, A]`` (physical; the head then normalises actions with
     the demonstrations' mean and std). The head's observation standardisation is set from
     the demonstrations. ``episodes``: train on these episode ids only (held-out sets).
+    ``head_key``: the head's observation entry of the demonstrations (:func:`a2c2_pairs`).
     Optimiser: AdamW (0.9, 0.95), weight decay 1e-3, clip 5, linear warm-up
     (``min(500, steps // 10)`` by default) then constant (the authors' Kinetix settings);
     TorchRL's trainer. Seeded with ``seed``; the caller's global RNG is left alone.
@@ -190,7 +203,11 @@ def fit_a2c2(
         raise ValueError(f"the VLA's chunks have H={vla.horizon}, got horizon={horizon!r}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
-    obs = demos.data.get(demos.obs_keys[0]).float()
+    obs = demos.data.get(demos.obs_keys[0] if head_key is None else head_key)
+    if not isinstance(obs, Tensor):
+        raise ValueError(f"the head's observation {head_key or demos.obs_keys[0]!r} is a {type(obs).__name__}, "
+                         "not a tensor; name a vector entry with head_key=")
+    obs = obs.float()
     if isinstance(vla, FlowPolicy):
         vla.eval()
         chunk_fn = vla_chunk_fn(vla, num_steps=num_steps, generator=gen)
@@ -202,7 +219,7 @@ def fit_a2c2(
         raise TypeError(f"vla must be a FlowPolicy or a callable obs -> chunks, got {type(vla).__name__}")
     head.set_stats(action_loc=loc, action_scale=scale, obs_loc=obs.mean(0), obs_scale=obs.std(0))
     sampler = A2C2PairSampler(demos, chunk_fn, horizon=horizon, batch_size=batch_size, delays=delays, s=s,
-                              generator=gen, episodes=episodes)
+                              generator=gen, episodes=episodes, head_key=head_key)
     warmup = min(500, steps // 10) if warmup_steps is None else warmup_steps
     config = OptimConfig(lr=lr, weight_decay=weight_decay, grad_clip=grad_clip, warmup_steps=warmup,
                          final_lr_fraction=1.0)

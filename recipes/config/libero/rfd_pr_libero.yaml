@@ -17,6 +17,7 @@ defaults:
   - /common/methods@methods
   - /common/latency@latency
   - /common/resolver@resolver
+  - /common/baselines@_global_
   - _self_
   - size: default
 
