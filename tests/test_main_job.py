@@ -7,6 +7,7 @@ first with a fake clock (known durations, known mean and p99).
 """
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import re
@@ -194,3 +195,44 @@ def test_realtime_recipe_refuses_an_unknown_key_by_name():
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode != 0
     assert "unknown key 'jitter_ms' in section 'latency'" in proc.stderr + proc.stdout
+
+
+def _continuity():
+    spec = importlib.util.spec_from_file_location("continuity", ROOT / "benchmarks" / "continuity.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_continuity_variant_is_fixed_first_and_at_zero_cost_is_the_main_jobs_run(smoke_run):
+    """``benchmarks/continuity.py`` on the smoke run: the comparison refuses to run before the calibration; at
+    ``seam_cost = 0`` the synchronous VLA, naive+PR and RFD+PR score every episode as the main job did."""
+    out_root, _ = smoke_run
+    continuity = _continuity()
+    overrides = ["size=smoke", "threads=1", f"out_root={out_root}", "progress=false"]
+    with pytest.raises(SystemExit, match="run `python benchmarks/continuity.py calibrate` first"):
+        continuity.compare(overrides, progress=False)
+    calibration = continuity.calibrate(overrides, [2.0], tolerance=1.0, progress=False)  # any cost is allowed
+    assert calibration["chosen_seam_cost"] == 2.0 and set(calibration["costs"]) == {"0", "2"}
+    demo = {c: calibration["costs"][c]["demonstrator"]["success_rate"] for c in ("0", "2")}
+    assert demo["0"] == demo["2"] > 0  # its seams stay under the rate limit: the cost never draws
+    comparison = continuity.compare(overrides, progress=False)
+    main = json.loads((out_root / "default" / "results.json").read_text())["closed_loop"]
+    rate = lambda rec: sum(rec["episode_success"]) / len(rec["episode_success"])  # noqa: E731
+    assert calibration["costs"]["0"]["sync"]["success_rate"] == rate(main["sync"]["0"]["K1"])
+    at_zero = comparison["costs"]["0"]
+    assert at_zero["rfd_K32"]["success_rate"] == rate(main["rfd"]["10"]["K32"])
+    assert at_zero["naive_K32"]["success_rate"] == rate(main["naive"]["10"]["K32"])
+    assert "torch" in comparison["versions"] and comparison["seam_cost"] == 2.0
+    assert (out_root / "default" / "continuity" / "comparison.md").exists()
+
+
+def test_seam_cost_rule_stops_at_the_first_cost_a_reference_cannot_afford():
+    choose = _continuity().choose_seam_cost
+    sync = {0.0: 0.80, 1.0: 0.79, 2.0: 0.70, 4.0: 0.80}
+    assert choose({"sync": sync}, tolerance=0.05) == 1.0  # 4.0's recovery is not taken
+    assert choose({"sync": sync, "demonstrator": {0.0: 1.0, 1.0: 0.9, 2.0: 1.0, 4.0: 1.0}}, tolerance=0.2) == 4.0
+    with pytest.raises(ValueError, match="add smaller costs"):
+        choose({"sync": {0.0: 0.8, 1.0: 0.5}}, tolerance=0.05)
+    with pytest.raises(ValueError, match="different costs"):
+        choose({"sync": {0.0: 0.8, 1.0: 0.8}, "demonstrator": {0.0: 1.0, 2.0: 1.0}}, tolerance=0.05)

@@ -209,7 +209,8 @@ class TrainedRun:
 
     Attributes: ``run`` (:class:`TaskRun`), ``task`` (:class:`~rfd_torchrl.tasks.base.Task`),
     ``cfg`` (the task's plain config), ``policies`` (``vla`` and the students), ``resolver``,
-    ``store`` (the task's :class:`~.store.StageStore`).
+    ``store`` (the task's :class:`~.store.StageStore`), ``trained`` (the training stages the
+    models come from: the upstream stages of anything evaluated with them).
     """
 
     run: TaskRun
@@ -218,6 +219,7 @@ class TrainedRun:
     policies: dict
     resolver: Any
     store: StageStore
+    trained: list = dataclasses.field(default_factory=list)
 
 
 def trained_models(tier: Tier, cfg, *, task: str | None = None) -> TrainedRun:
@@ -253,7 +255,7 @@ def trained_models(tier: Tier, cfg, *, task: str | None = None) -> TrainedRun:
     finally:
         lanes.close()
     return TrainedRun(run=run, task=built, cfg=task_cfg, policies=models["policies"], resolver=models["resolver"],
-                      store=store)
+                      store=store, trained=list(models["trained"]))
 
 
 def recipe_main(tier: Tier, config_dir: str | Path, config_name: str) -> Callable[[], Any]:

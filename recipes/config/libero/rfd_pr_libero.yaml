@@ -56,6 +56,7 @@ delays: {train_max: 20}
 resolver: {steps: 10000, batch_size: 256, lr: 1.0e-4, warmup_steps: 500, weight_decay: 1.0e-4, grad_clip: 5.0,
            final_lr_fraction: 0.05, checkpoint_every: 500, validate_every: 500}
 alignment: {delays: [5, 10, 15, 20], states: 64, rollout_states: 64, samples: 128, k: 5}
+a2c2: {observation_key: observation.state}   # the head reads LeRobot's 8-dim state (the cameras are the VLA's)
 closed_loop: {delays: [5, 10, 15, 20], episodes: 2000, K: 32, pr_every_delay: [rfd], ablation_delay: 10}
 
 hydra:

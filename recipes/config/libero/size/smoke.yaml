@@ -25,3 +25,6 @@ methods:
   alignment: [ttrtc, rfd]
   closed_loop: [rfd]                # sync, RFD and RFD + PR: every kind of closed-loop stage
   latency: rfd
+  baselines: [bid, bid_rfd, a2c2, a2c2_rfd]   # every baseline (docs/baselines.md) on SmolVLA
+bid: {K: [4]}
+a2c2: {steps: 4, batch_size: 8, hidden: [16], observation_key: observation.state}   # the head reads LeRobot's state

@@ -22,3 +22,6 @@ latency: {ks: [1, 8], repeats: 3, warmup: 1}
 methods:
   alignment: [ttrtc, rfd]
   closed_loop: [naive, rfd]
+  baselines: [bid, bid_rfd, a2c2, a2c2_rfd]   # every baseline (docs/baselines.md) through the simulator
+bid: {K: [8]}
+a2c2: {steps: 30, batch_size: 64}
