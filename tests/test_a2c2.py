@@ -54,6 +54,26 @@ def test_pairs_equal_a_hand_computed_example():
     assert A2C2Loss(head)(td)["loss_a2c2"].item() == pytest.approx((0.5 ** 2 + 0.25 ** 2) / 2)
 
 
+def test_an_image_and_state_observation_gives_the_vla_everything_and_the_head_its_state():
+    """LIBERO's layout: the VLA's chunks are sampled from the whole observation, the head reads one vector entry."""
+    obs = TensorDict({"state": torch.arange(4.0)[:, None] * torch.ones(4, 2), "image": torch.zeros(4, 3, 2, 2)}, [4])
+    demos = Demonstrations.from_episodes([TensorDict({"observation": obs, "action": torch.arange(4.0)[:, None]}, [4])])
+    seen = []
+
+    def chunk_fn(observation):
+        seen.append(observation)
+        return torch.zeros(observation.batch_size[0], 3, 1)
+
+    sampler = A2C2PairSampler(demos, chunk_fn, horizon=3, batch_size=5, head_key=("observation", "state"),
+                              generator=torch.Generator().manual_seed(0))
+    td = sampler(0)
+    assert isinstance(seen[0], TensorDict) and set(seen[0].keys()) == {"state", "image"}
+    step = torch.minimum(td[keys.CHUNK_POSITION] + seen[0]["state"][:, 0].long(), torch.tensor(3))
+    assert torch.equal(td["observation"][:, 0], step.float())  # o_{t0 + k}'s state (episode of 4 steps: clipped)
+    with pytest.raises(ValueError, match="not a tensor; name a vector entry with head_key="):
+        a2c2_pairs(demos, torch.tensor([0]), torch.tensor([0]), torch.zeros(1, 3, 1))
+
+
 @pytest.mark.parametrize("delays", [None, (1, 2)])
 def test_sampled_pairs_follow_the_definition(delays):
     demos = _tiny_demos()

@@ -91,7 +91,8 @@ def test_report_numbers_are_the_stage_outputs(smoke_run):
     (demo_stage,) = stages.glob("demonstrations-*")
     assert json.loads((demo_stage / "stage.json").read_text())["summary"] == results["demonstrations"]
     assert results["demonstrations"]["episodes"] == 2
-    expected = {("sync", "0", "K1"), ("rfd", "3", "K1"), ("rfd", "3", "K4")}
+    expected = {("sync", "0", "K1"), ("rfd", "3", "K1"), ("rfd", "3", "K4"),
+                ("bid", "3", "K4"), ("a2c2_rfd", "3", "K1")}  # the baselines on SmolVLA (size=smoke)
     got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
     assert got == expected
     s = 4
@@ -105,6 +106,13 @@ def test_report_numbers_are_the_stage_outputs(smoke_run):
         # s = 4 executed actions per chunk (the checkpoint's n_action_steps is its whole chunk of 10)
         length, handoffs = per_episode["length"], per_episode["handoffs"]
         assert torch.equal(handoffs, (length + s - 1) // s), (length, handoffs)
+    # A2C2's head read LeRobot's 8-dim state (a2c2.observation_key), and its stage fed the corrected run
+    (head_stage,) = stages.glob("a2c2-*")
+    head = json.loads((head_stage / "stage.json").read_text())
+    assert head["summary"]["obs_dim"] == 8 and head["config"]["cfg"]["observation_key"] == "observation.state"
+    (a2c2_stage,) = stages.glob("closed_loop_a2c2_rfd_d3_K1-*")
+    assert head_stage.name.split("-")[-1] in json.loads((a2c2_stage / "stage.json").read_text())["deps"]
+    assert "### Baselines against RFD+PR" in report and "| rfd K=4 vs bid K=4 | 3 | 2 |" in report
     for split in ("demo", "rollout"):
         (stage,) = stages.glob(f"alignment_{split}_d3-*")
         saved = torch.load(stage / "alignment.pt", weights_only=False)["per_state"]

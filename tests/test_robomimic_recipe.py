@@ -62,7 +62,8 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
     assert "event_cut" not in json.dumps(json.loads((rfd_stage / "stage.json").read_text())["config"])
     # closed loop: the reported rates are the per-episode outcomes the stages saved
     expected = {("sync", "0", "K1"), ("naive", "10", "K1"), ("naive", "10", "K8"), ("rfd", "10", "K1"),
-                ("rfd", "10", "K8")}
+                ("rfd", "10", "K8"),  # and the baselines (size=smoke lists all four; bid.K = [8]):
+                ("bid", "10", "K8"), ("bid_rfd", "10", "K8"), ("a2c2", "10", "K1"), ("a2c2_rfd", "10", "K1")}
     got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
     assert got == expected
     for method, d, k in expected:
@@ -73,6 +74,17 @@ def test_report_numbers_are_the_stage_outputs_and_versions_are_stamped(smoke_run
         assert r["success_rate"] == pytest.approx(float(per_episode["success"].float().mean()))
         assert r["episode_success"] == per_episode["success"].tolist()
         assert 0 < r["mean_length"] <= 150
+    # the baselines: their rows, and their paired differences against RFD+PR from the same per-episode outcomes
+    (head_stage,) = stages.glob("a2c2-*")
+    assert json.loads((head_stage / "stage.json").read_text())["config"]["cfg"]["steps"] == 30
+    baselines = report.split("### Baselines against RFD+PR")[1]
+    rfd = results["closed_loop"]["rfd"]["10"]["K8"]["episode_success"]
+    for method, k in (("bid", 8), ("bid_rfd", 8), ("a2c2", 1), ("a2c2_rfd", 1)):
+        other = results["closed_loop"][method]["10"][f"K{k}"]["episode_success"]
+        diff = 100 * (sum(rfd) - sum(other)) / len(rfd)
+        assert f"| rfd K=8 vs {method} K={k} | 10 | 4 | {diff:+.1f} [" in baselines
+    assert "| BID over RFD | 8 |" in report and "BID over RFD, K = 8 (d = 10)" in \
+        (out_root / "default" / "report.md").read_text()
     # alignment on demonstration and rollout states: means of the saved per-state values
     for split in ("demo", "rollout"):
         (stage,) = stages.glob(f"alignment_{split}_d10-*")

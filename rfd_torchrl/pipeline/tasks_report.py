@@ -13,6 +13,7 @@ from typing import Mapping
 
 from rfd_torchrl.utils.io import atomic_write_text
 
+from rfd_torchrl.pipeline.methods import METHODS
 from rfd_torchrl.pipeline.markdown import table
 from rfd_torchrl.pipeline.schema import Results, method_label, ordered_methods
 
@@ -61,8 +62,13 @@ def write_tasks_report(results: Mapping[str, Results], out_dir: str | os.PathLik
         rows.append([f"[{name}]({name}/report.md)", "sync VLA (d = 0)", _cell(res, "sync", 0, 1), ""])
         K = res.pr_K
         for method in ordered_methods(m for m in res.closed_loop if m != "sync"):
+            if method not in METHODS:  # a baseline: one row per K it ran with, in the K = 1 column's place
+                for k in sorted(res.closed_loop[method].get(d, {})):
+                    rows.append(["", f"{method_label(method)}, K = {k} (d = {d})", _cell(res, method, d, k), ""])
+                continue
             rows.append(["", f"{method_label(method)} (d = {d})", _cell(res, method, d, 1),
                          _cell(res, method, d, K) if K is not None else "-"])
     K = first.pr_K
-    lines += [table(["task", "method", "K = 1", f"K = {K} + PR" if K else "K + PR"], rows), ""]
+    lines += [table(["task", "method", "K = 1 (a baseline: its own K)", f"K = {K} + PR" if K else "K + PR"], rows),
+              ""]
     return atomic_write_text(out / "report.md", "\n".join(lines))

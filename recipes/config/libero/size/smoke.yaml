@@ -25,6 +25,6 @@ methods:
   alignment: [ttrtc, rfd]
   closed_loop: [rfd]                # sync, RFD and RFD + PR: every kind of closed-loop stage
   latency: rfd
-  baselines: [bid, bid_rfd, a2c2, a2c2_rfd]   # every baseline (docs/baselines.md) on SmolVLA
+  baselines: [bid, a2c2_rfd]       # BID over the VLA, A2C2 over RFD: both rules on SmolVLA (each stage ~45 s here)
 bid: {K: [4]}
 a2c2: {steps: 4, batch_size: 8, hidden: [16], observation_key: observation.state}   # the head reads LeRobot's state
