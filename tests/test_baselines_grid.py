@@ -131,3 +131,15 @@ def test_baseline_differences_equal_a_brute_force_mean_over_delays():
     text = baselines_markdown([bid, a2c2])
     assert "| rfd K=8 vs a2c2 K=1 | 10 | 5 | -60.0 [" in text
     assert baselines_markdown([]) == ""
+
+
+def test_baselines_never_enter_the_preregistered_comparisons():
+    """``rfd_pr_vs_best_single`` picks among the paper's methods; an A2C2 run with one proposal is no rival."""
+    from rfd_torchrl.pipeline.comparisons import preregistered_comparisons
+
+    rec = lambda *ep: {"episode_success": list(ep)}  # noqa: E731
+    loop = {"rfd": {10: {8: rec(1, 1, 0, 1)}}, "rtc": {10: {1: rec(1, 0, 0, 0)}},
+            "a2c2": {10: {1: rec(1, 1, 1, 1)}}}
+    (best,) = preregistered_comparisons(SimpleNamespace(closed_loop=loop, config={"closed_loop": {"K": 8}}),
+                                        ["rfd_pr_vs_best_single"], resamples=200)
+    assert best["competitor"] == "rtc" and best["estimate"] == pytest.approx(0.5)

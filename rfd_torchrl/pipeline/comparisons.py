@@ -98,9 +98,12 @@ def _run_K(results, table) -> int | None:
 
 
 def _method_order(results, table) -> list[str]:
-    """The run's asynchronous methods: ``config["methods"]["closed_loop"]`` order, then the others run (paper order)."""
+    """The run's asynchronous methods: ``config["methods"]["closed_loop"]`` order, then the others run (paper order).
+
+    The baselines (:data:`~.methods.BASELINES`) are left out: the pre-registered comparisons name the
+    paper's methods (the baselines have :func:`baseline_comparisons`)."""
     configured = list(((results.config or {}).get("methods") or {}).get("closed_loop") or [])
-    run = {m for (m, _, _) in table} - set(configured)
+    run = {m for (m, _, _) in table} - set(configured) - set(BASELINES)
     present = [m for m in METHODS if m in run] + sorted(run - set(METHODS))
     return [m for m in configured + present if m not in ("sync", "vla")]
 

@@ -110,7 +110,8 @@ def plot_ablation(results: Results, arrays: ReportArrays | None, path: Path) -> 
         None
     """
     d = results.d_max
-    methods = [m for m in ordered_methods(results.closed_loop) if m in METHODS and any(results.record(m, d, K) for K in _ks(results))]
+    methods = [m for m in ordered_methods(results.closed_loop)
+               if m in METHODS and any(results.record(m, d, K) for K in _ks(results))]
     if not methods:
         return None
     fig = Figure(figsize=(7, 4.2))

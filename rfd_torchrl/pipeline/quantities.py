@@ -66,7 +66,8 @@ def config_label(method: str, K: int) -> str:
     """
     if method == "sync":
         return method_label(method)
-    return f"{method_label(method)}+PR (K={K})" if K != 1 else f"{method_label(method)} (K={K})"
+    pr = K != 1 and method in METHODS  # a baseline with K proposals selects by its own rule, not PR
+    return f"{method_label(method)}+PR (K={K})" if pr else f"{method_label(method)} (K={K})"
 
 
 # ----------------------------------------------------------------------------- measurements
@@ -266,8 +267,8 @@ class SuccessGap:
         rivals = None if self.rivals is None else tuple((m, _k(res, k)) for m, k in self.rivals)
         if rivals is None:
             ks = dict.fromkeys(_k(res, k) for k in self.rival_ks)
-            rivals = tuple((m, k) for m in ordered_methods(res.closed_loop) if m != self.method for k in ks
-                           if _record(res, m, k) is not None)
+            rivals = tuple((m, k) for m in ordered_methods(res.closed_loop)  # the paper's rivals, no baseline
+                           if m != self.method and m in METHODS for k in ks if _record(res, m, k) is not None)
             if not rivals:
                 return [], ["other asynchronous methods"]
         out, missing = [], []
