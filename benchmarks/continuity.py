@@ -36,7 +36,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
-DEFAULT_COSTS = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+DEFAULT_COSTS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)  # the amended grid (docs/embedded_env.md)
 
 
 def choose_seam_cost(references: dict[str, dict[float, float]], *, tolerance: float) -> float:
@@ -141,11 +141,14 @@ def calibrate(overrides: list[str], costs, tolerance: float, progress: bool) -> 
                             "seam_violation_rate": summary.get("seam_violation_rate")}}
         print(f"c = {c:g}: demonstrator {_pct(rows[c]['demonstrator']['success_rate'])}, "
               f"sync VLA {_pct(rows[c]['sync']['success_rate'])}")
-    chosen = choose_seam_cost({ref: {c: r[ref]["success_rate"] for c, r in rows.items()}
-                               for ref in ("demonstrator", "sync")}, tolerance=tolerance)
+    try:
+        chosen, why = choose_seam_cost({ref: {c: r[ref]["success_rate"] for c, r in rows.items()}
+                                        for ref in ("demonstrator", "sync")}, tolerance=tolerance), None
+    except ValueError as err:  # no admissible cost: written down as such, and the comparison refuses
+        chosen, why = None, str(err)
     out = {"phase": "calibrate", "overrides": overrides, "rule": f"the largest c at which the demonstrator and the "
            f"synchronous VLA each keep their c = 0 success within {100 * tolerance:g} points (costs in increasing "
-           "order, stop at the first that costs either more)", "tolerance": tolerance, "chosen_seam_cost": chosen, "seed": trained.cfg["seed"],
+           "order, stop at the first that costs either more)", "tolerance": tolerance, "chosen_seam_cost": chosen, "no_admissible_cost": why, "seed": trained.cfg["seed"],
            "episodes": trained.cfg["closed_loop"]["episodes"],
            "costs": {f"{c:g}": r for c, r in rows.items()}, "versions": library_versions()}
     folder = _folder(trained)
@@ -155,7 +158,9 @@ def calibrate(overrides: list[str], costs, tolerance: float, progress: bool) -> 
         viol = r["sync"]["seam_violation_rate"]
         lines.append(f"| {c:g} | {_pct(r['demonstrator']['success_rate'])} | {_pct(r['sync']['success_rate'])} | "
                      f"{'-' if viol is None else _pct(viol)} |")
-    text = "\n".join(lines) + f"\n\nChosen: c* = {chosen:g} ({out['rule']}).\n"
+    verdict = (f"Chosen: c* = {chosen:g}" if chosen is not None else
+               "No admissible cost: the comparison cannot run on this grid; add smaller costs")
+    text = "\n".join(lines) + f"\n\n{verdict} ({out['rule']}).\n"
     atomic_write_text(folder / "calibration.md", text)
     print(text)
     return out
@@ -174,6 +179,9 @@ def compare(overrides: list[str], progress: bool) -> dict:
                          "seam cost is fixed from the demonstrator and the synchronous VLA before any asynchronous "
                          "method runs)")
     calibration = json.loads((folder / "calibration.json").read_text())
+    if calibration["chosen_seam_cost"] is None:
+        raise SystemExit(f"the calibration in {folder} found no admissible seam cost "
+                         f"({calibration['no_admissible_cost']}): calibrate again with smaller --costs")
     chosen, cfg = float(calibration["chosen_seam_cost"]), trained.cfg
     d, K = max(cfg["closed_loop"]["delays"]), int(cfg["closed_loop"]["K"])
     out = {"phase": "compare", "overrides": overrides, "seam_cost": chosen, "delay": d, "K": K, "seed": cfg["seed"],

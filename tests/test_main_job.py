@@ -225,6 +225,13 @@ def test_continuity_variant_is_fixed_first_and_at_zero_cost_is_the_main_jobs_run
     assert at_zero["naive_K32"]["success_rate"] == rate(main["naive"]["10"]["K32"])
     assert "torch" in comparison["versions"] and comparison["seam_cost"] == 2.0
     assert (out_root / "default" / "continuity" / "comparison.md").exists()
+    # a grid with no admissible cost (a negative tolerance: every cost "costs" the references) is written down as
+    # such, and the comparison then refuses
+    none = continuity.calibrate(overrides, [2.0], tolerance=-0.01, progress=False)
+    assert none["chosen_seam_cost"] is None and "add smaller costs" in none["no_admissible_cost"]
+    assert "No admissible cost" in (out_root / "default" / "continuity" / "calibration.md").read_text()
+    with pytest.raises(SystemExit, match="found no admissible seam cost"):
+        continuity.compare(overrides, progress=False)
 
 
 def test_seam_cost_rule_stops_at_the_first_cost_a_reference_cannot_afford():
