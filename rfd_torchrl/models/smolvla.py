@@ -42,18 +42,25 @@ language either as ``"task"`` strings or as ``observation.language.tokens`` /
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import math
 from collections.abc import Mapping, Sequence
 
 import torch
-from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from rfd_torchrl import keys
 from rfd_torchrl.models.interface import FlowPolicy
+from rfd_torchrl.models.lerobot_common import (
+    affine_from_postprocessor,
+    base_context,
+    check_key_map,
+    gather_inputs,
+    language_of,
+    load_checkpoint,
+    shared_prefix_attention,
+)
 from rfd_torchrl.utils.optional import missing_stack
 
 __all__ = ["SmolVLAFlowPolicy", "TRAINABLE", "load_tokenizer"]
@@ -78,33 +85,6 @@ def _lerobot():
         raise missing_stack("smolvla", "SmolVLAFlowPolicy", err) from err
     return dict(modeling=modeling_smolvla, expert=smolvlm_with_expert, newline=SmolVLANewLineProcessor,
                 tokenizer=TokenizerProcessorStep, make_processors=make_smolvla_pre_post_processors)
-
-
-def _task_list(value, n: int) -> list[str]:
-    """``n`` task strings from a string, a list, or tensordict non-tensor data."""
-    if isinstance(value, NonTensorStack):
-        value = value.tolist()
-    elif isinstance(value, NonTensorData):
-        value = value.data
-    if isinstance(value, str):
-        return [value] * n
-    flat: list = []
-
-    def walk(v):
-        if isinstance(v, str):
-            flat.append(v)
-        elif isinstance(v, Sequence):
-            for x in v:
-                walk(x)
-        else:
-            raise TypeError(f"task must be strings, got {type(v).__name__}: {v!r}")
-
-    walk(value)
-    if len(flat) == 1:
-        return flat * n
-    if len(flat) != n:
-        raise ValueError(f"got {len(flat)} task strings for a batch of {n} observations")
-    return flat
 
 
 def _tokenize(text_steps, task: str | Sequence[str]) -> tuple[Tensor, Tensor]:
@@ -164,19 +144,6 @@ def _apply_rope(x: Tensor, sin: Tensor, cos: Tensor) -> Tensor:
     return torch.cat([x1 * cos - x2 * sin, x2 * cos + x1 * sin], dim=-1).to(dtype)
 
 
-def _shared_trailing_dims(context: TensorDictBase) -> int:
-    """How many trailing batch dimensions every context leaf broadcasts (stride 0 or size 1)."""
-    nd = context.batch_dims
-    leaves = list(context.values(include_nested=True, leaves_only=True))
-    shared = 0
-    for dim in reversed(range(nd)):
-        if all(t.shape[dim] == 1 or t.stride(dim) == 0 for t in leaves):
-            shared += 1
-        else:
-            break
-    return shared
-
-
 class SmolVLAFlowPolicy(FlowPolicy):
     """A LeRobot ``SmolVLAPolicy`` as a flow chunk policy with per-position flow times.
 
@@ -231,11 +198,7 @@ class SmolVLAFlowPolicy(FlowPolicy):
             steps=[s for s in preprocessor.steps if not isinstance(s, text_steps)], name=preprocessor.name,
             to_transition=preprocessor.to_transition, to_output=preprocessor.to_output)
         self.input_keys = [k for k, f in config.input_features.items() if f.type.name in ("STATE", "VISUAL")]
-        key_map = dict(key_map or {})
-        unknown = sorted(set(key_map) - set(self.input_keys))
-        if unknown:
-            raise KeyError(f"key_map names {unknown}, which are not input features of the policy ({self.input_keys})")
-        self.key_map = {k: key_map.get(k, k) for k in self.input_keys}
+        self.key_map = check_key_map(key_map, self.input_keys)
         self.task = task
         self._time_embedding = lr["modeling"].create_sinusoidal_pos_embedding
         self._make_att_2d_masks = lr["modeling"].make_att_2d_masks
@@ -259,23 +222,7 @@ class SmolVLAFlowPolicy(FlowPolicy):
             >>> SmolVLAFlowPolicy.from_pretrained(d + "/ckpt").action_dim
             2
         """
-        modeling = _lerobot()["modeling"]
-        from lerobot.processor import PolicyProcessorPipeline
-        from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-
-        try:
-            with contextlib.redirect_stdout(io.StringIO()):  # LeRobot prints what it loads
-                policy = modeling.SmolVLAPolicy.from_pretrained(repo_or_dir)
-            pre = PolicyProcessorPipeline.from_pretrained(repo_or_dir, config_filename="policy_preprocessor.json")
-            post = PolicyProcessorPipeline.from_pretrained(
-                repo_or_dir, config_filename="policy_postprocessor.json",
-                to_transition=policy_action_to_transition, to_output=transition_to_policy_action)
-        except (OSError, ValueError) as err:  # missing files, unreachable hub, malformed id
-            raise OSError(
-                f"could not load SmolVLA {repo_or_dir!r} ({err}). Without network access, download it first "
-                f"(`huggingface-cli download {repo_or_dir}`) and pass the local directory, or set HF_HUB_OFFLINE=1 "
-                "to use the hub cache"
-            ) from err
+        policy, pre, post = load_checkpoint(_lerobot()["modeling"].SmolVLAPolicy, repo_or_dir, "SmolVLA")
         return cls(policy, pre, post, **kwargs)
 
     def set_trainable(self, trainable: str) -> None:
@@ -304,9 +251,7 @@ class SmolVLAFlowPolicy(FlowPolicy):
     @torch.no_grad()
     def _set_stats_from_postprocessor(self) -> None:
         """Reads the affine action map off LeRobot's unnormaliser: ``a = scale * x + loc``."""
-        probe = torch.stack([torch.zeros(self.action_dim), torch.ones(self.action_dim)])
-        out = self.postprocessor(probe.clone()).to(torch.float32)
-        loc, scale = out[0], out[1] - out[0]
+        loc, scale = affine_from_postprocessor(self.postprocessor, self.action_dim)
         self.set_action_stats(loc, scale, min_scale=torch.finfo(torch.float32).tiny)
 
     # ------------------------------------------------------------------ observations
@@ -337,38 +282,12 @@ class SmolVLAFlowPolicy(FlowPolicy):
             >>> batch["observation.state"].shape[0], shape
             (6, torch.Size([2, 3]))
         """
-        if not isinstance(observation, (TensorDictBase, Mapping)):
-            raise TypeError(f"a SmolVLA observation is a TensorDict or a mapping, got {type(observation).__name__}")
-        missing = [f"{k!r} (as {v!r})" for k, v in self.key_map.items() if v not in observation.keys(True)]
-        if missing:
-            raise KeyError(f"observation lacks the policy's input features {missing}; "
-                           f"it has {sorted(map(str, observation.keys()))}")
-        first = observation[self.key_map[self.input_keys[0]]]
-        nfeat = len(self.config.input_features[self.input_keys[0]].shape)
-        shape = first.shape[: first.ndim - nfeat]
-        n = math.prod(shape)
-        batch = {}
-        for k, src in self.key_map.items():
-            value = observation[src]
-            expected = tuple(self.config.input_features[k].shape)
-            if tuple(value.shape[len(shape):]) != expected or value.shape[:len(shape)] != shape:
-                raise ValueError(f"observation {src!r} has shape {tuple(value.shape)}, expected {tuple(shape)} + {expected}")
-            value = value.reshape(n, *expected)
-            if value.dtype == torch.uint8:  # camera frames as stored (0..255): the policy reads [0, 1]
-                value = value.to(torch.float32) / 255.0
-            batch[k] = value.to(torch.float32)
-        keys_present = observation.keys()
-        if LANG_TOKENS in keys_present:
-            batch[LANG_TOKENS] = observation[LANG_TOKENS].reshape(n, -1)
-            batch[LANG_MASK] = observation[LANG_MASK].reshape(n, -1).bool()
+        batch, shape = gather_inputs(observation, self.key_map, self.config)
+        language = language_of(observation, math.prod(shape), self.task)
+        if language[0] == "tokens":
+            batch[LANG_TOKENS], batch[LANG_MASK] = language[1:]
         else:
-            if "task" in keys_present:
-                task = observation.get("task") if isinstance(observation, TensorDictBase) else observation["task"]
-            elif self.task is not None:
-                task = self.task
-            else:
-                raise KeyError("observation has no 'task' and no language tokens, and the policy has no default task=")
-            batch[LANG_TOKENS], batch[LANG_MASK] = self.tokenize(_task_list(task, n))
+            batch[LANG_TOKENS], batch[LANG_MASK] = self.tokenize(language[1])
         out = self._obs_pipeline(batch)
         return out, shape
 
@@ -407,16 +326,10 @@ class SmolVLAFlowPolicy(FlowPolicy):
     def velocity(self, z: Tensor, tau: Tensor, context: TensorDictBase) -> Tensor:
         """SmolVLA's action expert over the cached prefix, one flow time per position ``tau [*B, H]``."""
         batch = z.shape[:-2]
-        if tuple(context.batch_size) != tuple(batch):
-            raise ValueError(f"context batch {tuple(context.batch_size)} does not match chunk batch {tuple(batch)}")
         if z.shape[-2:] != (self.horizon, self.action_dim) or tau.shape != z.shape[:-1]:
             raise ValueError(f"expected z [*B, {self.horizon}, {self.action_dim}] and tau [*B, {self.horizon}], "
                              f"got {tuple(z.shape)} and {tuple(tau.shape)}")
-        shared = _shared_trailing_dims(context)
-        nd = context.batch_dims
-        base = context[(slice(None),) * (nd - shared) + (0,) * shared] if shared else context
-        base = base.reshape(-1)
-        group = math.prod(batch[nd - shared:])  # chunks per cached prefix
+        base, group = base_context(context, batch)  # group: chunks per cached prefix
         x = self._embed_suffix(z.reshape(-1, *z.shape[-2:]), tau.reshape(-1, tau.shape[-1]))
         x = self._expert(x, base, group)
         v = self.policy.model.action_out_proj(x.to(torch.float32))
@@ -482,34 +395,5 @@ class SmolVLAFlowPolicy(FlowPolicy):
 
     @staticmethod
     def _attention(q: Tensor, kp: Tensor, vp: Tensor, valid: Tensor, own_kv, group: int) -> Tensor:
-        """Softmax attention of ``S`` chunks per prefix to the shared prefix and (optionally) causally to themselves.
-
-        ``q [N*S, H, heads, hd]``; ``kp, vp [N, kv, L, hd]`` shared by the ``S`` chunks of a
-        prefix (never copied); ``valid [N, L]``; ``own_kv`` the chunk's own keys/values
-        ``[N*S, H, kv, hd]`` or ``None``. The softmax runs over prefix and own keys jointly,
-        as in SmolVLA's eager attention (scores in float32).
-        """
-        n, kv, L, hd = kp.shape
-        H, heads = q.shape[1], q.shape[2]
-        g = heads // kv  # grouped-query attention: query head h reads key head h // g
-        # [N, kv, S, g*H, hd]: the S chunks' queries against the prefix as one matrix product
-        qg = q.float().reshape(n, group, H, kv, g, hd).permute(0, 3, 1, 4, 2, 5).reshape(n, kv, group, g * H, hd)
-        scale = hd ** -0.5
-        big_neg = torch.finfo(torch.float32).min
-        s_prefix = torch.matmul(qg.reshape(n, kv, group * g * H, hd), kp.float().transpose(-1, -2)) * scale
-        s_prefix = s_prefix.masked_fill(~valid[:, None, None, :], big_neg).reshape(n, kv, group, g * H, L)
-        if own_kv is None:
-            probs = torch.softmax(s_prefix, dim=-1)
-            out = torch.matmul(probs.to(vp.dtype).reshape(n, kv, group * g * H, L), vp)
-        else:
-            k_own, v_own = (t.reshape(n, group, H, kv, hd).permute(0, 3, 1, 2, 4) for t in own_kv)  # [N, kv, S, H, hd]
-            s_own = torch.matmul(qg, k_own.float().transpose(-1, -2)) * scale  # [N, kv, S, g*H, H]
-            causal = torch.ones(H, H, dtype=torch.bool, device=q.device).tril().repeat(g, 1)
-            s_own = s_own.masked_fill(~causal, big_neg)
-            probs = torch.softmax(torch.cat([s_prefix, s_own], dim=-1), dim=-1)
-            p_prefix, p_own = probs[..., :L], probs[..., L:]
-            out = torch.matmul(p_prefix.to(vp.dtype).reshape(n, kv, group * g * H, L), vp)
-            out = out.reshape(n, kv, group, g * H, hd) + torch.matmul(p_own.to(v_own.dtype), v_own)
-        # back to [N*S, H, heads*hd] with head index kv*g + g'
-        out = out.reshape(n, kv, group, g, H, hd).permute(0, 2, 4, 1, 3, 5)
-        return out.reshape(n * group, H, heads * hd)
+        """:func:`~rfd_torchrl.models.lerobot_common.shared_prefix_attention` with causal action tokens."""
+        return shared_prefix_attention(q, kp, vp, valid, own_kv, group, causal=True)
