@@ -142,6 +142,12 @@ class PI0FlowPolicy(FlowPolicy):
             postprocessor = post if postprocessor is None else postprocessor
         self.preprocessor, self.postprocessor = preprocessor, postprocessor
         text_steps = lr["text_steps"]
+        for step in preprocessor.steps:
+            # LeRobot 0.4.4 defect: Pi05PrepareStateTokenizerProcessorStep saves no config, so a reloaded
+            # pipeline pads the state to 32 whatever the policy's max_state_dim (it can go when the
+            # step's get_config returns max_state_dim)
+            if hasattr(step, "max_state_dim") and type(step).__name__.startswith("Pi05PrepareState"):
+                step.max_state_dim = int(config.max_state_dim)
         if not any(isinstance(s, text_steps[1]) for s in preprocessor.steps):
             raise ValueError(f"the preprocessor has no TokenizerProcessorStep; it is not a {self.family} pipeline")
         # with stored tokens, the pipeline runs without its text steps
@@ -155,7 +161,7 @@ class PI0FlowPolicy(FlowPolicy):
         self.task = task
         self._time_embedding = lr["modeling"].create_sinusoidal_pos_embedding
         self._make_att_2d_masks = lr["modeling"].make_att_2d_masks
-        self._lr = lr
+        self._transition, self._obs_key = lr["transition"], lr["key"].OBSERVATION
         self.set_trainable(trainable)
         loc, scale = affine_from_postprocessor(self.postprocessor, self.action_dim)
         self.set_action_stats(loc, scale, min_scale=torch.finfo(torch.float32).tiny)
@@ -226,10 +232,10 @@ class PI0FlowPolicy(FlowPolicy):
             if state is None:
                 raise ValueError("π0.5 tokenises the state with the task: pass state=")
             obs["observation.state"] = state.to(torch.float32)
-        transition = self._lr["transition"](observation=obs, complementary_data={"task": tasks})
+        transition = self._transition(observation=obs, complementary_data={"task": tasks})
         for step in self._text_steps:
             transition = step(transition)
-        out = transition[self._lr["key"].OBSERVATION]
+        out = transition[self._obs_key]
         return out[keys.LANG_TOKENS], out[keys.LANG_MASK].bool()
 
     def lerobot_batch(self, observation) -> tuple[dict, torch.Size]:

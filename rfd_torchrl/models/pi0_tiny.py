@@ -133,7 +133,7 @@ def write_tiny_tokenizer(directory: str | os.PathLike, corpus=TASKS) -> Path:
 
 def _stats(state_dim: int, action_dim: int, seed: int) -> dict:
     """Seeded statistics for every normalisation mode π0 (MEAN_STD) and π0.5 (QUANTILES) use."""
-    g = torch.Generator().manual_seed(seed)
+    g = torch.Generator().manual_seed(seed + 1000)  # not tiny_observation's stream
     out = {}
     for key, dim in (("observation.state", state_dim), ("action", action_dim)):
         mean, std = torch.randn(dim, generator=g), torch.rand(dim, generator=g) + 0.5
