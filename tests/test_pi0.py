@@ -484,3 +484,34 @@ def test_students_fine_tune_the_expert_only_and_read_uint8_frames(all_parts, fam
     moved = {name for name in before if not torch.equal(before[name], after[name])}
     assert moved and not any(".paligemma." in name for name in moved), sorted(moved)[:5]
     assert any(".gemma_expert.model.layers." in name for name in moved)
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_shared_prefix_attention_equals_per_chunk_softmax_attention(causal):
+    """The K-chunks-per-prefix attention (no copies of the prefix) against an explicit per-chunk loop over
+    concatenated keys, values and grads included (the causal mask is SmolVLA's, the full one π's)."""
+    from rfd_torchrl.models.lerobot_common import shared_prefix_attention
+
+    g = torch.Generator().manual_seed(0)
+    N, S, T, heads, kv, hd, L = 2, 3, 5, 4, 2, 3, 7
+    q = torch.randn(N * S, T, heads, hd, generator=g, requires_grad=True)
+    kp, vp = (torch.randn(N, kv, L, hd, generator=g, requires_grad=True) for _ in range(2))
+    own = tuple(torch.randn(N * S, T, kv, hd, generator=g, requires_grad=True) for _ in range(2))
+    valid = torch.ones(N, L, dtype=torch.bool)
+    valid[0, -2:] = False
+    got = shared_prefix_attention(q, kp, vp, valid, own, S, causal=causal)
+    rows = []
+    for i in range(N * S):
+        b = i // S
+        k = torch.cat([kp[b], own[0][i].transpose(0, 1)], 1).repeat_interleave(heads // kv, 0)
+        v = torch.cat([vp[b], own[1][i].transpose(0, 1)], 1).repeat_interleave(heads // kv, 0)
+        own_mask = torch.ones(T, T, dtype=torch.bool)
+        mask = torch.cat([valid[b].expand(T, L), own_mask.tril() if causal else own_mask], 1)
+        scores = (q[i].transpose(0, 1) @ k.transpose(-1, -2) * hd ** -0.5).masked_fill(~mask, -1e30)
+        rows.append((scores.softmax(-1) @ v).transpose(0, 1).reshape(T, -1))
+    expected = torch.stack(rows)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+    w = torch.randn(got.shape, generator=g)
+    inputs = [q, kp, vp, *own]
+    for a, b in zip(torch.autograd.grad((got * w).sum(), inputs), torch.autograd.grad((expected * w).sum(), inputs)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

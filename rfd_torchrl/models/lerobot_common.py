@@ -216,8 +216,8 @@ def shared_prefix_attention(q: Tensor, kp: Tensor, vp: Tensor, valid: Tensor, ow
     ``q [N*S, H, heads, hd]``; ``kp, vp [N, kv, L, hd]`` shared by the ``S = group`` chunks of a
     prefix (never copied); ``valid [N, L]``; ``own_kv`` the chunk's own keys/values
     ``[N*S, H, kv, hd]`` or ``None``; ``causal``: own tokens attend causally (SmolVLA) or to
-    the whole chunk (π0, π0.5). The softmax runs over prefix and own keys jointly (scores in
-    float32, scale ``hd ** -0.5``), as the models' eager attention.
+    the whole chunk (π0, π0.5). The softmax runs over prefix and own keys jointly (in
+    float32, scale ``hd ** -0.5``), as the models' eager attention; the output is float32.
 
     Example:
         >>> q, kp = torch.randn(6, 4, 2, 8), torch.randn(2, 1, 5, 8)
@@ -229,24 +229,28 @@ def shared_prefix_attention(q: Tensor, kp: Tensor, vp: Tensor, valid: Tensor, ow
     H, heads = q.shape[1], q.shape[2]
     g = heads // kv  # grouped-query attention: query head h reads key head h // g
     # [N, kv, S, g*H, hd]: the S chunks' queries against the prefix as one matrix product
-    qg = q.float().reshape(n, group, H, kv, g, hd).permute(0, 3, 1, 4, 2, 5).reshape(n, kv, group, g * H, hd)
-    scale = hd ** -0.5
-    big_neg = torch.finfo(torch.float32).min
-    s_prefix = torch.matmul(qg.reshape(n, kv, group * g * H, hd), kp.float().transpose(-1, -2)) * scale
-    s_prefix = s_prefix.masked_fill(~valid[:, None, None, :], big_neg).reshape(n, kv, group, g * H, L)
-    if own_kv is None:
-        probs = torch.softmax(s_prefix, dim=-1)
-        out = torch.matmul(probs.to(vp.dtype).reshape(n, kv, group * g * H, L), vp)
-    else:
+    qg = (q.float() * hd ** -0.5).reshape(n, group, H, kv, g, hd).permute(0, 3, 1, 4, 2, 5)
+    qg = qg.reshape(n, kv, group, g * H, hd)
+    s_prefix = torch.matmul(qg.reshape(n, kv, group * g * H, hd), kp.float().transpose(-1, -2))
+    s_prefix = s_prefix.masked_fill_(~valid[:, None, None, :], float("-inf")).view(n, kv, group, g * H, L)
+    # the softmax over [prefix, own] keys without concatenating them: one max, exp in place, one sum
+    # (the max is a constant of the softmax, so it carries no gradient)
+    m = s_prefix.detach().amax(-1, keepdim=True)
+    if own_kv is not None:
         k_own, v_own = (t.reshape(n, group, H, kv, hd).permute(0, 3, 1, 2, 4) for t in own_kv)  # [N, kv, S, H, hd]
-        s_own = torch.matmul(qg, k_own.float().transpose(-1, -2)) * scale  # [N, kv, S, g*H, H]
+        s_own = torch.matmul(qg, k_own.float().transpose(-1, -2))  # [N, kv, S, g*H, H]
         if causal:
             mask = torch.ones(H, H, dtype=torch.bool, device=q.device).tril().repeat(g, 1)
-            s_own = s_own.masked_fill(~mask, big_neg)
-        probs = torch.softmax(torch.cat([s_prefix, s_own], dim=-1), dim=-1)
-        p_prefix, p_own = probs[..., :L], probs[..., L:]
-        out = torch.matmul(p_prefix.to(vp.dtype).reshape(n, kv, group * g * H, L), vp)
-        out = out.reshape(n, kv, group, g * H, hd) + torch.matmul(p_own.to(v_own.dtype), v_own)
+            s_own = s_own.masked_fill_(~mask, float("-inf"))
+        m = torch.maximum(m, s_own.detach().amax(-1, keepdim=True))
+        p_own = s_own.sub_(m).exp_()
+    p_prefix = s_prefix.sub_(m).exp_()
+    denom = p_prefix.sum(-1, keepdim=True)
+    out = torch.matmul(p_prefix.view(n, kv, group * g * H, L), vp.float()).view(n, kv, group, g * H, hd)
+    if own_kv is not None:
+        denom = denom + p_own.sum(-1, keepdim=True)
+        out = out + torch.matmul(p_own, v_own.float())
+    out = out / denom
     # back to [N*S, H, heads*hd] with head index kv*g + g'
     out = out.reshape(n, kv, group, g, H, hd).permute(0, 2, 4, 1, 3, 5)
     return out.reshape(n * group, H, heads * hd)
