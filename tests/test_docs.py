@@ -10,8 +10,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 # The guides whose paths and module names are checked against the tree (docs/results.md is history).
 GUIDES = [ROOT / "README.md"] + [DOCS / f"{name}.md" for name in
-                                 ("method", "main_job", "embedded_env", "robomimic", "libero", "smolvla", "baselines",
-                                  "realtime")]
+                                 ("method", "main_job", "embedded_env", "robomimic", "libero", "smolvla", "pi0",
+                                  "baselines", "realtime")]
 
 
 def _python_blocks(path: Path) -> list[str]:
@@ -70,6 +70,22 @@ def test_smolvla_example_runs(capsys):
     moved = {n for (n, p), q in zip(student.named_parameters(), vla.parameters()) if not torch.equal(p, q)}
     assert moved and all(".vlm_with_expert.vlm." not in n for n in moved)
     assert any(".lm_expert." in n for n in moved)
+
+
+def test_pi0_example_runs(capsys):
+    blocks = _python_blocks(DOCS / "pi0.md")
+    assert len(blocks) == 1
+    namespace: dict = {}
+    exec(compile(blocks[0], "docs/pi0.md", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert "RFD loss:" in out and "proposals: (4, 8, 8, 4) executed: (4, 8, 4)" in out
+    keys = namespace["keys"]  # the committed prefix comes back exactly in every proposal
+    proposals, prefix = namespace["out"][keys.PROPOSALS], namespace["batch"][keys.PREFIX]
+    assert torch.equal(proposals[:, :, :2], prefix[:, None].expand(-1, 8, -1, -1))
+    vla, student = namespace["vla"], namespace["student"]
+    assert not any(p.requires_grad for p in vla.parameters())
+    moved = {n for (n, p), q in zip(student.named_parameters(), vla.parameters()) if not torch.equal(p, q)}
+    assert moved and all(".paligemma." not in n for n in moved) and any(".gemma_expert." in n for n in moved)
 
 
 def test_scale_example_runs(capsys):

@@ -113,6 +113,8 @@ def test_building_an_optional_stack_without_it_names_the_install_step():
 
         from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
         from rfd_torchrl.models.smolvla_tiny import tiny_smolvla
+        from rfd_torchrl.models.pi0 import PI0FlowPolicy, PI05FlowPolicy
+        from rfd_torchrl.models.pi0_tiny import tiny_pi0
         from rfd_torchrl.data.lerobot import open_lerobot_dataset
         from rfd_torchrl.tasks.robomimic.env import RobosuiteEnv
         from rfd_torchrl.tasks.robomimic import robosuite_task
@@ -122,6 +124,9 @@ def test_building_an_optional_stack_without_it_names_the_install_step():
             "smolvla": error(lambda: SmolVLAFlowPolicy(torch.nn.Linear(1, 1))),
             "smolvla_pretrained": error(lambda: SmolVLAFlowPolicy.from_pretrained("lerobot/smolvla_base")),
             "tiny": error(lambda: tiny_smolvla("/nonexistent/tiny", action_dim=2)),
+            "pi0": error(lambda: PI0FlowPolicy(torch.nn.Linear(1, 1))),
+            "pi05_pretrained": error(lambda: PI05FlowPolicy.from_pretrained("lerobot/pi05_libero")),
+            "tiny_pi0": error(lambda: tiny_pi0("/nonexistent/tiny", family="pi05")),
             "dataset": error(lambda: open_lerobot_dataset("local/x", "/nonexistent/ds")),
             "robosuite": error(lambda: RobosuiteEnv("Lift", 1)),
             "robosuite_task": error(lambda: robosuite_task("Lift", {}, {"width": 8}, horizon=10, max_steps=20)),
@@ -129,6 +134,7 @@ def test_building_an_optional_stack_without_it_names_the_install_step():
         }))
     ''')
     extras = {"smolvla": "smolvla", "smolvla_pretrained": "smolvla", "tiny": "smolvla", "dataset": "smolvla",
+              "pi0": "smolvla", "pi05_pretrained": "smolvla", "tiny_pi0": "smolvla",
               "robosuite": "robomimic", "robosuite_task": "robomimic", "libero": "libero"}
     for what, extra in extras.items():
         message = got[what]

@@ -1,12 +1,13 @@
-"""The policy interface (:class:`FlowPolicy`), the built-in backbones and the SmolVLA adapter.
+"""The policy interface (:class:`FlowPolicy`), the built-in backbones and the LeRobot VLA adapters.
 
-:class:`SmolVLAFlowPolicy` imports LeRobot only when one is built (without it: an ``ImportError``
+:class:`SmolVLAFlowPolicy`, :class:`PI0FlowPolicy` and :class:`PI05FlowPolicy` import LeRobot only when one is built (without it: an ``ImportError``
 naming the install step, ``make setup`` or the ``smolvla`` pip extra), so this package imports with
 torch, torchrl and tensordict alone.
 """
 from rfd_torchrl.models.interface import FlowPolicy, expand_context
 from rfd_torchrl.models.layers import ObservationEncoder, TimeEmbedding, TokenModulation, modulate, sinusoidal_embedding
 from rfd_torchrl.models.mixer import MixerBlock, MixerFlowPolicy
+from rfd_torchrl.models.pi0 import PI0FlowPolicy, PI05FlowPolicy
 from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
 
 __all__ = [
@@ -20,4 +21,6 @@ __all__ = [
     "MixerBlock",
     "MixerFlowPolicy",
     "SmolVLAFlowPolicy",
+    "PI0FlowPolicy",
+    "PI05FlowPolicy",
 ]
