@@ -515,3 +515,29 @@ def test_shared_prefix_attention_equals_per_chunk_softmax_attention(causal):
     inputs = [q, kp, vp, *own]
     for a, b in zip(torch.autograd.grad((got * w).sum(), inputs), torch.autograd.grad((expected * w).sum(), inputs)):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+@torch.no_grad()
+def test_utf8_language_rebuilds_pi05_prompts_per_observation(all_parts, all_vlas):
+    """π0.5 with language="utf8": stored instruction bytes give the prompt of the strings, with each
+    observation's own state (the encoding is what LIBERO's env and datasets store for π0.5)."""
+    from rfd_torchrl.models.pi0 import load_instruction_encoder
+
+    vla = all_vlas["pi05"]
+    utf8 = PI05FlowPolicy(*all_parts["pi05"], language="utf8")
+    obs = tiny_observation(vla, 3, seed=12)
+    codes, mask = load_instruction_encoder("unused", "pi05")(list(obs["task"]))
+    stored = obs.exclude("task").set("observation.language.tokens", codes).set("observation.language.attention_mask", mask)
+    torch.testing.assert_close(utf8.encode(stored)["features"], vla.encode(obs)["features"])
+    with pytest.raises(ValueError, match="language"):
+        PI05FlowPolicy(*all_parts["pi05"], language="bytes")
+
+
+def test_pi0_instruction_encoder_is_the_checkpoints_tokenizer(all_parts, all_vlas, tmp_path):
+    from rfd_torchrl.models.pi0 import load_instruction_encoder
+
+    path = save_pi0(tmp_path / "ckpt", *all_parts["pi0"])
+    tasks = ["open the top drawer", "push the cube to the goal"]
+    tokens, mask = load_instruction_encoder(str(path), "pi0")(tasks)
+    expected = all_vlas["pi0"].tokenize(tasks)
+    assert torch.equal(tokens, expected[0]) and torch.equal(mask, expected[1])

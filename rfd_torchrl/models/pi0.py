@@ -48,8 +48,11 @@ images float in ``[0, 1]`` or ``uint8``, channels first).
 """
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -69,9 +72,11 @@ from rfd_torchrl.models.lerobot_common import (
 )
 from rfd_torchrl.utils.optional import missing_stack
 
-__all__ = ["PI0FlowPolicy", "PI05FlowPolicy", "TRAINABLE"]
+__all__ = ["PI0FlowPolicy", "PI05FlowPolicy", "TRAINABLE", "LANGUAGE", "utf8_codes", "load_instruction_encoder"]
 
 TRAINABLE = ("expert", "all", "none")
+LANGUAGE = ("tokens", "utf8")
+UTF8_LENGTH = 256  # bytes of an instruction stored as UTF-8 codes (LIBERO's are under 200)
 _NO_WEIGHTS = "Returning model without loading pretrained weights"  # LeRobot's π fallback to random weights
 
 
@@ -101,6 +106,76 @@ def _lerobot(family: str):
                 text_steps=(text_step, TokenizerProcessorStep), transition=create_transition, key=TransitionKey)
 
 
+def utf8_codes(texts: str | Sequence[str], length: int = UTF8_LENGTH) -> tuple[Tensor, Tensor]:
+    """Instructions as their UTF-8 bytes ``[N, length]`` and a validity mask: a lossless, model-free encoding.
+
+    π0.5's prompt holds the discretised state, so its model tokens cannot be stored once per
+    instruction; data and envs store these codes instead and a policy built with
+    ``language="utf8"`` rebuilds the prompt per observation (:func:`decode_utf8` inverts it).
+
+    Example:
+        >>> codes, mask = utf8_codes(["open", "go"], length=6)
+        >>> codes.tolist()[1], mask.tolist()[1], decode_utf8(codes, mask)
+        ([103, 111, 0, 0, 0, 0], [True, True, False, False, False, False], ['open', 'go'])
+    """
+    texts = [texts] if isinstance(texts, str) else list(texts)
+    codes = torch.zeros(len(texts), length, dtype=torch.long)
+    mask = torch.zeros(len(texts), length, dtype=torch.bool)
+    for i, text in enumerate(texts):
+        raw = text.encode("utf-8")
+        if len(raw) > length:
+            raise ValueError(f"instruction {text!r} is {len(raw)} UTF-8 bytes, more than length = {length}")
+        codes[i, : len(raw)] = torch.tensor(list(raw), dtype=torch.long)
+        mask[i, : len(raw)] = True
+    return codes, mask
+
+
+def decode_utf8(codes: Tensor, mask: Tensor) -> list[str]:
+    """The instructions of :func:`utf8_codes` ``(codes [N, L], mask [N, L])``.
+
+    Example:
+        >>> decode_utf8(*utf8_codes(["push the cube"]))
+        ['push the cube']
+    """
+    return [bytes(row[m].tolist()).decode("utf-8") for row, m in zip(codes.cpu(), mask.bool().cpu())]
+
+
+def load_instruction_encoder(repo_or_dir: str, family: str):
+    """What envs and datasets store for an instruction, for a π checkpoint, without loading its weights.
+
+    π0: the instruction's model tokens (the saved pre-processor's newline and tokenizer
+    steps; pair with ``language="tokens"``). π0.5: :func:`utf8_codes` (pair with
+    ``language="utf8"``), since its tokens depend on the state.
+
+    Example:
+        >>> codes, _ = load_instruction_encoder("unused", "pi05")(["open the drawer"])
+        >>> codes.shape
+        torch.Size([1, 256])
+    """
+    if family == "pi05":
+        return utf8_codes
+    if family != "pi0":
+        raise ValueError(f"family must be 'pi0' or 'pi05', got {family!r}")
+    from lerobot.processor import PolicyProcessorPipeline
+
+    lr = _lerobot(family)
+    try:
+        pre = PolicyProcessorPipeline.from_pretrained(repo_or_dir, config_filename="policy_preprocessor.json")
+    except (OSError, ValueError) as err:
+        raise OSError(f"could not load the π0 pre-processor of {repo_or_dir!r} ({err}); without network access "
+                      f"download it first (`huggingface-cli download {repo_or_dir}`)") from err
+    steps = [st for st in pre.steps if isinstance(st, lr["text_steps"])]
+
+    def encode(texts):
+        transition = lr["transition"](observation={}, complementary_data={"task": list(texts)})
+        for step in steps:
+            transition = step(transition)
+        out = transition[lr["key"].OBSERVATION]
+        return out[keys.LANG_TOKENS], out[keys.LANG_MASK].bool()
+
+    return encode
+
+
 class PI0FlowPolicy(FlowPolicy):
     """A LeRobot ``PI0Policy`` as a flow chunk policy with per-position flow times (see the module docstring).
 
@@ -115,6 +190,9 @@ class PI0FlowPolicy(FlowPolicy):
         key_map: ``{lerobot_feature: observation_key}`` renaming the policy's input features.
         task: the instruction used when an observation carries none.
         trainable: ``"expert"``, ``"all"`` or ``"none"``.
+        language: what stored ``observation.language.tokens`` hold: ``"tokens"`` (the model's
+            tokens of the whole prompt) or ``"utf8"`` (:func:`utf8_codes` of the instruction;
+            the prompt is then built per observation, as π0.5 needs).
 
     Example:
         >>> import tempfile
@@ -129,13 +207,17 @@ class PI0FlowPolicy(FlowPolicy):
     family = "pi0"
 
     def __init__(self, policy: nn.Module, preprocessor=None, postprocessor=None, *, dataset_stats=None,
-                 key_map: Mapping[str, object] | None = None, task: str | None = None, trainable: str = "expert"):
+                 key_map: Mapping[str, object] | None = None, task: str | None = None, trainable: str = "expert",
+                 language: str = "tokens"):
         lr = _lerobot(self.family)
+        if language not in LANGUAGE:
+            raise ValueError(f"language must be one of {LANGUAGE}, got {language!r}")
         if not isinstance(policy, lr["policy"]):
             raise TypeError(f"policy must be a LeRobot {lr['policy'].__name__}, got {type(policy).__name__}")
         config = policy.config
         super().__init__(horizon=int(config.chunk_size), action_dim=int(config.action_feature.shape[0]))
         self.policy, self.config = policy, config
+        self.language = language
         if preprocessor is None or postprocessor is None:
             pre, post = lr["make_processors"](config, dataset_stats)
             preprocessor = pre if preprocessor is None else preprocessor
@@ -183,7 +265,15 @@ class PI0FlowPolicy(FlowPolicy):
             2
         """
         lr = _lerobot(cls.family)
-        policy, pre, post = load_checkpoint(lr["policy"], repo_or_dir, cls.family, weights_marker=_NO_WEIGHTS)
+        arch_file = Path(repo_or_dir) / "tiny_architecture.json"
+        size = contextlib.nullcontext()
+        if arch_file.is_file():  # written by rfd_torchrl.models.pi0_tiny.save_pi0: build it at its size
+            from rfd_torchrl.models.pi0_tiny import tiny_architecture
+
+            arch = json.loads(arch_file.read_text())
+            size = tiny_architecture(arch, vocab_size=arch.pop("vocab_size"))
+        with size:
+            policy, pre, post = load_checkpoint(lr["policy"], repo_or_dir, cls.family, weights_marker=_NO_WEIGHTS)
         return cls(policy, pre, post, **kwargs)
 
     def _trainable_modules(self) -> list[nn.Module]:
@@ -251,10 +341,10 @@ class PI0FlowPolicy(FlowPolicy):
         """
         batch, shape = gather_inputs(observation, self.key_map, self.config)
         language = language_of(observation, math.prod(shape), self.task)
-        if language[0] == "tokens":
+        if language[0] == "tokens" and self.language == "tokens":
             batch[keys.LANG_TOKENS], batch[keys.LANG_MASK] = language[1:]
             return self._obs_pipeline(batch), shape
-        batch["task"] = language[1]
+        batch["task"] = decode_utf8(*language[1:]) if language[0] == "tokens" else language[1]
         return self.preprocessor(batch), shape
 
     # ------------------------------------------------------------------ the interface

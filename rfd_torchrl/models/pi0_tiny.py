@@ -14,7 +14,7 @@ else is LeRobot's own code: ``PI0Policy`` / ``PI05Policy``, their processors,
 :func:`tiny_pi0` returns ``(policy, preprocessor, postprocessor)`` for
 :class:`~rfd_torchrl.models.pi0.PI0FlowPolicy` (``family="pi0"``) or
 :class:`~rfd_torchrl.models.pi0.PI05FlowPolicy` (``family="pi05"``); :func:`save_pi0` writes a
-checkpoint with its architecture file, :func:`load_tiny_pi0` reads it back.
+checkpoint with its architecture file, which ``from_pretrained`` (and :func:`load_tiny_pi0`) read back.
 """
 from __future__ import annotations
 
@@ -143,13 +143,16 @@ def _stats(state_dim: int, action_dim: int, seed: int) -> dict:
 
 
 def tiny_pi0(directory: str | os.PathLike, *, family: str = "pi0", state_dim: int = 6, action_dim: int = 4,
-             image_keys=("observation.images.image",), image_size: int = 32, chunk_size: int = 8,
+             image_keys=("observation.images.image",), image_size: int = 32, resolution: int | None = None,
+             chunk_size: int = 8,
              num_steps: int = 10, max_dim: int = 8, tokenizer_max_length: int = 48, seed: int = 0,
              dataset_stats: dict | None = None, arch: dict | None = None, device: str = "cpu", **config_overrides):
     """A random-weight LeRobot ``PI0Policy`` (``family="pi0"``) or ``PI05Policy`` (``"pi05"``) and its processors.
 
     Returns ``(policy, preprocessor, postprocessor)``. State and action are padded to
-    ``max_dim`` (π0's ``max_state_dim`` / ``max_action_dim``, 32 at full size). Weights are
+    ``max_dim`` (π0's ``max_state_dim`` / ``max_action_dim``, 32 at full size). Cameras are
+    ``image_size`` pixels; the model resizes them to ``resolution`` (default the same), as
+    LeRobot's π models do. Weights are
     seeded by ``seed``, and the adaRMS layers of π0.5 get random (not zero) weights so the
     time conditioning is exercised. ``dataset_stats`` defaults to seeded statistics for
     every mode. The tokenizer is written into ``directory / "tokenizer"``.
@@ -180,7 +183,8 @@ def tiny_pi0(directory: str | os.PathLike, *, family: str = "pi0", state_dim: in
     inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))}
     inputs.update({k: PolicyFeature(FeatureType.VISUAL, (3, image_size, image_size)) for k in image_keys})
     config = Config(device=device, chunk_size=chunk_size, n_action_steps=chunk_size, num_inference_steps=num_steps,
-                    max_state_dim=max_dim, max_action_dim=max_dim, image_resolution=(image_size, image_size),
+                    max_state_dim=max_dim, max_action_dim=max_dim,
+                    image_resolution=(resolution or image_size,) * 2,
                     tokenizer_max_length=tokenizer_max_length, input_features=inputs,
                     output_features={"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}, **config_overrides)
     with torch.random.fork_rng(devices=[]):
@@ -236,7 +240,9 @@ def save_pi0(directory: str | os.PathLike, policy, preprocessor, postprocessor) 
 
 
 def load_tiny_pi0(directory: str | os.PathLike, **kwargs):
-    """``PI0FlowPolicy`` / ``PI05FlowPolicy.from_pretrained`` of a tiny checkpoint, inside its architecture.
+    """The ``PI0FlowPolicy`` / ``PI05FlowPolicy`` of a checkpoint saved by :func:`save_pi0` (its family read off it).
+
+    ``from_pretrained`` itself builds a checkpoint that holds ``tiny_architecture.json`` at its size.
 
     Example:
         >>> import tempfile
@@ -247,9 +253,5 @@ def load_tiny_pi0(directory: str | os.PathLike, **kwargs):
     from rfd_torchrl.models.pi0 import PI0FlowPolicy, PI05FlowPolicy
 
     directory = Path(directory)
-    arch = json.loads((directory / _ARCH_FILE).read_text())
     family = json.loads((directory / "config.json").read_text())["type"]
-    cls = {"pi0": PI0FlowPolicy, "pi05": PI05FlowPolicy}[family]
-    vocab = arch.pop("vocab_size")
-    with tiny_architecture(arch, vocab_size=vocab):
-        return cls.from_pretrained(str(directory), **kwargs)
+    return {"pi0": PI0FlowPolicy, "pi05": PI05FlowPolicy}[family].from_pretrained(str(directory), **kwargs)
