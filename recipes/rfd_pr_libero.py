@@ -1,7 +1,8 @@
-"""The paper's LIBERO experiment: SmolVLA's released LIBERO checkpoint as the VLA, RFD + Propose-Resolve.
+"""The paper's LIBERO experiment: a released LIBERO checkpoint (SmolVLA, π0 or π0.5) as the VLA, RFD + Propose-Resolve.
 
     python recipes/rfd_pr_libero.py                  # full protocol (a GPU; the hub, or local copies)
     python recipes/rfd_pr_libero.py size=smoke       # offline on a CPU: tiny SmolVLA, recorded data (CI)
+    python recipes/rfd_pr_libero.py vla.family=pi05  # π0.5: lerobot/pi05_libero (size=smoke: a tiny π0.5)
     python recipes/rfd_pr_libero.py vla.checkpoint=/data/smolvla_libero dataset.root=/data/libero
     python recipes/rfd_pr_libero.py libero.suites=[libero_goal] closed_loop.episodes=500
     python recipes/rfd_pr_libero.py --help           # the sizes and every setting
@@ -33,6 +34,10 @@ def plan(cfg: dict) -> Plan:
     """One LIBERO task (the suites' tasks x initial states) under ``out_root/default/``."""
     out_dir = Path(cfg["out_root"]) / "default"
     lib = cfg["libero"]
+    from rfd_torchrl.tasks.libero.task import checkpoint_of
+
+    family = cfg["vla"]["family"]
+    released = checkpoint_of(family, cfg["vla"]["checkpoint"])  # an unknown family is an error here, at start
 
     def build(store: StageStore, lanes):
         from rfd_torchrl.tasks.libero.task import libero_task
@@ -43,13 +48,14 @@ def plan(cfg: dict) -> Plan:
         if dataset.get("record"):  # offline: a LeRobotDataset recorded from the simulator stands in for the hub's
             recorded = [lanes.submit("recorded_dataset", lambda: _recorded_dataset(store, cfg)).result()]
             dataset["root"] = str(recorded[0].path / "dataset")
-        checkpoint = cfg["vla"]["checkpoint"]
-        if cfg["vla"].get("tiny"):  # offline: a tiny random-weight SmolVLA stands in for the released checkpoint
+        checkpoint = released
+        if cfg["vla"].get("tiny"):  # offline: a tiny random-weight VLA of the family stands in for the released one
             checkpoint = str(_tiny_checkpoint(store, cfg, dataset, deps=recorded).path / "checkpoint")
         task = libero_task(lib["suites"], lib.get("task_ids"), checkpoint=checkpoint, dataset=dataset,
                            horizon=cfg["chunk"]["H"], max_steps=lib["max_steps"],
                            episodes_per_task=lib["episodes_per_task"], image_size=lib["image_size"], wrist=lib["wrist"],
-                           settle_steps=lib["settle_steps"], max_envs=cfg["max_envs"], progress=cfg["progress"])
+                           settle_steps=lib["settle_steps"], max_envs=cfg["max_envs"], progress=cfg["progress"],
+                           family=family)
         episodes = len(task.settings["tasks"]) * lib["episodes_per_task"]
         if cfg["closed_loop"]["episodes"] > episodes:
             raise ValueError(f"closed_loop.episodes = {cfg['closed_loop']['episodes']} exceeds the {episodes} "
@@ -90,31 +96,47 @@ def _recorded_dataset(store: StageStore, cfg: dict):
 
 
 def _tiny_checkpoint(store: StageStore, cfg: dict, dataset: dict, deps=()):
-    """Stage: a random-weight tiny SmolVLA saved as LeRobot saves a checkpoint, with the dataset's statistics."""
+    """Stage: a random-weight tiny VLA of ``vla.family`` saved as LeRobot saves a checkpoint, with the dataset's statistics."""
     from rfd_torchrl.data.lerobot import load_lerobot_demos
-    from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_smolvla
 
-    tiny, lib, H = dict(cfg["vla"]["tiny"]), cfg["libero"], cfg["chunk"]["H"]
+    tiny, lib, H, family = dict(cfg["vla"]["tiny"]), cfg["libero"], cfg["chunk"]["H"], cfg["vla"]["family"]
     cameras = ("observation.images.image", "observation.images.image2") if lib["wrist"] else ("observation.images.image",)
 
     def run(path: Path) -> dict:
         demos = load_lerobot_demos(dataset["repo_id"], root=dataset["root"], features={"observation.state": "state"})
-        state, action = demos.data["observation", "state"].float(), demos.actions.float()
-        stats = {"observation.state": {"mean": state.mean(0), "std": state.std(0) + 1e-3},
-                 "action": {"mean": action.mean(0), "std": action.std(0) + 1e-3}}
-        parts = tiny_smolvla(path / "vlm", state_dim=state.shape[-1], action_dim=action.shape[-1], image_keys=cameras,
-                             image_size=tiny.get("image_size", lib["image_size"]), chunk_size=H,
-                             n_action_steps=tiny.get("n_action_steps"), seed=cfg["seed"], dataset_stats=stats)
-        save_smolvla(path / "checkpoint", *parts)
+        stats = {}
+        for key, x in (("observation.state", demos.data["observation", "state"].float()),
+                       ("action", demos.actions.float())):
+            lo, hi = x.quantile(0.01, dim=0), x.quantile(0.99, dim=0)
+            stats[key] = {"mean": x.mean(0), "std": x.std(0) + 1e-3, "q01": lo - 1e-3, "q99": hi + 1e-3,
+                          "min": x.amin(0) - 1e-3, "max": x.amax(0) + 1e-3}
+        image_size = tiny.get("image_size", lib["image_size"])
+        dims = dict(state_dim=stats["observation.state"]["mean"].shape[-1], action_dim=stats["action"]["mean"].shape[-1],
+                    image_keys=cameras, chunk_size=H, seed=cfg["seed"], dataset_stats=stats)
+        if family == "smolvla":
+            from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_smolvla
+
+            parts = tiny_smolvla(path / "vlm", image_size=image_size, n_action_steps=tiny.get("n_action_steps"),
+                                 dataset_stats={k: {s: v[s] for s in ("mean", "std")} for k, v in stats.items()},
+                                 **{k: v for k, v in dims.items() if k != "dataset_stats"})
+            save_smolvla(path / "checkpoint", *parts)
+        else:
+            from rfd_torchrl.models.pi0_tiny import save_pi0, tiny_pi0
+
+            parts = tiny_pi0(path / "model", family=family, image_size=image_size, resolution=tiny.get("resolution"),
+                             **dims)
+            save_pi0(path / "checkpoint", *parts)
         return {"chunk_size": H, "n_action_steps": parts[0].config.n_action_steps, "seed": cfg["seed"]}
 
-    return store.run("tiny_checkpoint", {"tiny": tiny, "H": H, "cameras": list(cameras), "seed": cfg["seed"]}, run,
-                     deps=list(deps))
+    settings = {"tiny": tiny, "H": H, "cameras": list(cameras), "seed": cfg["seed"]}
+    if family != "smolvla":  # the SmolVLA stage keeps its cache key
+        settings["family"] = family
+    return store.run("tiny_checkpoint", settings, run, deps=list(deps))
 
 
 #: The LIBERO tier: the VLA checkpoint, its dataset, the suites; no control switches.
 LIBERO = Tier("libero", "recipes/rfd_pr_libero.py", {
-    "vla": {"checkpoint": ANY, "tiny": {"image_size", "n_action_steps"}},
+    "vla": {"family": ANY, "checkpoint": ANY, "tiny": {"image_size", "n_action_steps", "resolution"}},
     "dataset": {"repo_id": ANY, "root": ANY, "record": {"episodes", "max_steps", "num_envs"}},
     "libero": {"suites": ANY, "task_ids": ANY, "episodes_per_task": ANY, "image_size": ANY, "wrist": ANY,
                "settle_steps": ANY, "max_steps": ANY},

@@ -50,7 +50,10 @@ def _compose(*overrides: str):
 
 def test_full_configuration_is_the_papers_protocol():
     cfg = _compose()
-    assert cfg.vla.checkpoint == "HuggingFaceVLA/smolvla_libero" and cfg.vla.tiny is None
+    from rfd_torchrl.tasks.libero.task import checkpoint_of
+
+    assert cfg.vla.family == "smolvla" and cfg.vla.checkpoint is None and cfg.vla.tiny is None
+    assert checkpoint_of(cfg.vla.family, cfg.vla.checkpoint) == "HuggingFaceVLA/smolvla_libero"
     assert cfg.dataset.repo_id == "HuggingFaceVLA/libero" and cfg.dataset.record is None
     assert list(cfg.libero.suites) == ["libero_spatial", "libero_object", "libero_goal", "libero_10"]
     assert cfg.libero.task_ids is None and cfg.libero.episodes_per_task == 50  # 40 tasks x 50 initial states
@@ -71,6 +74,50 @@ def test_full_configuration_is_the_papers_protocol():
 
     conditions = closed_loop_conditions(OmegaConf.to_container(cfg))
     assert ("rfd", 20, 32) in conditions and ("rtc", 10, 32) in conditions and ("rtc", 20, 32) not in conditions
+
+
+def test_the_vla_family_picks_the_released_checkpoint_and_is_validated(tmp_path):
+    from rfd_torchrl.tasks.libero.task import checkpoint_of
+
+    assert checkpoint_of(_compose("vla.family=pi05").vla.family) == "lerobot/pi05_libero"
+    assert checkpoint_of("pi0") == "lerobot/pi0_libero_base" and checkpoint_of("pi0", "/data/ckpt") == "/data/ckpt"
+    import importlib.util
+
+    from rfd_torchrl.pipeline.config import ConfigError
+    from rfd_torchrl.pipeline.recipe import validated
+
+    spec = importlib.util.spec_from_file_location("rfd_pr_libero_recipe", ROOT / "recipes" / "rfd_pr_libero.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    with pytest.raises(ValueError, match="unknown VLA family 'pi7'"):  # at start, before any stage
+        recipe.plan(validated(recipe.LIBERO, _compose("vla.family=pi7", f"out_root={tmp_path}")))
+    with pytest.raises(ConfigError, match="famliy"):  # a misspelt key
+        validated(recipe.LIBERO, _compose("+vla.famliy=pi05"))
+
+
+def test_pi_checkpoints_build_the_pi_adapters_with_their_instruction_encoding(tmp_path):
+    """libero_task on a tiny π0 / π0.5 checkpoint: the adapter of the family, the instruction stored as π0's
+    tokens or π0.5's UTF-8 bytes, and a horizon that must be the whole chunk."""
+    from rfd_torchrl.models.pi0 import PI0FlowPolicy, PI05FlowPolicy, utf8_codes
+    from rfd_torchrl.models.pi0_tiny import save_pi0, tiny_pi0
+    from rfd_torchrl.tasks.libero.task import libero_task
+
+    for family, cls in (("pi0", PI0FlowPolicy), ("pi05", PI05FlowPolicy)):
+        parts = tiny_pi0(tmp_path / family, family=family, state_dim=8, action_dim=7, image_size=64, resolution=32,
+                         chunk_size=10)
+        path = str(save_pi0(tmp_path / family / "ckpt", *parts))
+        common = dict(checkpoint=path, dataset={"repo_id": "local/x", "root": str(tmp_path / "ds")},
+                      max_steps={"libero_goal": 10}, image_size=64, wrist=False, family=family)
+        task = libero_task(["libero_goal"], {"libero_goal": [0]}, horizon=10, **common)
+        policy = task.make_policy()
+        assert type(policy) is cls and policy.language == ("tokens" if family == "pi0" else "utf8")
+        assert task.settings["family"] == family
+        with pytest.raises(ValueError, match="H = 8, chunk_size = 10"):
+            libero_task(["libero_goal"], {"libero_goal": [0]}, horizon=8, **common)
+    codes, _ = utf8_codes(["open the top drawer"])
+    assert codes.shape == (1, 256)
+    with pytest.raises(ValueError, match="unknown VLA family 'pi7'"):
+        libero_task(["libero_goal"], {"libero_goal": [0]}, horizon=10, **{**common, "family": "pi7"})
 
 
 def test_report_numbers_are_the_stage_outputs(smoke_run):

@@ -2,6 +2,7 @@
 #   python recipes/rfd_pr_libero.py                  # full protocol: a GPU and the hub (or pre-downloaded ids)
 #   python recipes/rfd_pr_libero.py size=smoke       # offline, CPU, a few minutes: tiny random SmolVLA, recorded data
 #   python recipes/rfd_pr_libero.py vla.checkpoint=/path/to/smolvla_libero dataset.root=/path/to/libero
+#   python recipes/rfd_pr_libero.py vla.family=pi05 # π0.5 (lerobot/pi05_libero); with size=smoke a tiny π0.5
 # Protocol (paper, appendix): the released SmolVLA LIBERO checkpoint is the VLA (no base
 # training); RFD / TT-RTC (and TSS) fine-tune its action expert at lr 2.5e-5, batch 16, 25,000
 # updates, across d in 0..20; the resolver trains at lr 1e-4, batch 256, 10,000 updates; the
@@ -26,8 +27,11 @@ threads: 2                          # torch threads of the main process
 workers: 1                          # processes for independent stages
 
 vla:
-  checkpoint: HuggingFaceVLA/smolvla_libero   # hub id or local directory (LeRobot's save_pretrained layout)
-  tiny: null                        # smoke: {image_size, ...}: a random-weight tiny SmolVLA written locally instead
+  family: smolvla                   # smolvla | pi0 | pi05 (the adapter, and what env and data store for the instruction)
+  checkpoint: null                  # hub id or local directory (LeRobot's layout); null: the family's released LIBERO
+                                    # checkpoint (smolvla: HuggingFaceVLA/smolvla_libero, pi0: lerobot/pi0_libero_base,
+                                    # pi05: lerobot/pi05_libero)
+  tiny: null                        # smoke: {image_size, ...}: a random-weight tiny VLA of the family written locally
 dataset:
   repo_id: HuggingFaceVLA/libero    # the LeRobotDataset the checkpoint was trained on
   root: null                        # a local copy (null: the hub, or its cache)

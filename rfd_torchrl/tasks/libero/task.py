@@ -1,6 +1,7 @@
-"""LIBERO with SmolVLA as a :class:`~.task.Task`: the paper's LIBERO experiment on the shared stages.
+"""LIBERO with a LeRobot VLA as a :class:`~.task.Task`: the paper's LIBERO experiment on the shared stages.
 
-The VLA is a released SmolVLA checkpoint (``task.pretrained``: no base training); the
+The VLA is a released checkpoint of one of the families in :data:`LIBERO_CHECKPOINTS`
+(SmolVLA, π0, π0.5; ``task.pretrained``: no base training); the
 demonstrations are the ``LeRobotDataset`` it was trained on (images included,
 memory-mapped); the env is TorchRL's ``LiberoEnv`` through
 :func:`~rfd_torchrl.tasks.libero.env.libero_env`, whose episode ``g`` of a batch is task
@@ -19,8 +20,24 @@ from rfd_torchrl.tasks.libero.env import LIBERO_FEATURES, LIBERO_SUITES, check_l
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.tasks.base import Task
 
-__all__ = ["libero_task", "policy_inputs", "check_chunking", "suite_success", "suite_table"]
+__all__ = ["libero_task", "policy_inputs", "check_chunking", "suite_success", "suite_table", "LIBERO_CHECKPOINTS",
+           "checkpoint_of"]
 
+#: The released LIBERO checkpoint of each VLA family (the recipe's ``vla.checkpoint: null``).
+LIBERO_CHECKPOINTS = {"smolvla": "HuggingFaceVLA/smolvla_libero", "pi0": "lerobot/pi0_libero_base",
+                      "pi05": "lerobot/pi05_libero"}
+
+
+def checkpoint_of(family: str, checkpoint: str | None = None) -> str:
+    """``checkpoint``, or the family's released LIBERO checkpoint when it is ``None``; an unknown family is an error.
+
+    Example:
+        >>> checkpoint_of("pi05")
+        'lerobot/pi05_libero'
+    """
+    if family not in LIBERO_CHECKPOINTS:
+        raise ValueError(f"unknown VLA family {family!r}; expected one of {sorted(LIBERO_CHECKPOINTS)}")
+    return LIBERO_CHECKPOINTS[family] if checkpoint is None else checkpoint
 
 
 def policy_inputs(checkpoint: str) -> tuple[dict[str, tuple[int, ...]], int]:
@@ -50,11 +67,11 @@ def _read_config(checkpoint: str) -> dict:
 
             file = Path(hf_hub_download(checkpoint, "config.json"))
         except Exception as err:  # unreachable hub, unknown id
-            raise OSError(f"could not load the SmolVLA checkpoint {checkpoint!r} ({type(err).__name__}: {err}). "
+            raise OSError(f"could not load the VLA checkpoint {checkpoint!r} ({type(err).__name__}: {err}). "
                           f"Without network access, download it first (`huggingface-cli download {checkpoint} "
                           "--local-dir <dir>`) and set vla.checkpoint=<dir>") from err
     if not file.is_file():
-        raise OSError(f"{checkpoint!r} is not a SmolVLA checkpoint: it has no config.json")
+        raise OSError(f"{checkpoint!r} is not a LeRobot policy checkpoint: it has no config.json")
     return json.loads(file.read_text())
 
 
@@ -79,8 +96,15 @@ def check_chunking(H: int, s: int, delays: Sequence[int], chunk_size: int | None
 def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | None] | None = None, *, checkpoint: str,
                 dataset: Mapping[str, str | None], horizon: int, max_steps: Mapping[str, int],
                 episodes_per_task: int = 50, image_size: int = 256, wrist: bool = True, settle_steps: int = 10,
-                max_envs: int | None = 16, progress: bool = False) -> Task:
-    """The LIBERO suites ``suites`` (their ``task_ids``, default all) with the SmolVLA ``checkpoint`` as the VLA.
+                max_envs: int | None = 16, progress: bool = False, family: str = "smolvla") -> Task:
+    """The LIBERO suites ``suites`` (their ``task_ids``, default all) with the VLA ``checkpoint`` as the VLA.
+
+    ``family`` (``"smolvla"``, ``"pi0"``, ``"pi05"``) picks the adapter
+    (:class:`~rfd_torchrl.models.SmolVLAFlowPolicy`, :class:`~rfd_torchrl.models.PI0FlowPolicy`,
+    :class:`~rfd_torchrl.models.PI05FlowPolicy`) and what env and dataset store for the
+    instruction: the model's tokens (SmolVLA, π0), or its UTF-8 bytes for π0.5, whose prompt
+    holds the state and is built per observation. π's action tokens attend bidirectionally,
+    so ``horizon`` must be its ``chunk_size``.
 
     ``dataset`` holds ``repo_id`` and ``root`` (``None``: the hub) of the ``LeRobotDataset``
     whose episodes are the demonstrations; its features must be the checkpoint's inputs
@@ -114,8 +138,12 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
     missing = [s for s in suites if s not in max_steps]
     if missing:
         raise ValueError(f"max_steps has no entry for suite {missing[0]!r}; it has {sorted(max_steps)}")
+    checkpoint_of(family, checkpoint)
     inputs, chunk_size = policy_inputs(checkpoint)
     check_chunking(horizon, 0, (), chunk_size)
+    if family != "smolvla" and horizon != chunk_size:
+        raise ValueError(f"a {family} policy's horizon is its whole chunk (bidirectional action tokens): "
+                         f"H = {horizon}, chunk_size = {chunk_size}")
     unread = sorted(set(inputs) - set(LIBERO_FEATURES))
     if unread:
         raise ValueError(f"the checkpoint reads {unread}, which the LIBERO env does not provide "
@@ -130,9 +158,14 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
 
     def tokenize(texts):
         if "fn" not in tokenizers:  # loaded once per process, without the weights
-            from rfd_torchrl.models.smolvla import load_tokenizer
+            if family == "smolvla":
+                from rfd_torchrl.models.smolvla import load_tokenizer
 
-            tokenizers["fn"] = load_tokenizer(checkpoint)
+                tokenizers["fn"] = load_tokenizer(checkpoint)
+            else:
+                from rfd_torchrl.models.pi0 import load_instruction_encoder
+
+                tokenizers["fn"] = load_instruction_encoder(checkpoint, family)
         return tokenizers["fn"](texts)
 
     def make_env(num_envs: int, seed: int | None = None, first_index: int = 0) -> EnvBase:
@@ -144,9 +177,15 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         raise RuntimeError(f"LIBERO's demonstrations are the LeRobot dataset {dataset['repo_id']!r}, not a demonstrator")
 
     def make_policy() -> FlowPolicy:
-        from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
+        if family == "smolvla":
+            from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy
 
-        return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=features, horizon=horizon, trainable="none")
+            return SmolVLAFlowPolicy.from_pretrained(checkpoint, key_map=features, horizon=horizon, trainable="none")
+        from rfd_torchrl.models.pi0 import PI0FlowPolicy, PI05FlowPolicy
+
+        cls = PI0FlowPolicy if family == "pi0" else PI05FlowPolicy
+        return cls.from_pretrained(checkpoint, key_map=features, trainable="none",
+                                   language="tokens" if family == "pi0" else "utf8")
 
     def load_demos(episodes: int | None):
         from rfd_torchrl.data.lerobot import load_lerobot_demos
@@ -160,7 +199,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         make_demonstrator=make_demonstrator,
         make_policy=make_policy,
         max_steps=max(int(max_steps[s]) for s in suites),
-        settings={"suites": suites, "tasks": [[s, t] for s, t in pairs], "checkpoint": checkpoint,
+        settings={"suites": suites, "tasks": [[s, t] for s, t in pairs], "family": family, "checkpoint": checkpoint,
                   "dataset": {"repo_id": dataset["repo_id"], "root": dataset.get("root")},
                   "episodes_per_task": int(episodes_per_task), "image_size": int(image_size), "wrist": bool(wrist),
                   "settle_steps": int(settle_steps), "max_steps": {s: int(max_steps[s]) for s in suites},

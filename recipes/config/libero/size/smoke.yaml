@@ -4,6 +4,7 @@
 # LeRobotDataset recorded from scripted rollouts, two libero_goal tasks, 64-pixel cameras,
 # short episodes. The numbers mean nothing at this size.
 vla: {tiny: {image_size: 64}}       # its n_action_steps is its whole chunk (as LIBERO's checkpoint: 50 of 50): ignored
+                                    # (π0 / π0.5 also read tiny.resolution: the model's image size, default 64)
 dataset: {repo_id: local/libero_smoke, record: {episodes: 2, max_steps: 16, num_envs: 2}}
 libero:
   suites: [libero_goal]
