@@ -148,6 +148,13 @@ def load_checkpoint(policy_cls, repo_or_dir: str, name: str, *, weights_marker: 
 
     ``weights_marker``: a line LeRobot prints when it falls back to random weights (π0 / π0.5
     return an untrained model when ``model.safetensors`` is missing); seeing it is an error.
+
+    Example:
+        >>> from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+        >>> load_checkpoint(SmolVLAPolicy, "/nonexistent/ckpt", "SmolVLA")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        OSError: could not load SmolVLA '/nonexistent/ckpt' (...). Without network access, download it first ...
     """
     from lerobot.processor import PolicyProcessorPipeline
     from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action

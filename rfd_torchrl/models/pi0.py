@@ -402,6 +402,7 @@ class PI0FlowPolicy(FlowPolicy):
 
     @property
     def feature_dim(self) -> int:
+        """``F`` of :meth:`features`: PaliGemma's text width (2048 for PaliGemma-3B, 32 for the tiny model)."""
         return int(self.policy.model.paligemma_with_expert.paligemma.config.text_config.hidden_size)
 
     # ------------------------------------------------------------------ the expert
