@@ -8,13 +8,14 @@ latency). The test checks that the report's numbers are the stages' outputs, tha
 chunk executed ``s`` actions (the recipe's, not the checkpoint's ``n_action_steps``), and
 that the versions are stamped. The full configuration is checked against the paper's
 protocol, and bad input (suite, task id, mismatched dataset, ``s + d > H``) against its
-error messages.
+error messages. The same smoke run on a tiny π0.5 (``vla.family=pi05``) runs the RFD stages end to end.
 """
 from __future__ import annotations
 
 import importlib.metadata
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -238,3 +239,34 @@ def test_unreachable_hub_names_the_id_and_how_to_download(tmp_path, monkeypatch)
         policy_inputs("HuggingFaceVLA/smolvla_libero")
     with pytest.raises(OSError, match="'HuggingFaceVLA/libero'.*--repo-type dataset HuggingFaceVLA/libero"):
         open_lerobot_dataset("HuggingFaceVLA/libero")
+
+
+def test_smoke_run_on_a_tiny_pi05(smoke_run, tmp_path):
+    """``vla.family=pi05`` at ``size=smoke``: the recipe writes a tiny random-weight π0.5 checkpoint and runs
+    RFD's students, the resolver, alignment and the closed loop (sync, RFD, RFD+PR) on it through LIBERO.
+
+    The recorded dataset is the SmolVLA run's (its stage key has no family), copied in so the recording runs once.
+    """
+    src, _, _ = smoke_run
+    out_root = tmp_path / "pi05"
+    (recorded,) = (src / "default" / "stages").glob("recorded_dataset-*")
+    shutil.copytree(recorded, out_root / "default" / "stages" / recorded.name)
+    proc = _run(out_root, "vla.family=pi05", "methods.baselines=[]", "methods.alignment=[rfd]")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert f"[recorded_dataset] reusing {recorded.name}" in proc.stdout
+    run_dir = out_root / "default"
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["settings"]["family"] == "pi05" and "| `family` | `pi05` |" in (run_dir / "report.md").read_text()
+    (stage,) = (run_dir / "stages").glob("tiny_checkpoint-*")
+    config = json.loads((stage / "checkpoint" / "config.json").read_text())
+    assert config["type"] == "pi05" and config["chunk_size"] == 10
+    expected = {("sync", "0", "K1"), ("rfd", "3", "K1"), ("rfd", "3", "K4")}
+    got = {(m, d, k) for m, per_d in results["closed_loop"].items() for d, per_k in per_d.items() for k in per_k}
+    assert got == expected
+    for method, d, k in expected:
+        (stage,) = (run_dir / "stages").glob(f"closed_loop_{method}_d{d}_{k}-*")
+        per_episode = torch.load(stage / "per_episode.pt", weights_only=False)
+        assert results["closed_loop"][method][d][k]["episode_success"] == per_episode["success"].tolist()
+        length, handoffs = per_episode["length"], per_episode["handoffs"]
+        assert len(length) == 2 and torch.equal(handoffs, (length + 4 - 1) // 4), (length, handoffs)  # s = 4
+    assert set(results["alignment"]["demo"]["3"]) >= {"rfd"}
