@@ -2,7 +2,7 @@
 resolve, and the memory of sharing the KV cache, one table per family.
 
 Everything is measured side by side in one run (round-robin repeats, so load drift hits every
-candidate alike) and reported as ratios; absolute milliseconds are printed too. Default: the
+candidate alike) and reported as ratios of medians; absolute milliseconds are printed too. Default: the
 tiny offline models of :mod:`rfd_torchrl.models.pi0_tiny` (chunk 50, actions padded to 32, two
 cameras, 10 Euler steps). ``--full`` builds LeRobot's full-size architecture (PaliGemma-3B with
 a Gemma-300M expert, 224-pixel images; random weights, nothing downloaded; about 3.5 B
@@ -104,11 +104,12 @@ def bench_family(family: str, args) -> dict:
             memory = {"context_one_obs_bytes": storage_bytes(ctx), f"expanded_K{K_max}_bytes": storage_bytes(expanded),
                       f"repeated_K{K_max}_bytes": storage_bytes(expanded.contiguous())}
         params = sum(p.numel() for p in vla.parameters())
-    plain1 = stats["plain K=1"]["mean_ms"]
-    ratios = {"plain K=1 / lerobot sample_actions": plain1 / stats["lerobot sample_actions"]["mean_ms"]} | {
-        f"plain K={K} / K=1": stats[f"plain K={K}"]["mean_ms"] / plain1 for K in args.ks
+    med = {name: st["median_ms"] for name, st in stats.items()}  # medians: a load spike on a shared machine hits one call
+    plain1 = med["plain K=1"]
+    ratios = {"plain K=1 / lerobot sample_actions": plain1 / med["lerobot sample_actions"]} | {
+        f"plain K={K} / K=1": med[f"plain K={K}"] / plain1 for K in args.ks
     } | {
-        f"resolve / plain K={K_max}": stats[f"resolve K={K_max}"]["mean_ms"] / stats[f"plain K={K_max}"]["mean_ms"],
+        f"resolve / plain K={K_max}": med[f"resolve K={K_max}"] / med[f"plain K={K_max}"],
         f"repeated / expanded context memory (K={K_max})":
             memory[f"repeated_K{K_max}_bytes"] / memory[f"expanded_K{K_max}_bytes"],
     }
@@ -135,9 +136,9 @@ def main(argv=None) -> dict:
         result["families"][family] = r
         print(f"\n{r['model']}: {r['parameters'] / 1e6:.2f} M parameters, H={r['horizon']}, A={r['action_dim']} "
               f"(padded to {r['max_action_dim']}), N={args.steps}, {result['versions']['device']}")
-        print(f"{'candidate':<26}{'mean ms':>10}{'p99 ms':>10}")
+        print(f"{'candidate':<26}{'median ms':>10}{'mean ms':>10}{'p99 ms':>10}")
         for name, st in r["times"].items():
-            print(f"{name:<26}{st['mean_ms']:>10.2f}{st['p99_ms']:>10.2f}")
+            print(f"{name:<26}{st['median_ms']:>10.2f}{st['mean_ms']:>10.2f}{st['p99_ms']:>10.2f}")
         for name, x in r["ratios"].items():
             print(f"{name:<45}{x:>8.2f}")
         for name, b in r["memory"].items():
