@@ -29,11 +29,11 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded, Categorical
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, Transform
 
 from rfd_torchrl import keys
 
-__all__ = ["IntegratorEnv", "lateral_offset", "lift_servo"]
+__all__ = ["IntegratorEnv", "StateImage", "lateral_offset", "lift_servo"]
 
 
 class IntegratorEnv(EnvBase):
@@ -232,3 +232,31 @@ def lift_servo(td: TensorDictBase, horizon: int = 10) -> TensorDictBase:
     action[near, :3] = 0.0
     action[near & (obs[:, -2:].abs().sum(-1) < 0.045), 2] = 0.8
     return td.set(keys.ACTION_CHUNK, action[:, None].expand(-1, horizon, -1).clone())
+
+
+class StateImage(Transform):
+    """Adds a camera ``"image"`` rendered from the integrator's state: one constant-colour channel per coordinate of the first three.
+
+    An image-conditioned VLA adapter (SmolVLA, π0) sees a picture that changes with the state.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> env = TransformedEnv(IntegratorEnv(2, 4), StateImage(8))
+        >>> env.reset()["image"].shape
+        torch.Size([2, 3, 8, 8])
+    """
+
+    def __init__(self, size: int = 64):
+        super().__init__(in_keys=["observation"], out_keys=["image"])
+        self.size = size
+
+    def _apply_transform(self, obs):
+        return torch.sigmoid(obs[..., :3])[..., None, None].expand(*obs.shape[:-1], 3, self.size, self.size).clone()
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, spec):
+        lead = spec["observation"].shape[:-1]
+        spec["image"] = Bounded(0.0, 1.0, shape=(*lead, 3, self.size, self.size), dtype=torch.float32)
+        return spec

@@ -13,7 +13,7 @@ from torch.nn import functional as F
 from torchrl.data import Bounded
 from torchrl.envs import Transform, TransformedEnv
 
-from envs import IntegratorEnv
+from envs import IntegratorEnv, StateImage
 from lerobot.policies.pi0.modeling_pi0 import make_att_2d_masks
 from rfd_torchrl import keys
 from rfd_torchrl.eval import evaluate
@@ -405,25 +405,6 @@ def test_rtc_guidance_uses_the_expert_jacobian(all_vlas, family):
     assert torch.isfinite(outs[False]).all() and (outs[False] - outs[True]).abs().max() > 1e-4
 
 
-class _StateImage(Transform):
-    """Adds a camera image rendered from the integrator's state (three constant-colour channels)."""
-
-    def __init__(self, size=32):
-        super().__init__(in_keys=["observation"], out_keys=["image"])
-        self.size = size
-
-    def _apply_transform(self, obs):
-        return torch.sigmoid(obs[..., :3])[..., None, None].expand(*obs.shape[:-1], 3, self.size, self.size).clone()
-
-    def _reset(self, tensordict, tensordict_reset):
-        return self._call(tensordict_reset)
-
-    def transform_observation_spec(self, spec):
-        spec["image"] = Bounded(0.0, 1.0, shape=(*spec["observation"].shape[:-1], 3, self.size, self.size),
-                                dtype=torch.float32)
-        return spec
-
-
 class _Obs6(Transform):
     """The tiny policy reads a 6-dim state: the integrator's 4 plus two zeros."""
 
@@ -454,7 +435,7 @@ def test_closed_loop_under_delay_transform(all_parts, family, method, num_sample
 
     def make_env(n):
         env = IntegratorEnv(n, A, max_steps=12, success_tol=0.0, fail_bound=1e9, action_bound=10.0)
-        return TransformedEnv(env, _Obs6()).append_transform(_StateImage())
+        return TransformedEnv(env, _Obs6()).append_transform(StateImage(32))
 
     with torch.no_grad():
         result = evaluate(make_env, actor, episodes=2, delay=2, s=4, H=H, seed=0, progress=False,

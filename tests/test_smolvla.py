@@ -14,7 +14,7 @@ from torchrl.envs import Transform, TransformedEnv
 from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks  # noqa: E402
 
 from rfd_torchrl import keys  # noqa: E402
-from envs import IntegratorEnv  # noqa: E402
+from envs import IntegratorEnv, StateImage  # noqa: E402
 from rfd_torchrl.eval import evaluate  # noqa: E402
 from rfd_torchrl.models.smolvla import SmolVLAFlowPolicy  # noqa: E402
 from rfd_torchrl.models.smolvla_tiny import save_smolvla, tiny_observation, tiny_smolvla  # noqa: E402
@@ -305,25 +305,6 @@ def test_rtc_guidance_uses_the_expert_jacobian(short):
     assert torch.isfinite(outs[False]).all() and (outs[False] - outs[True]).abs().max() > 1e-4
 
 
-class _StateImage(Transform):
-    """Adds a camera image rendered from the integrator's state (three constant-colour channels)."""
-
-    def __init__(self, size=64):
-        super().__init__(in_keys=["observation"], out_keys=["image"])
-        self.size = size
-
-    def _apply_transform(self, obs):
-        return torch.sigmoid(obs[..., :3])[..., None, None].expand(*obs.shape[:-1], 3, self.size, self.size).clone()
-
-    def _reset(self, tensordict, tensordict_reset):
-        return self._call(tensordict_reset)
-
-    def transform_observation_spec(self, spec):
-        lead = spec["observation"].shape[:-1]
-        spec["image"] = Bounded(0.0, 1.0, shape=(*lead, 3, self.size, self.size), dtype=torch.float32)
-        return spec
-
-
 @pytest.mark.parametrize("method", ["sync", "naive", "rtc", "ttrtc", "paint", "rfd"])
 @pytest.mark.parametrize("num_samples", [1, 4])
 def test_closed_loop_on_smolvla_under_delay_transform(parts, method, num_samples):
@@ -351,7 +332,7 @@ def test_closed_loop_on_smolvla_under_delay_transform(parts, method, num_samples
 
     def make_env(n):
         return TransformedEnv(IntegratorEnv(n, A, max_steps=12, success_tol=0.0, fail_bound=1e9, action_bound=10.0), Obs6()).append_transform(
-            _StateImage())
+            StateImage())
 
     with torch.no_grad():
         result = evaluate(make_env, actor, episodes=2, delay=2, s=4, H=H, seed=0, progress=False,
