@@ -235,7 +235,7 @@ def lift_servo(td: TensorDictBase, horizon: int = 10) -> TensorDictBase:
 
 
 class StateImage(Transform):
-    """Adds a camera ``"image"`` rendered from the integrator's state: one constant-colour channel per coordinate of the first three.
+    """Adds a camera ``"image"`` rendered from the integrator's state: channel ``c`` is ``sigmoid(o_c)``, c < 3.
 
     An image-conditioned VLA adapter (SmolVLA, π0) sees a picture that changes with the state.
 
