@@ -9,9 +9,15 @@ banks (demonstrations, base policy, teacher banks, RFD student, resolver) in
 ``OUT/stages``; rank 1 starts 3 s late (it must still take part in every stage rank 0
 runs). With ``KILL_AT = k``, rank 0 kills itself (SIGKILL) after the base policy
 stage's ``k``-th update, once a checkpoint has been written; a second run resumes it.
+
+Then two closed-loop stages sharded over the ranks (the VLA at ``K = 1`` and RFD+PR at
+``K = 4``, 8 episodes in waves of 3: waves 0 and 2 on rank 0, wave 1 on rank 1). With
+``KILL_AT = wave``, rank 1 kills itself right after writing its first wave of the first
+closed-loop stage; a second run resumes that stage from the waves on disk.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sys
@@ -20,8 +26,10 @@ from pathlib import Path
 
 import torch
 
-from rfd_torchrl.pipeline.stages import (stage_banks, stage_base_policy, stage_demonstrations, stage_resolver,
-                                         stage_student, load_demonstrations)
+from rfd_torchrl.eval import closed_loop as closed_loop_module
+from rfd_torchrl.pipeline.stages import (load_demonstrations, load_policy, load_resolver, stage_banks,
+                                         stage_base_policy, stage_closed_loop, stage_demonstrations, stage_resolver,
+                                         stage_student)
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
@@ -35,7 +43,12 @@ STUDENT = {"steps": 6, "batch_size": 16, "lr": 5e-4, "warmup_steps": 1}
 RESOLVER = {"steps": 6, "batch_size": 16, "lr": 3e-4, "warmup_steps": 1, "hidden": [16]}
 
 
-def run(out: Path, kill_at: int | None = None) -> dict:
+#: Closed-loop settings: 8 episodes in waves of at most 3 envs (3 waves: two on rank 0, one on rank 1).
+WAVES_TASK = dataclasses.replace(TASK, max_envs=3)
+CLOSED_LOOP = {"episodes": 8, "s": 5, "horizon": 10, "num_steps": 2, "seed": 0}
+
+
+def run(out: Path, kill_at: int | str | None = None) -> dict:
     """The job's stages in ``out / "stages"`` (the single-process reference calls this directly)."""
     torch.set_num_threads(1)
     where = world()
@@ -49,14 +62,27 @@ def run(out: Path, kill_at: int | None = None) -> dict:
         policy, _ = fit_base_policy(TASK.make_policy(), load_demonstrations(demos), TrainSettings(**BASE), seed=0,
                                     progress=False, event_key=TASK.event_key)
         atomic_save(direct, policy.state_dict())  # every rank its own file
-    if kill_at is not None and where.main:
+    if isinstance(kill_at, int) and where.main:
         _kill_after(kill_at)
     vla = stage_base_policy(store, TASK, demos, BASE, seed=0, progress=False)
     banks = stage_banks(store, TASK, demos, vla, rfd_samples=2, resolver_samples=4, resolver_observations=16,
                         num_steps=2, batch_size=8, seed=0, progress=False)
     rfd = stage_student(store, TASK, "rfd", demos, vla, banks, STUDENT, d_max=3, seed=0, progress=False)
     resolver = stage_resolver(store, TASK, demos, vla, banks, RESOLVER, s=5, seed=0, progress=False)
-    return {"base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
+    trained = {"base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
+    if kill_at == "wave" and where.rank == 1:
+        _kill_after_first_wave()
+    return {**trained, **closed_loops(store, trained)}
+
+
+def closed_loops(store: StageStore, trained: dict) -> dict:
+    """The closed-loop stages (sharded over the ranks, if any) with the trained stages' models."""
+    vla, rfd, resolver = trained["base"], trained["rfd"], trained["resolver"]
+    policies = {"vla": load_policy(TASK, vla), "rfd": load_policy(TASK, rfd)}
+    resolver_model = load_resolver(TASK, resolver, policies["vla"], s=5, hidden=RESOLVER["hidden"])
+    return {f"{method}_K{K}": stage_closed_loop(store, WAVES_TASK, policies, resolver_model, [vla, rfd, resolver],
+                                                method=method, delay=3, num_samples=K, progress=False, **CLOSED_LOOP)
+            for method, K in (("naive", 1), ("rfd", 4))}
 
 
 def _kill_after(updates: int) -> None:
@@ -74,6 +100,19 @@ def _kill_after(updates: int) -> None:
     trainer_module.LossSumStepper.step = killing_step
 
 
+def _kill_after_first_wave() -> None:
+    """SIGKILL this process right after it has written its first wave of a closed-loop stage."""
+    save = closed_loop_module.atomic_save
+
+    def killing_save(path, obj):
+        out = save(path, obj)
+        os.kill(os.getpid(), signal.SIGKILL)
+        return out
+
+    closed_loop_module.atomic_save = killing_save
+
+
 if __name__ == "__main__":
     init_distributed("gloo")
-    run(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else None)
+    arg = sys.argv[2] if len(sys.argv) > 2 else None
+    run(Path(sys.argv[1]), arg if arg in (None, "wave") else int(arg))

@@ -226,6 +226,50 @@ def test_waves_are_the_runs_of_their_seeds_concatenated(delay):
         evaluate(factory(E), Gain(1.0), episodes=E, delay=delay, s=S, H=H, batch_size=5)
 
 
+class Noisy(Gain):
+    """``Gain(1)`` plus noise from ``generator``: a sampling actor."""
+
+    def __init__(self, generator):
+        super().__init__(1.0)
+        self.generator = generator
+
+    def __call__(self, td):
+        chunk = super().__call__(td)[keys.ACTION_CHUNK]
+        return td.set(keys.ACTION_CHUNK, chunk + 0.3 * torch.randn(chunk.shape, generator=self.generator))
+
+
+def test_waves_reseed_the_actor_and_resume_from_their_files(tmp_path):
+    """``generators`` + ``wave_dir``: a wave's outcomes depend on its seeds alone, so waves reload or rerun alike."""
+    kw = dict(episodes=E, delay=2, s=S, H=H, seed=5, progress=False, batch_size=5)
+
+    def run(folder, reseed=True):
+        g = torch.Generator().manual_seed(11)
+        return evaluate(factory, Noisy(g), generators=[g] if reseed else (), wave_dir=folder, **kw).per_episode
+
+    full = run(tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["wave-00000.pt", "wave-00001.pt", "wave-00002.pt"]
+    # every wave on disk: loaded, the actor never runs
+    def broken(td):
+        raise AssertionError("a finished wave ran again")
+    loaded = evaluate(factory, broken, wave_dir=tmp_path, **kw).per_episode
+    assert all(torch.equal(loaded[k], full[k]) for k in full)
+    # waves 1 and 2 rerun after a reloaded wave 0 (a resumed stage, or another rank's first wave)
+    for name in ("wave-00001.pt", "wave-00002.pt"):
+        (tmp_path / name).unlink()
+    resumed = run(tmp_path)
+    assert all(torch.equal(resumed[k], full[k]) for k in full)
+    # without reseeding, wave 1 after a reloaded wave 0 draws wave 0's noise: other outcomes
+    (tmp_path / "wave-00001.pt").unlink()
+    (tmp_path / "wave-00002.pt").unlink()
+    unseeded = run(tmp_path, reseed=False)
+    assert not torch.equal(unseeded["ret"][5:], full["ret"][5:])
+    # a single wave draws exactly as without generators
+    one = dict(kw, batch_size=None)
+    g1, g2 = torch.Generator().manual_seed(11), torch.Generator().manual_seed(11)
+    a = evaluate(factory, Noisy(g1), generators=[g1], **one).as_dict()
+    assert a == evaluate(factory, Noisy(g2), **one).as_dict()
+
+
 def test_index_waves_continue_the_global_env_index():
     """index_waves: wave w is built with first_index = its first episode (LIBERO's tasks x initial states)."""
     calls = []

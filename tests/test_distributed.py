@@ -13,6 +13,7 @@ The same job in this process (one rank) is the reference. Expectations:
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -22,6 +23,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.utils.distributed import World, presample_flow_randomness, shard, world
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,11 +50,25 @@ def runs(tmp_path_factory):
     base_dir = next((killed / "stages").glob("base_policy-*"))
     after_kill = {"stage_json": (base_dir / "stage.json").exists(),
                   "checkpoints": sorted(p.name for p in (base_dir / "checkpoints").iterdir())}
+    # resumes the base policy, then rank 1 dies right after writing its first wave of the first closed loop
+    wave_crash = _torchrun(killed, "wave")
+    assert wave_crash.returncode != 0, wave_crash.stdout
+    loop_dir = next((killed / "stages").glob("closed_loop_naive_d3_K1-*"))
+    rank1_wave = loop_dir / "waves" / "wave-00001.pt"
+    after_wave_kill = {"stage_json": (loop_dir / "stage.json").exists(), "rank1_wave": rank1_wave.exists()}
+    rank1_written = rank1_wave.stat().st_mtime_ns if rank1_wave.exists() else None
     again = _torchrun(killed)
     assert again.returncode == 0, again.stdout + again.stderr
+    after_wave_kill["rank1_wave_reloaded"] = rank1_wave.stat().st_mtime_ns == rank1_written
     reference = ddp_job.run(root / "single")
+    # the closed loops of each 2-rank run, evaluated again in this process with that run's trained models
+    trained = ("base", "banks", "rfd", "resolver")
+    one_process = {name: ddp_job.closed_loops(
+        StageStore(root / f"one_process_{name}", log=lambda msg: None),
+        {k: dataclasses.replace(reference[k], path=root / name / "stages" / reference[k].path.name) for k in trained})
+        for name in ("straight", "killed")}
     return {"straight": straight, "killed": killed, "reference": reference, "after_kill": after_kill,
-            "log": again.stdout}
+            "log": again.stdout, "after_wave_kill": after_wave_kill, "one_process": one_process}
 
 
 def _state(path: Path) -> dict:
@@ -107,6 +123,25 @@ def test_killed_stage_resumes_to_identical_weights(runs):
     uninterrupted = _state(runs["killed"] / "direct_rank0.pt")  # the same training, never killed
     assert all(torch.equal(resumed[k], uninterrupted[k]) for k in resumed)
     assert "[demonstrations] reusing" in runs["log"]
+
+
+@pytest.mark.parametrize("run", ["straight", "killed"])
+@pytest.mark.parametrize("loop", ["naive_K1", "rfd_K4"])
+def test_sharded_closed_loop_matches_one_process(runs, run, loop):
+    """Waves 0, 2 on rank 0 and wave 1 on rank 1 give every episode's outcomes of one process, bit for bit."""
+    one = runs["one_process"][run][loop]
+    ddp_dir = runs[run] / "stages" / one.path.name  # same stage key: same settings and models
+    sharded, single = (torch.load(p / "per_episode.pt", weights_only=True) for p in (ddp_dir, one.path))
+    assert sharded.keys() == single.keys() and all(torch.equal(sharded[k], single[k]) for k in single)
+    summary = json.loads((ddp_dir / "stage.json").read_text())["summary"]
+    assert summary["world_size"] == 2 and "world_size" not in one.summary
+    assert summary["episodes"] == 8 and summary["success_rate"] == one.summary["success_rate"]
+    assert sorted(p.name for p in (ddp_dir / "waves").iterdir()) == [f"wave-0000{w}.pt" for w in range(3)]
+
+
+def test_killed_rank_resumes_a_sharded_stage_from_its_waves(runs):
+    """Rank 1 killed after its first wave: no stage.json, its wave on disk, reloaded (not rerun) by the rerun."""
+    assert runs["after_wave_kill"] == {"stage_json": False, "rank1_wave": True, "rank1_wave_reloaded": True}
 
 
 def test_shard_and_presample_single_process():

@@ -27,7 +27,8 @@ from __future__ import annotations
 import functools
 import inspect
 from dataclasses import asdict, dataclass, field
-from typing import Callable, Iterator
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -40,8 +41,10 @@ from rfd_torchrl.envs.delay import EXECUTED_STEPS, DelayTransform
 from rfd_torchrl.envs.delay_strategies import DelayStrategy
 from rfd_torchrl.eval.stats import wilson_interval
 from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.distributed import World, gather_objects, world
+from rfd_torchrl.utils.io import atomic_save
 
-__all__ = ["EvalResult", "EpisodeTally", "DelayedRollout", "episode_waves", "evaluate", "live_only", "summarize_episodes", "wave_seed"]
+__all__ = ["EvalResult", "EpisodeTally", "DelayedRollout", "episode_waves", "evaluate", "live_only", "summarize_episodes", "wave_seed", "WaveSeeds"]
 
 SEAM, SEAM_VIOLATION = ("info", "seam"), ("info", "seam_violation")
 
@@ -314,6 +317,9 @@ def evaluate(
     skip_finished: bool = True,
     batch_size: int | None = None,
     index_waves: bool = False,
+    generators: Sequence[torch.Generator] = (),
+    distributed: bool = False,
+    wave_dir: str | Path | None = None,
 ) -> EvalResult:
     """Runs ``actor`` for ``episodes`` episodes at delay ``delay`` and summarises them.
 
@@ -347,6 +353,25 @@ def evaluate(
             (the factory takes ``first_index=``), so the waves together are the envs
             ``0 .. E - 1`` of one batch: for envs whose episodes are a fixed list indexed
             by the env (LIBERO's tasks x initial states). ``False``: ``env(n)``.
+        generators: the actor's generators (its proposals' noise). Wave 0 draws from
+            them as given; every later wave ``w`` first reseeds each with
+            :func:`wave_seed` ``(g.initial_seed(), w)`` (:class:`WaveSeeds`). The global torch
+            RNG is reseeded likewise at every later wave, with or without ``generators``
+            (``wave_seed(torch.initial_seed(), w)``, read when ``evaluate`` is called). A
+            wave's outcomes then depend on ``(seed, w)`` and the seeds alone, not on the
+            waves run before it: waves may run on other ranks (``distributed``) or be
+            reloaded (``wave_dir``) with the same outcomes. A single wave draws exactly as
+            without this argument.
+        distributed: every rank of the ``torch.distributed`` process group calls
+            ``evaluate`` with the same arguments (e.g. under ``torchrun``); wave ``w`` runs on
+            rank ``w mod world_size`` (each rank with its own envs, devices and
+            ``eval_workers``) and every rank returns the whole result, the waves gathered
+            in order. With ``generators`` given, the per-episode outcomes equal one
+            process's. Outside a process group (or with one rank) nothing changes.
+        wave_dir: a folder where each finished wave's per-episode outcomes are written
+            atomically (``wave-00003.pt``) by the rank that ran it; a wave whose file is
+            there is loaded instead of run, so an interrupted evaluation resumes wave by
+            wave (the folder must belong to these arguments: a stage's folder).
 
     The episodes are collected by :class:`DelayedRollout` (TorchRL's ``Collector``);
     the return is the env's own :class:`~torchrl.envs.transforms.RewardSum` at the
@@ -365,12 +390,30 @@ def evaluate(
     """
     check_int("episodes", episodes)
     check_int("max_macro_steps", max_macro_steps)
-    runs = []
-    with tqdm(total=episodes, disable=not progress, desc=f"eval d={delay}") as bar:
-        for w, make, n in episode_waves(env, episodes, batch_size=batch_size, index_waves=index_waves):
-            runs.append(_run_wave(make, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
-                                  max_macro_steps=max_macro_steps, transform_kwargs=transform_kwargs,
-                                  skip_finished=skip_finished, bar=bar))
+    waves = episode_waves(env, episodes, batch_size=batch_size, index_waves=index_waves)
+    where = world() if distributed else World()
+    seeds = WaveSeeds(generators)
+    folder = None if wave_dir is None else Path(wave_dir)
+    done: dict[int, tuple[dict[str, torch.Tensor], dict[str, float]]] = {}
+    mine = [(w, make, n) for w, make, n in waves if w % where.size == where.rank]
+    with tqdm(total=sum(n for _, _, n in mine), disable=not progress or not where.main,
+              desc=f"eval d={delay}" + (f" (rank 0 of {where.size})" if where.distributed else "")) as bar:
+        for w, make, n in mine:
+            file = None if folder is None else folder / f"wave-{w:05d}.pt"
+            if file is not None and file.exists():
+                done[w] = torch.load(file, weights_only=False)
+                bar.update(n)
+                continue
+            seeds.enter(w)
+            done[w] = _run_wave(make, actor, num_envs=n, delay=delay, s=s, H=H, seed=wave_seed(seed, w),
+                                max_macro_steps=max_macro_steps, transform_kwargs=transform_kwargs,
+                                skip_finished=skip_finished, bar=bar)
+            if file is not None:
+                atomic_save(file, done[w])
+    if where.distributed:
+        for part in gather_objects(done):
+            done.update(part)
+    runs = [done[w] for w, _, _ in waves]
     per_episode = {k: torch.cat([r[0][k] for r in runs]) for k in runs[0][0]}
     events = {k: sum(float(r[1].get(k, 0.0)) for r in runs) for k in dict.fromkeys(k for r in runs for k in r[1])}
     return summarize_episodes(per_episode, events, delay=repr(delay))
@@ -435,6 +478,38 @@ def episode_waves(env, episodes: int, *, batch_size: int | None = None, index_wa
                          "got an env instance")
     return [(w, functools.partial(env, first_index=start) if index_waves else env, min(size, episodes - start))
             for w, start in enumerate(starts)]
+
+
+class WaveSeeds:
+    """Reseeds an actor's generators (and the global torch RNG) at each wave of :func:`evaluate` after the first.
+
+    ``enter(w)`` with ``w > 0`` seeds each generator with :func:`wave_seed`
+    ``(its initial seed, w)`` and the global RNG with ``wave_seed(torch.initial_seed(), w)``,
+    the seeds read when this object was made; ``enter(0)`` changes nothing. So a wave
+    draws the same noise whichever waves ran before it in this process (other ranks,
+    reloaded waves), and a single wave draws what it always did.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(4)
+        >>> seeds = WaveSeeds([g])
+        >>> seeds.enter(2); first = torch.rand(1, generator=g)
+        >>> _ = torch.rand(5, generator=g); seeds.enter(2)
+        >>> torch.equal(torch.rand(1, generator=g), first)
+        True
+    """
+
+    def __init__(self, generators: Sequence[torch.Generator] = ()):
+        self.generators = list(generators)
+        self.seeds = [g.initial_seed() for g in self.generators]
+        self.global_seed = torch.initial_seed()
+
+    def enter(self, wave: int) -> None:
+        """Seeds everything for wave ``wave`` (nothing for wave 0)."""
+        if wave == 0:
+            return
+        for g, seed in zip(self.generators, self.seeds):
+            g.manual_seed(wave_seed(seed, wave) % 2**63)
+        torch.manual_seed(wave_seed(self.global_seed, wave) % 2**63)
 
 
 def wave_seed(seed: int, wave: int) -> int:

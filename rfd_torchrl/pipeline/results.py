@@ -172,8 +172,8 @@ def assemble_results(
     closed: dict = {}
     for (method, d, K), stage in closed_loop.items():
         per_episode = torch.load(stage.path / "per_episode.pt", weights_only=False)
-        closed.setdefault(method, {}).setdefault(d, {})[K] = {**stage.summary,
-                                                             "episode_success": _tolist(per_episode["success"])}
+        summary = {k: v for k, v in stage.summary.items() if k != "world_size"}  # how it ran, not what it found
+        closed.setdefault(method, {}).setdefault(d, {})[K] = {**summary, "episode_success": _tolist(per_episode["success"])}
     results = Results.from_dict({
         "seed": cfg.get("seed"),
         "config": cfg,

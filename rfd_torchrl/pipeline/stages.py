@@ -11,8 +11,9 @@ The training stages (2, 4, 5) train with TorchRL's trainer and checkpoint into t
 folder's ``checkpoints/`` every ``checkpoint_every`` steps: a stage killed midway
 resumes from its last checkpoint to the weights of an uninterrupted run. Under
 ``torchrun`` they are data-parallel (every rank trains, rank 0 writes; see
-:mod:`rfd_torchrl.utils.distributed`) and the other stages run on rank 0 while the
-others wait (:meth:`StageStore.run`).
+:mod:`rfd_torchrl.utils.distributed`), the closed-loop stages (7) run their waves of
+episodes on every rank (:func:`stage_closed_loop`), and the other stages run on rank 0
+while the others wait (:meth:`StageStore.run`).
 
 A stage's outputs are a function of its settings and inputs only: the store runs each
 stage with the global torch generators seeded from the stage's own key
@@ -411,7 +412,13 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
     settings of the BID baselines (``decay``), recorded in the stage's settings.
 
     With ``task.max_envs`` the episodes run in waves of at most that many envs
-    (:func:`~rfd_torchrl.eval.closed_loop.evaluate`'s ``batch_size``), the same for every method.
+    (:func:`~rfd_torchrl.eval.closed_loop.evaluate`'s ``batch_size``), the same for every method;
+    each wave reseeds the proposals' generator (``evaluate``'s ``generators``), so a wave's
+    outcomes do not depend on the waves before it. Each finished wave is written to
+    ``waves/`` in the stage folder: an interrupted stage resumes wave by wave. Under
+    ``torchrun`` the waves are sharded over the ranks (wave ``w`` on rank ``w mod W``, each
+    rank with its own envs and device) and rank 0 writes the gathered outcomes, the same
+    per episode as one process's (``docs/scale.md``).
 
     The proposals' noise comes from a generator of this stage alone (seeded with ``seed``
     and the stage's name); they integrate with ``num_steps`` Euler steps (``chunk.N``).
@@ -419,19 +426,23 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
     stage_name = f"closed_loop_{method}_d{delay}_K{num_samples}"
 
     def run(path: Path) -> dict:
+        generator = _generator(policies["vla"], seed, stage_name)
         actor, extra = make_method_actor(method, policies, num_samples=num_samples, s=s, resolver=resolver,
                                          correction=correction,
                                          correction_key=None if correction_key is None else _nested(correction_key),
-                                         num_steps=num_steps, generator=_generator(policies["vla"], seed, stage_name),
-                                         **bid_kwargs)
+                                         num_steps=num_steps, generator=generator, **bid_kwargs)
         with torch.no_grad():
             result = evaluate(functools.partial(task.eval_env, seed=seed), actor, episodes=episodes,
                               delay=delay, s=s, H=horizon, seed=seed, progress=progress, batch_size=task.max_envs,
-                              index_waves=task.index_waves, transform_kwargs=extra or None)
+                              index_waves=task.index_waves, transform_kwargs=extra or None, generators=[generator],
+                              distributed=sharded, wave_dir=path / "waves")
         out = result.as_dict()
         out.pop("per_episode", None)
         out["handoffs"] = int(result.per_episode["handoffs"].sum())
-        atomic_save(path / "per_episode.pt", result.per_episode)
+        if sharded:
+            out["world_size"] = world().size
+        if is_main():
+            atomic_save(path / "per_episode.pt", result.per_episode)
         return out
 
     wrapper = BASELINES.get(method, (None, None))[1]
@@ -444,7 +455,10 @@ def stage_closed_loop(store: StageStore, task: Task, policies: Mapping[str, Flow
         settings["correction_key"] = list(correction_key) if isinstance(correction_key, tuple) else correction_key
     if task.max_envs is not None:  # episodes in waves (other seeds): part of what the stage computed
         settings["max_envs"] = task.max_envs
-    return store.run(stage_name, settings, run, deps=list(deps))
+        if episodes > task.max_envs:  # several waves, each reseeding the actor's noise (evaluate's generators)
+            settings["waves"] = "reseeded"
+    sharded = world().distributed  # every rank runs its waves (wave w on rank w mod world size)
+    return store.run(stage_name, settings, run, deps=list(deps), collective=sharded)
 
 
 # (8) ---------------------------------------------------------------------------------

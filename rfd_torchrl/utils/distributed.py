@@ -44,7 +44,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 __all__ = ["World", "world", "is_main", "init_distributed", "barrier", "shard", "presample_flow_randomness",
-           "LossForwarder", "wrap_ddp", "all_reduce_mean", "rank0_value"]
+           "LossForwarder", "wrap_ddp", "all_reduce_mean", "rank0_value", "gather_objects"]
 
 #: Environment variables ``torchrun`` sets for every rank.
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
@@ -154,6 +154,23 @@ def rank0_value(value: Any) -> Any:
     box = [value]
     dist.broadcast_object_list(box, src=0)
     return box[0]
+
+
+def gather_objects(value: Any) -> list:
+    """Every rank's ``value``, in rank order, on every rank (``[value]`` outside a process group).
+
+    Picklable values only (``torch.distributed.all_gather_object``); used to collect the
+    waves of a sharded evaluation (:func:`rfd_torchrl.eval.closed_loop.evaluate`).
+
+    Example:
+        >>> gather_objects({"wave": 0})
+        [{'wave': 0}]
+    """
+    if not world().distributed:
+        return [value]
+    out: list = [None] * dist.get_world_size()
+    dist.all_gather_object(out, value)
+    return out
 
 
 def shard(batch: TensorDictBase, where: World | None = None) -> TensorDictBase:
