@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -142,6 +143,23 @@ def test_sharded_closed_loop_matches_one_process(runs, run, loop):
 def test_killed_rank_resumes_a_sharded_stage_from_its_waves(runs):
     """Rank 1 killed after its first wave: no stage.json, its wave on disk, reloaded (not rerun) by the rerun."""
     assert runs["after_wave_kill"] == {"stage_json": False, "rank1_wave": True, "rank1_wave_reloaded": True}
+
+
+def test_sharded_robosuite_lift_matches_one_process(tmp_path):
+    """A short Lift closed loop, wave 0 on rank 0 and wave 1 on rank 1: one process's outcomes on every rank."""
+    import sharded_eval_job
+
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(ROOT / "tests" / "sharded_eval_job.py"), str(tmp_path)]
+    run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [
+                             str(ROOT / "tests"), os.environ.get("PYTHONPATH")]))})
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    single = sharded_eval_job.outcomes(distributed=False)
+    for rank in (0, 1):
+        sharded = torch.load(tmp_path / f"rank{rank}.pt", weights_only=True)
+        assert sharded.keys() == single.keys() and all(torch.equal(sharded[k], single[k]) for k in single)
+    assert len(set(single["length"].tolist())) > 1  # the episodes differ from each other
 
 
 def test_shard_and_presample_single_process():
