@@ -10,14 +10,17 @@
    per-episode outcomes. Beside them, the machine's ceiling: the evaluation's
    two waves of 16 as two independent one-process evaluations run at the same time (the
    same episodes, no pipes, no waiting for the slower slice); its ratio bounds what a
-   2-process evaluation can reach here.
+   2-process evaluation can reach here. And the same evaluation sharded over 2
+   ``torchrun`` ranks (``evaluate(..., distributed=True)``: wave 0 on rank 0, wave 1 on
+   rank 1, one env process each, gathered on every rank), as a share of that ceiling.
 2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
    flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
    batches 256 (the recipes') and 1024, in one process (one thread) and under
    ``torchrun --nproc_per_node 2`` (gloo, one thread per rank, half the rows each);
    throughput in updates per second.
 
-    python benchmarks/bench_scale.py                 # about 12 minutes here (10 with --batches 256)
+    python benchmarks/bench_scale.py                 # about 13 minutes here (11 with --batches 256)
+    python benchmarks/bench_scale.py --parts evaluation   # the evaluation half only (about 5 minutes)
     python benchmarks/bench_scale.py --rounds 3 --steps 300   # episodes: two waves of 16 (the ceiling splits them)
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
@@ -75,25 +78,29 @@ def _train_seconds(steps: int, ranks: int, batch: int) -> float:
 
 
 EVAL = r"""
-import dataclasses, functools, sys, time, torch
+import dataclasses, functools, os, sys, time, torch
 torch.set_num_threads(1)
-sys.path.insert(0, "tests")  # the fixed policy is a test helper (tests/envs.py); cwd is the repository root
+sys.path.insert(0, os.path.join(os.getcwd(), "tests"))  # the fixed policy is a test helper (tests/envs.py)
 from envs import lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.tasks.robomimic import robosuite_task
+from rfd_torchrl.utils.distributed import init_distributed
 workers, episodes, max_steps, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 seed = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 mode = sys.argv[6] if len(sys.argv) > 6 else "inside"
+where = init_distributed("gloo")  # under torchrun ("ranks"): the waves are sharded over the ranks
 task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
                       max_steps=max_steps, miss_width=0.03, max_envs=16)
 task = dataclasses.replace(task, eval_workers=workers, eval_buffers=mode != "pipes")
 # "inside": the factory takes slice_transform, so the delay transform runs in the workers (the job's path)
-factory = functools.partial(task.eval_env, seed=seed) if mode == "inside" else (lambda n: task.eval_env(n, seed))
+factory = (functools.partial(task.eval_env, seed=seed) if mode in ("inside", "ranks")
+           else (lambda n: task.eval_env(n, seed)))
 t0 = time.perf_counter()
 result = evaluate(factory, lift_servo, episodes=episodes, delay=2, s=5, H=10, seed=seed,
-                  progress=False, batch_size=task.max_envs)
+                  progress=False, batch_size=task.max_envs, distributed=where.distributed)
 seconds = time.perf_counter() - t0
-torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
+if where.main:
+    torch.save({"seconds": seconds, "per_episode": result.per_episode}, out)
 """
 
 
@@ -104,10 +111,16 @@ def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside")
     default path), ``"outside"`` (the delay transform in this process, one exchange per
     control step, shared buffers) or ``"pipes"`` (as ``"outside"``, through the pipes).
     """
-    out = ROOT / "outputs" / f"_bench_scale_eval_{workers}.pt"
+    out = ROOT / "outputs" / f"_bench_scale_eval_{workers}_{mode}.pt"
     out.parent.mkdir(parents=True, exist_ok=True)
-    subprocess.run([sys.executable, "-c", EVAL, str(workers), str(episodes), str(max_steps), str(out), "0",
-                    mode], cwd=ROOT, capture_output=True, text=True, check=True)
+    args = [str(workers), str(episodes), str(max_steps), str(out), "0", mode]
+    if mode == "ranks":  # 2 torchrun ranks of one env process each; evaluate shards the waves over them
+        script = ROOT / "outputs" / "_bench_scale_eval.py"
+        script.write_text(EVAL)
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)]
+    else:
+        cmd = [sys.executable, "-c", EVAL]
+    subprocess.run(cmd + args, cwd=ROOT, capture_output=True, text=True, check=True)
     got = torch.load(out, weights_only=True)
     out.unlink()
     return got["seconds"], got["per_episode"]
@@ -145,14 +158,41 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--steps", type=int, default=100, help="training updates per measurement")
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024], help="global batch sizes")
+    parser.add_argument("--parts", nargs="+", choices=["evaluation", "training"], default=["evaluation", "training"])
     args = parser.parse_args()
     torch.set_num_threads(1)
     from rfd_torchrl.utils.io import atomic_write_json
     from rfd_torchrl.utils.versions import library_versions
 
+    result: dict = {"cpus": os.cpu_count(), "versions": library_versions()}
+    if "evaluation" in args.parts:
+        result["evaluation"] = _evaluation(args)
+    if "training" in args.parts:
+        result["training"] = _training(args)
+    out = ROOT / "outputs" / "bench_scale.json"
+    atomic_write_json(out, result)
+    if "evaluation" in result:
+        ev = result["evaluation"]
+        sps = ev["steps_per_second"]
+        print(f"evaluation (Lift, {args.episodes} episodes, {ev['simulated_steps']} simulated steps): "
+              f"{sps['1']:.1f} -> {sps['2']:.1f} steps/s, {ev['speedup_2_workers']:.2f}x with 2 workers "
+              f"(the delay transform in the workers; stepped from this process {sps['2_outside']:.1f} steps/s, "
+              f"{ev['speedup_2_workers_delay_outside']:.2f}x); 2 torchrun ranks {sps['2_ranks']:.1f} steps/s, "
+              f"{ev['speedup_2_ranks']:.2f}x; its two waves as two independent processes: "
+              f"{ev['ceiling_2_processes']:.2f}x (this machine's ceiling), so 2 ranks reach "
+              f"{100 * ev['ranks_share_of_ceiling']:.0f}% and 2 workers {100 * ev['workers_share_of_ceiling']:.0f}% "
+              f"of it; same outcomes: {ev['same_outcomes']}")
+    for b, t in result.get("training", {}).get("by_global_batch", {}).items():
+        ups = t["updates_per_second"]
+        print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
+    print(f"-> {out}")
+
+
+def _evaluation(args) -> dict:
+    """The evaluation half: 1 process, 2 workers (delay transform inside / outside), 2 ranks, the ceiling."""
     # 1 process; 2 workers running the delay transform (the default); 2 workers stepped control step by control
-    # step from this process's delay transform (shared buffers)
-    runs = {"1": (1, "inside"), "2": (2, "inside"), "2_outside": (2, "outside")}
+    # step from this process's delay transform (shared buffers); 2 torchrun ranks of one env process each
+    runs = {"1": (1, "inside"), "2": (2, "inside"), "2_outside": (2, "outside"), "2_ranks": (1, "ranks")}
     eval_s: dict[str, list[float]] = {k: [] for k in runs}
     side_s: list[float] = []
     outcomes = {}
@@ -165,39 +205,30 @@ def main() -> None:
         side_s.append(seconds)
     same = all(torch.equal(outcomes["1"][k], other[k]) for other in outcomes.values() for k in outcomes["1"])
     sim_steps = int(outcomes["1"]["length"].sum())
+    best = {k: min(v) for k, v in eval_s.items()}
+    ceiling = best["1"] / min(side_s)
+    return {"task": "Lift", "episodes": args.episodes, "max_steps": args.max_steps,
+            "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
+            "steps_per_second": {k: sim_steps / s for k, s in best.items()},
+            "speedup_2_workers": best["1"] / best["2"],
+            "speedup_2_workers_delay_outside": best["1"] / best["2_outside"],
+            "speedup_2_ranks": best["1"] / best["2_ranks"],
+            "side_by_side_seconds": side_s, "ceiling_2_processes": ceiling,
+            "ranks_share_of_ceiling": best["1"] / best["2_ranks"] / ceiling,
+            "workers_share_of_ceiling": best["1"] / best["2"] / ceiling}
+
+
+def _training(args) -> dict:
+    """The training half: updates per second with 1 and 2 gloo ranks at each global batch."""
     train_s = {b: {1: [], 2: []} for b in args.batches}
     for _ in range(args.rounds):
         for b in args.batches:
             for r in (1, 2):
                 train_s[b][r].append(_train_seconds(args.steps, r, b))
-    best = {k: min(v) for k, v in eval_s.items()}
     training = {b: {"seconds": t, "updates_per_second": {r: args.steps / min(v) for r, v in t.items()},
                     "speedup_2_ranks": min(t[1]) / min(t[2])} for b, t in train_s.items()}
-    result = {
-        "evaluation": {"task": "Lift", "episodes": args.episodes, "max_steps": args.max_steps,
-                       "simulated_steps": sim_steps, "seconds": eval_s, "same_outcomes": same,
-                       "steps_per_second": {k: sim_steps / s for k, s in best.items()},
-                       "speedup_2_workers": best["1"] / best["2"],
-                       "speedup_2_workers_delay_outside": best["1"] / best["2_outside"],
-                       "side_by_side_seconds": side_s, "ceiling_2_processes": best["1"] / min(side_s)},
-        "training": {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
-                     "by_global_batch": training},
-        "cpus": os.cpu_count(), "versions": library_versions(),
-    }
-    out = ROOT / "outputs" / "bench_scale.json"
-    atomic_write_json(out, result)
-    ev = result["evaluation"]
-    sps = ev["steps_per_second"]
-    print(f"evaluation (Lift, {args.episodes} episodes, {sim_steps} simulated steps): "
-          f"{sps['1']:.1f} -> {sps['2']:.1f} steps/s, {ev['speedup_2_workers']:.2f}x with 2 workers "
-          f"(the delay transform in the workers; stepped from this process {sps['2_outside']:.1f} steps/s, "
-          f"{ev['speedup_2_workers_delay_outside']:.2f}x; "
-          f"same outcomes: {same}); its two waves as two independent processes: "
-          f"{ev['ceiling_2_processes']:.2f}x (this machine's ceiling)")
-    for b, t in training.items():
-        ups = t["updates_per_second"]
-        print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
-    print(f"-> {out}")
+    return {"backbone": "MixerFlowPolicy w64 d3 p5, H=50, obs 33, A=7", "updates": args.steps,
+            "by_global_batch": training}
 
 
 if __name__ == "__main__":

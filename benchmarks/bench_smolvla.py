@@ -192,7 +192,8 @@ def main(argv=None) -> dict:
     }
     result = {"model": "smolvla_base architecture (random weights)" if args.full else "tiny SmolVLA (random weights)",
               "parameters": sum(p.numel() for p in vla.parameters()), "horizon": H, "action_dim": A, "delay": d, "s": s,
-              "num_steps": args.steps, "times": stats, "ratios": ratios, "memory": memory,
+              "num_steps": args.steps, "train_batch": args.train_batch, "times": stats, "ratios": ratios,
+              "memory": memory,
               "paper_ms": {"propose": PAPER_MS, "resolve": PAPER_RESOLVE_MS}, "versions": library_versions(device)}
     print(f"{result['model']}: {result['parameters'] / 1e6:.2f} M parameters, H={H}, N={args.steps}, "
           f"{result['versions']['device']}")

@@ -38,7 +38,13 @@ def plan(cfg: dict) -> Plan:
         task = embedded_task(cfg["env"], cfg["policy"], horizon=cfg["chunk"]["H"], recording=cfg["recording"])
         return task, cfg
 
-    return Plan(variant, out_dir, [TaskRun("embedded", out_dir, build, exp_name=variant)], switches=cfg["env"],
+    from rfd_torchrl.pipeline.plan import TaskWork
+    from rfd_torchrl.tasks.embedded.env import EmbeddedEnvConfig
+
+    steps = EmbeddedEnvConfig(**cfg["env"]).max_steps
+    work = TaskWork(cfg, max_steps=steps, max_envs=None, frames=cfg["demos"]["episodes"] * steps)
+    return Plan(variant, out_dir, [TaskRun("embedded", out_dir, build, exp_name=variant, work=work)],
+                switches=cfg["env"],
                 here=("demonstrations", "base_policy", "teacher_banks", "evaluation", "latency"), versions=False,
                 controls=True)
 

@@ -63,7 +63,21 @@ def plan(cfg: dict) -> Plan:
                              f"{lib['episodes_per_task']}); lower it or add suites / initial states")
         return task, cfg
 
-    return Plan("default", out_dir, [TaskRun("libero", out_dir, build, finish=_suite_section)])
+    return Plan("default", out_dir, [TaskRun("libero", out_dir, build, finish=_suite_section, work=_work(cfg))])
+
+
+def _work(cfg: dict):
+    """What ``plan=true`` needs: the episodes' mean step limit (per suite), no base training, the measured costs."""
+    from rfd_torchrl.pipeline.plan import LIBERO_SMOLVLA_CPU, TaskWork
+    from rfd_torchrl.tasks.libero.task import libero_pairs, mean_max_steps
+
+    lib, record = cfg["libero"], cfg["dataset"].get("record")
+    pairs = libero_pairs(lib["suites"], lib.get("task_ids"))
+    full_size = cfg["vla"]["family"] == "smolvla" and not cfg["vla"].get("tiny")
+    return TaskWork(cfg, max_steps=mean_max_steps(pairs, lib["max_steps"], lib["episodes_per_task"],
+                                                  cfg["closed_loop"]["episodes"]),
+                    max_envs=cfg["max_envs"], frames=None if not record else record["episodes"] * record["max_steps"],
+                    simulated_demos=False, trained_base=False, costs=LIBERO_SMOLVLA_CPU if full_size else None)
 
 
 def _suite_section(results, report: Path, task, cfg: dict) -> None:

@@ -79,7 +79,15 @@ def plan(cfg: dict) -> Plan:
         return build
 
     # Later tasks' simulation stages first: they are the longest (Square), so they start early.
-    runs = [TaskRun(name, root / name, builder(name), prefix=f"{name}.") for name in cfg["tasks"]]
+    def work(name: str):
+        from rfd_torchrl.pipeline.plan import TaskWork
+
+        task_cfg, steps = task_config(cfg, name), cfg["robomimic"][name]["max_steps"]
+        frames = None if cfg.get("dataset") else task_cfg["demos"]["episodes"] * steps  # at most: episodes end early
+        return TaskWork(task_cfg, max_steps=steps, max_envs=cfg["max_envs"], frames=frames,
+                        simulated_demos=not cfg.get("dataset"))
+
+    runs = [TaskRun(name, root / name, builder(name), prefix=f"{name}.", work=work(name)) for name in cfg["tasks"]]
     return Plan(variant, root, runs, switches=cfg["env"], index=True)
 
 

@@ -153,6 +153,7 @@ def job_schema() -> Mapping[str, Any]:
     return {
         # the run itself
         "seed": ANY, "progress": ANY, "out_root": ANY, "threads": ANY, "workers": ANY, "eval_workers": ANY,
+        "plan": ANY, "plan_ranks": ANY, "plan_costs": ANY,  # plan=true: print the stages' work and time, run nothing
         # the stages (rfd_torchrl/pipeline/job.py)
         "chunk": {"H", "s", "N"},
         "demos": {"episodes", "num_envs"},

@@ -33,7 +33,8 @@ from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.base import Task
 
-__all__ = ["TaskRun", "Plan", "Tier", "run_recipe", "recipe_main", "validated", "TrainedRun", "trained_models"]
+__all__ = ["TaskRun", "Plan", "Tier", "run_recipe", "recipe_main", "validated", "TrainedRun", "trained_models",
+           "plan_report"]
 
 
 @dataclass
@@ -51,6 +52,8 @@ class TaskRun:
         prefix: the prefix of its stage names in the lanes' logs (several tasks in one run).
         finish: ``(results, report_path, task, cfg) -> None``: extra report sections, after
             the report is written.
+        work: what ``plan=true`` needs to know of the task without building it
+            (:class:`~rfd_torchrl.pipeline.plan.TaskWork`); ``None``: the tier gives no plan.
 
     Example:
         >>> TaskRun("Lift", Path("out/Lift"), build=lambda store, lanes: None).label
@@ -64,6 +67,7 @@ class TaskRun:
     exp_name: str | None = None
     prefix: str = ""
     finish: Callable[..., None] | None = None
+    work: Any = None
 
     def __post_init__(self):
         self.out_dir = Path(self.out_dir)
@@ -166,6 +170,9 @@ def run_recipe(tier: Tier, cfg) -> dict:
 
     start = time.perf_counter()
     plain = validated(tier, cfg)
+    if plain.get("plan"):  # plan=true: print each stage's work and estimated time, run nothing
+        print(plan_report(tier, plain))
+        return {}
     torch.set_num_threads(plain["threads"])
     where = init_distributed()
     plan = tier.plan(plain)
@@ -204,6 +211,34 @@ def run_recipe(tier: Tier, cfg) -> dict:
     return {name: res.to_dict() for name, res in results.items()}
 
 
+def plan_report(tier: Tier, plain: dict) -> str:
+    """``plan=true``: every task's stages, their work and estimated time on ``plan_ranks`` ranks (nothing runs).
+
+    Per-call costs: ``plan_costs`` (a file, :meth:`~rfd_torchrl.pipeline.plan.CallCosts.from_file`)
+    or the tier's measured defaults (:attr:`~rfd_torchrl.pipeline.plan.TaskWork.costs`).
+
+    Example: ``python recipes/rfd_pr_libero.py plan=true 'plan_ranks=[1,8]'``.
+    """
+    from rfd_torchrl.pipeline.plan import CallCosts, format_plan, plan_stages
+
+    ranks = plain.get("plan_ranks") or [1]
+    ranks = [ranks] if isinstance(ranks, int) else list(ranks)
+    if not ranks or not all(isinstance(r, int) and not isinstance(r, bool) and r >= 1 for r in ranks):
+        raise ValueError(f"plan_ranks must be a list of rank counts >= 1, got {plain.get('plan_ranks')!r}")
+    plan = tier.plan(plain)
+    parts = [f"# Plan of {tier.recipe} (nothing was run)", "",
+             f"eval_workers = {plain['eval_workers']}; ranks: {', '.join(map(str, ranks))} (torchrun)."]
+    for run in plan.tasks:
+        if run.work is None:
+            raise ValueError(f"the {tier.name} tier gives no plan for task {run.name!r} (TaskRun.work)")
+        costs = run.work.costs
+        if plain.get("plan_costs"):
+            costs = CallCosts.from_file(plain["plan_costs"], default=run.work.costs)
+        stages = plan_stages(run.work, ranks=ranks, eval_workers=plain["eval_workers"], costs=costs)
+        parts += ["", format_plan(run.name, stages, ranks=ranks, costs=costs)]
+    return "\n".join(parts)
+
+
 @dataclass
 class TrainedRun:
     """One task of a recipe run with its trained models (:func:`trained_models`).
@@ -240,6 +275,9 @@ def trained_models(tier: Tier, cfg, *, task: str | None = None) -> TrainedRun:
     import torch
 
     plain = validated(tier, cfg)
+    if plain.get("plan"):
+        raise ValueError(f"plan={plain['plan']!r} plans a recipe run (python {tier.recipe} plan=true); "
+                         "here the trained models are loaded or trained: drop plan=true")
     torch.set_num_threads(plain["threads"])
     plan = tier.plan(plain)
     runs = [r for r in plan.tasks if task is None or r.name == task]

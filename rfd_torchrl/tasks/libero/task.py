@@ -20,7 +20,7 @@ from rfd_torchrl.tasks.libero.env import LIBERO_FEATURES, LIBERO_SUITES, check_l
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.tasks.base import Task
 
-__all__ = ["libero_task", "policy_inputs", "check_chunking", "suite_success", "suite_table", "LIBERO_CHECKPOINTS",
+__all__ = ["libero_task", "libero_pairs", "mean_max_steps", "policy_inputs", "check_chunking", "suite_success", "suite_table", "LIBERO_CHECKPOINTS",
            "checkpoint_of"]
 
 #: The released LIBERO checkpoint of each VLA family (the recipe's ``vla.checkpoint: null``).
@@ -126,15 +126,7 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         (True, [['libero_goal', 0], ['libero_goal', 3]], True)
     """
     suites = list(suites)
-    unknown = [s for s in suites if s not in LIBERO_SUITES]
-    if unknown:
-        raise ValueError(f"unknown LIBERO suite {unknown[0]!r}; expected some of {sorted(LIBERO_SUITES)}")
-    task_ids = dict(task_ids or {})
-    extra = sorted(set(task_ids) - set(suites))
-    if extra:
-        raise ValueError(f"task_ids names suites {extra} that are not in suites={suites}")
-    pairs = [(s, t) for s in suites
-             for t in check_libero_tasks(s, range(LIBERO_SUITES[s]) if task_ids.get(s) is None else task_ids[s])]
+    pairs = libero_pairs(suites, task_ids)
     missing = [s for s in suites if s not in max_steps]
     if missing:
         raise ValueError(f"max_steps has no entry for suite {missing[0]!r}; it has {sorted(max_steps)}")
@@ -211,6 +203,38 @@ def libero_task(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | No
         index_waves=True,
         control_hz=20.0,  # LIBERO's robosuite controllers run at control_freq = 20
     )
+
+
+def libero_pairs(suites: Sequence[str], task_ids: Mapping[str, Sequence[int] | None] | None = None
+                 ) -> list[tuple[str, int]]:
+    """The ``(suite, task)`` pairs of ``suites`` in play order (``task_ids`` per suite; default every task).
+
+    Example:
+        >>> libero_pairs(["libero_goal", "libero_10"], {"libero_goal": [0, 3]})[:3]
+        [('libero_goal', 0), ('libero_goal', 3), ('libero_10', 0)]
+    """
+    suites = list(suites)
+    unknown = [s for s in suites if s not in LIBERO_SUITES]
+    if unknown:
+        raise ValueError(f"unknown LIBERO suite {unknown[0]!r}; expected some of {sorted(LIBERO_SUITES)}")
+    task_ids = dict(task_ids or {})
+    extra = sorted(set(task_ids) - set(suites))
+    if extra:
+        raise ValueError(f"task_ids names suites {extra} that are not in suites={suites}")
+    return [(s, t) for s in suites
+            for t in check_libero_tasks(s, range(LIBERO_SUITES[s]) if task_ids.get(s) is None else task_ids[s])]
+
+
+def mean_max_steps(pairs: Sequence[Sequence], max_steps: Mapping[str, int], episodes_per_task: int,
+                   episodes: int) -> float:
+    """The mean step limit over the first ``episodes`` episodes (episode ``g`` plays ``pairs[g // episodes_per_task]``).
+
+    Example:
+        >>> mean_max_steps([("libero_goal", 0), ("libero_10", 4)], {"libero_goal": 300, "libero_10": 520}, 2, 4)
+        410.0
+    """
+    limits = [max_steps[pairs[(g // episodes_per_task) % len(pairs)][0]] for g in range(int(episodes))]
+    return sum(limits) / max(1, len(limits))
 
 
 def suite_success(episode_success: Sequence[bool], pairs: Sequence[Sequence], episodes_per_task: int) -> dict:
