@@ -401,7 +401,7 @@ def evaluate(
         for w, make, n in mine:
             file = None if folder is None else folder / f"wave-{w:05d}.pt"
             if file is not None and file.exists():
-                done[w] = torch.load(file, weights_only=False)
+                done[w] = torch.load(file, weights_only=True)
                 bar.update(n)
                 continue
             seeds.enter(w)
