@@ -260,3 +260,24 @@ class StateImage(Transform):
         lead = spec["observation"].shape[:-1]
         spec["image"] = Bounded(0.0, 1.0, shape=(*lead, 3, self.size, self.size), dtype=torch.float32)
         return spec
+
+
+#: Per-episode statistics that are float sums over a macro-step's seams. Their summation order can follow where
+#: a tensor happens to sit in memory (vectorised reductions treat an unaligned head apart), so two processes, or
+#: two placements of the delay transform, agree on them to rounding (measured 4.8e-7 on seams near 5), not to the bit.
+FLOAT_SUMS = ("seam_mean", "seam_max")
+
+
+def assert_same_outcomes(a: dict, b: dict) -> None:
+    """Per-episode outcomes equal: success, return, length, handoffs, violations exactly; seam sums to rounding.
+
+    Example:
+        >>> assert_same_outcomes({"success": torch.tensor([True]), "seam_mean": torch.tensor([5.0])},
+        ...                      {"success": torch.tensor([True]), "seam_mean": torch.tensor([5.0000005])})
+    """
+    assert a.keys() == b.keys(), (sorted(a), sorted(b))
+    for k in a:
+        if k in FLOAT_SUMS:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}")
+        else:
+            assert torch.equal(a[k], b[k]), (k, a[k], b[k])

@@ -30,6 +30,7 @@ from rfd_torchrl.utils.distributed import World, presample_flow_randomness, shar
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 import ddp_job  # noqa: E402
+from envs import assert_same_outcomes  # noqa: E402
 
 TOL = 1e-5
 
@@ -129,11 +130,11 @@ def test_killed_stage_resumes_to_identical_weights(runs):
 @pytest.mark.parametrize("run", ["straight", "killed"])
 @pytest.mark.parametrize("loop", ["naive_K1", "rfd_K4"])
 def test_sharded_closed_loop_matches_one_process(runs, run, loop):
-    """Waves 0, 2 on rank 0 and wave 1 on rank 1 give every episode's outcomes of one process, bit for bit."""
+    """Waves 0, 2 on rank 0 and wave 1 on rank 1 give every episode's outcomes of one process (seam sums to rounding)."""
     one = runs["one_process"][run][loop]
     ddp_dir = runs[run] / "stages" / one.path.name  # same stage key: same settings and models
     sharded, single = (torch.load(p / "per_episode.pt", weights_only=True) for p in (ddp_dir, one.path))
-    assert sharded.keys() == single.keys() and all(torch.equal(sharded[k], single[k]) for k in single)
+    assert_same_outcomes(sharded, single)
     summary = json.loads((ddp_dir / "stage.json").read_text())["summary"]
     assert summary["world_size"] == 2 and "world_size" not in one.summary
     assert summary["episodes"] == 8 and summary["success_rate"] == one.summary["success_rate"]
@@ -158,7 +159,7 @@ def test_sharded_robosuite_lift_matches_one_process(tmp_path):
     single = sharded_eval_job.outcomes(distributed=False)
     for rank in (0, 1):
         sharded = torch.load(tmp_path / f"rank{rank}.pt", weights_only=True)
-        assert sharded.keys() == single.keys() and all(torch.equal(sharded[k], single[k]) for k in single)
+        assert_same_outcomes(sharded, single)
     assert len(set(single["length"].tolist())) > 1  # the episodes differ from each other
 
 

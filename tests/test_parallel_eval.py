@@ -22,7 +22,7 @@ from rfd_torchrl import keys
 from rfd_torchrl.tasks.embedded.env import EmbeddedEnv, EmbeddedEnvConfig
 from rfd_torchrl.envs.delay_strategies import RandomDelay
 from rfd_torchrl.envs.parallel import sharded_env, worker_count
-from envs import lift_servo
+from envs import assert_same_outcomes, lift_servo
 from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.pipeline.methods import make_actor
 from rfd_torchrl.tasks.embedded import embedded_task
@@ -40,9 +40,7 @@ def _outcomes(task, actor_factory, *, workers: int, inside: bool = False, **kwar
 
 
 def _assert_same(a: dict, b: dict) -> None:
-    assert a.keys() == b.keys()
-    for k in a:
-        assert torch.equal(a[k], b[k]), (k, a[k], b[k])
+    assert_same_outcomes(a, b)  # seam sums to rounding (tests/envs.py says why), the rest exactly
 
 
 def test_embedded_outcomes_do_not_depend_on_the_workers():
