@@ -367,7 +367,7 @@ def evaluate(
             rank ``w mod world_size`` (each rank with its own envs, devices and
             ``eval_workers``) and every rank returns the whole result, the waves gathered
             in order. With ``generators`` given, the per-episode outcomes equal one
-            process's. Outside a process group (or with one rank) nothing changes.
+            process's (the seam statistics, float sums, to rounding). Outside a process group (or with one rank) nothing changes.
         wave_dir: a folder where each finished wave's per-episode outcomes are written
             atomically (``wave-00003.pt``) by the rank that ran it; a wave whose file is
             there is loaded instead of run, so an interrupted evaluation resumes wave by
