@@ -107,6 +107,16 @@ def _plan(recipe: str, *overrides: str) -> str:
     return proc.stdout
 
 
+def compose_plain(*overrides: str) -> dict:
+    """The main job's smoke config with ``overrides``, as plain containers."""
+    from omegaconf import OmegaConf
+
+    from rfd_torchrl.pipeline.config import compose_recipe
+
+    cfg = compose_recipe(ROOT / "recipes" / "config", "rfd_pr", ["size=smoke", *overrides])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
 def _written(out_root: Path) -> list[str]:
     return sorted(p.name for p in out_root.iterdir())
 
@@ -141,6 +151,14 @@ def test_main_job_plan_lists_the_stages_a_run_runs(tmp_path):
     assert _written(tmp_path / "never") == ["hydra"]
     rows = _rows(out)
     assert "a2c2" in rows and "closed_loop_bid_d10_K16" in rows and "closed_loop_a2c2_d10_K1" in rows
+    stages = {st.name: st for st in plan_stages(TaskWork(compose_plain("methods.baselines=[bid,bid_rfd]"), max_steps=10,
+                                                         max_envs=None, frames=10), costs=COSTS)}
+    # BID picks by coherence with the previous plan: K proposals and no resolution; RFD+PR resolves its K
+    handoffs = stages["closed_loop_bid_rfd_d10_K32"].units["handoffs"]
+    sim = stages["closed_loop_sync_d0_K1"].seconds[1] - handoffs * COSTS.propose(1)
+    assert math.isclose(stages["closed_loop_bid_rfd_d10_K32"].seconds[1], handoffs * COSTS.propose(32) + sim)
+    assert math.isclose(stages["closed_loop_rfd_d10_K32"].seconds[1],
+                        handoffs * (COSTS.propose(32) + COSTS.resolve_s) + sim)
     assert all(cells[3] == "-" for cells in rows.values())  # the embedded tier has no measured costs
     from rfd_torchrl.pipeline.config import compose_recipe
     from rfd_torchrl.pipeline.job import closed_loop_conditions

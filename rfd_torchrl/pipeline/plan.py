@@ -290,7 +290,7 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
     handoffs = steps / s
     workers = max(1, int(eval_workers))
     for method, d, K in closed_loop_conditions(cfg):
-        resolve = K > 1 and method not in ("bid",)  # BID selects by coherence, without the resolver
+        resolve = K > 1 and BASELINES.get(method, ("", ""))[1] != "bid"  # BID selects by coherence, no resolver
 
         def secs(c, r, K=K, resolve=resolve):
             whole = handoffs * (c.propose(K) + (c.resolve_s if resolve else 0.0)) + (
