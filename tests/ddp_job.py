@@ -13,7 +13,9 @@ stage's ``k``-th update, once a checkpoint has been written; a second run resume
 Then two closed-loop stages sharded over the ranks (the VLA at ``K = 1`` and RFD+PR at
 ``K = 4``, 8 episodes in waves of 3: waves 0 and 2 on rank 0, wave 1 on rank 1). With
 ``KILL_AT = wave``, rank 1 kills itself right after writing its first wave of the first
-closed-loop stage; a second run resumes that stage from the waves on disk.
+closed-loop stage; a second run resumes that stage from the waves on disk. Last, two alignment
+stages (demonstration and rollout states, 20 states in blocks of 16), their five samplers
+shared out among the ranks.
 """
 from __future__ import annotations
 
@@ -27,9 +29,9 @@ from pathlib import Path
 import torch
 
 from rfd_torchrl.eval import closed_loop as closed_loop_module
-from rfd_torchrl.pipeline.stages import (load_demonstrations, load_policy, load_resolver, stage_banks,
-                                         stage_base_policy, stage_closed_loop, stage_demonstrations, stage_resolver,
-                                         stage_student)
+from rfd_torchrl.pipeline.stages import (load_demonstrations, load_policy, load_resolver, stage_alignment,
+                                         stage_banks, stage_base_policy, stage_closed_loop, stage_demonstrations,
+                                         stage_resolver, stage_student)
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
@@ -69,10 +71,22 @@ def run(out: Path, kill_at: int | str | None = None) -> dict:
                         num_steps=2, batch_size=8, seed=0, progress=False)
     rfd = stage_student(store, TASK, "rfd", demos, vla, banks, STUDENT, d_max=3, seed=0, progress=False)
     resolver = stage_resolver(store, TASK, demos, vla, banks, RESOLVER, s=5, seed=0, progress=False)
-    trained = {"base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
+    trained = {"demos": demos, "base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
     if kill_at == "wave" and where.rank == 1:
         _kill_after_first_wave()
-    return {**trained, **closed_loops(store, trained)}
+    return {**trained, **closed_loops(store, trained), **alignments(store, trained)}
+
+
+def alignments(store: StageStore, trained: dict) -> dict:
+    """The alignment stages at d = 3 on demonstration and rollout states (samplers shared out among the ranks)."""
+    vla, rfd, resolver = trained["base"], trained["rfd"], trained["resolver"]
+    policies = {"vla": load_policy(TASK, vla), "rfd": load_policy(TASK, rfd)}
+    demos = trained["demos"]
+    return {f"alignment_{split}": stage_alignment(store, TASK, policies, [vla, rfd, resolver], demos, split=split,
+                                                  delay=3, methods=["naive", "rtc", "rfd"], num_states=20,
+                                                  num_samples=8, k=2, s=5, horizon=10, num_steps=2, seed=0,
+                                                  keep_samples=4, progress=False)
+            for split in ("demo", "rollout")}
 
 
 def closed_loops(store: StageStore, trained: dict) -> dict:

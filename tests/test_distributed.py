@@ -64,11 +64,13 @@ def runs(tmp_path_factory):
     after_wave_kill["rank1_wave_reloaded"] = rank1_wave.stat().st_mtime_ns == rank1_written
     reference = ddp_job.run(root / "single")
     # the closed loops of each 2-rank run, evaluated again in this process with that run's trained models
-    trained = ("base", "banks", "rfd", "resolver")
-    one_process = {name: ddp_job.closed_loops(
-        StageStore(root / f"one_process_{name}", log=lambda msg: None),
-        {k: dataclasses.replace(reference[k], path=root / name / "stages" / reference[k].path.name) for k in trained})
-        for name in ("straight", "killed")}
+    trained = ("demos", "base", "banks", "rfd", "resolver")
+    one_process = {}
+    for name in ("straight", "killed"):
+        store = StageStore(root / f"one_process_{name}", log=lambda msg: None)
+        models = {k: dataclasses.replace(reference[k], path=root / name / "stages" / reference[k].path.name)
+                  for k in trained}
+        one_process[name] = {**ddp_job.closed_loops(store, models), **ddp_job.alignments(store, models)}
     return {"straight": straight, "killed": killed, "reference": reference, "after_kill": after_kill,
             "log": again.stdout, "after_wave_kill": after_wave_kill, "one_process": one_process}
 
@@ -139,6 +141,25 @@ def test_sharded_closed_loop_matches_one_process(runs, run, loop):
     assert summary["world_size"] == 2 and "world_size" not in one.summary
     assert summary["episodes"] == 8 and summary["success_rate"] == one.summary["success_rate"]
     assert sorted(p.name for p in (ddp_dir / "waves").iterdir()) == [f"wave-0000{w}.pt" for w in range(3)]
+
+
+@pytest.mark.parametrize("split", ["demo", "rollout"])
+def test_sharded_alignment_matches_one_process(runs, split):
+    """Five samplers (two VLA banks, three proposers) over 2 ranks: one process's per-state metrics and samples."""
+    one = runs["one_process"]["straight"][f"alignment_{split}"]
+    ddp_dir = runs["straight"] / "stages" / one.path.name
+    sharded, single = (torch.load(p / "alignment.pt", weights_only=False) for p in (ddp_dir, one.path))
+    for method in ("naive", "rtc", "rfd"):
+        assert sharded["per_state"][method].keys() == single["per_state"][method].keys()
+        for name, value in single["per_state"][method].items():
+            assert torch.equal(sharded["per_state"][method][name], value), (method, name)
+    assert sharded["samples"].keys() == single["samples"].keys() == {"naive", "rtc", "rfd", "vla"}
+    assert all(torch.equal(sharded["samples"][k], single["samples"][k]) for k in single["samples"])
+    assert len(single["per_state"]["rfd"]["precision"]) == 20  # two blocks of states
+    assert json.loads((ddp_dir / "stage.json").read_text())["summary"] == one.summary
+    # the samplers ran on both ranks (from the gathered segments), in one process all on rank 0
+    assert sharded["ran_on"] == {"vla/support": 0, "vla/query": 1, "naive": 0, "rtc": 1, "rfd": 0}
+    assert "ran_on" not in single
 
 
 def test_killed_rank_resumes_a_sharded_stage_from_its_waves(runs):

@@ -38,11 +38,16 @@ from rfd_torchrl.modules.proposers import Proposer, SynchronousProposer
 from rfd_torchrl.eval.closed_loop import DelayedRollout
 from rfd_torchrl.eval.stats import mean_confidence_interval
 from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.distributed import World, gather_objects, world
 
 __all__ = ["HANDOFF_KEYS", "demonstration_states", "VLAPlanActor", "rollout_states", "support_alignment", "summarize_support"]
 
 #: The entries of a handoff state used by proposers and the VLA reference.
 HANDOFF_KEYS = (keys.OBS_MINUS, keys.OBS_PLUS, keys.PREFIX, keys.DELAY, keys.PREV_CHUNK, keys.PREV_VALID)
+
+
+#: The VLA's two banks at ``o+`` among the samplers of :func:`support_alignment`.
+VLA_SUPPORT, VLA_QUERY = "vla/support", "vla/query"
 
 
 def _generator(seed: int, device: torch.device) -> torch.Generator:
@@ -182,6 +187,7 @@ def support_alignment(
     progress: bool = True,
     keep_samples: int = 0,
     num_steps: int = 10,
+    distributed: bool = False,
 ) -> dict[str, TensorDict]:
     """Per-state support precision / recall of each proposer against the VLA at ``o+`` (paper Sec. 5.1).
 
@@ -194,6 +200,12 @@ def support_alignment(
     ``relative_recall`` (:func:`~rfd_torchrl.metrics.support_precision_recall`). With
     ``keep_samples = n`` the first ``n`` states' normalised segments are also returned
     under ``"_samples"`` (for the PCA figure).
+
+    ``distributed``: every rank of the ``torch.distributed`` process group calls this with
+    the same arguments; the samplers (the two VLA banks, then each proposer) are shared out,
+    sampler ``i`` on rank ``i mod world_size``, and every rank returns the whole result. Each
+    sampler draws from its own generator over the same blocks of ``block`` states wherever it
+    runs, so the result is one process's. There ``"_ran_on"`` maps each sampler to the rank that ran it.
 
     Example:
         >>> from rfd_torchrl.models import MixerFlowPolicy
@@ -212,26 +224,44 @@ def support_alignment(
     support = SynchronousProposer(vla, num_samples=num_vla_samples, num_steps=num_steps, generator=_generator(seed, device))
     query = SynchronousProposer(vla, num_samples=num_vla_samples, num_steps=num_steps,
                                 generator=_generator(seed + 1, device))
-    results: dict[str, list[TensorDict]] = {name: [] for name in proposers}
-    samples: dict[str, list[torch.Tensor]] = {name: [] for name in [*proposers, "vla"]}
-    bar = tqdm(range(0, n, block), desc="alignment", disable=not progress, mininterval=1.0)
+    # Every sampler draws from its own generator, block after block: its segments do not depend on which
+    # other samplers run, or where. So each rank runs its share of the samplers (sampler i on rank i mod W).
+    samplers = {VLA_SUPPORT: support, VLA_QUERY: query, **{name: p for name, p in proposers.items()}}
+    where = world() if distributed else World()
+    mine = [name for i, name in enumerate(samplers) if i % where.size == where.rank]
+    blocks = range(0, n, block)
+    segments: dict[str, Tensor] = {}
+    bar = tqdm(total=len(mine) * len(blocks), desc="alignment", disable=not progress or not where.main,
+               mininterval=1.0)
     with torch.no_grad():
-        for lo in bar:
-            td = states[lo : lo + block]
-            delay = td.get(keys.DELAY)
-            vla_support = executed_segments(support(td.copy()).get(keys.PROPOSALS), 0, s, vla)
-            vla_query = executed_segments(query(td.copy()).get(keys.PROPOSALS), 0, s, vla)
-            if lo < keep_samples:
-                samples["vla"].append(vla_support[: keep_samples - lo])
-            for name, proposer in proposers.items():
-                chunks = proposer(td.copy()).get(keys.PROPOSALS)
-                segs = executed_segments(chunks, delay, s, vla)
-                results[name].append(support_precision_recall(segs, vla_support, vla_query, k=k))
-                if lo < keep_samples:
-                    samples[name].append(segs[: keep_samples - lo])
+        for name in mine:
+            parts = []
+            for lo in blocks:
+                td = states[lo : lo + block]
+                chunks = samplers[name](td.copy()).get(keys.PROPOSALS)
+                delay = 0 if name in (VLA_SUPPORT, VLA_QUERY) else td.get(keys.DELAY)  # the VLA plans at o+
+                parts.append(executed_segments(chunks, delay, s, vla))
+                bar.update(1)
+            segments[name] = torch.cat(parts)
+    bar.close()
+    ran_on = dict.fromkeys(mine, where.rank)
+    if where.distributed:  # every rank gets every sampler's segments (on the CPU through the process group)
+        for rank, part in enumerate(gather_objects({k: v.cpu() for k, v in segments.items()})):
+            segments.update({k: v.to(device) for k, v in part.items() if k not in mine})
+            ran_on.update(dict.fromkeys(part, rank))
+    results: dict[str, list[TensorDict]] = {name: [] for name in proposers}
+    with torch.no_grad():
+        for lo in blocks:
+            window = slice(lo, lo + block)
+            for name in proposers:
+                results[name].append(support_precision_recall(segments[name][window], segments[VLA_SUPPORT][window],
+                                                              segments[VLA_QUERY][window], k=k))
     out = {name: torch.cat(parts) for name, parts in results.items()}
+    if where.distributed:
+        out["_ran_on"] = {name: ran_on[name] for name in samplers}
     if keep_samples:
-        out["_samples"] = {name: torch.cat(parts) for name, parts in samples.items() if parts}
+        out["_samples"] = {("vla" if name == VLA_SUPPORT else name): segments[name][:keep_samples]
+                           for name in (*proposers, VLA_SUPPORT)}
     return out
 
 

@@ -43,7 +43,7 @@ from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.eval.latency import measure_latency
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules import CorrectionHead, Resolver
-from rfd_torchrl.utils.distributed import is_main, world
+from rfd_torchrl.utils.distributed import is_main, rank0_value, world
 from rfd_torchrl.utils.io import atomic_save
 from rfd_torchrl.pipeline.methods import BASELINES, make_actor, make_method_actor, make_proposer
 from rfd_torchrl.pipeline.store import Stage, StageStore, derive_seed
@@ -361,6 +361,11 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
     The normalised executed segments of the first ``keep_samples`` states (all of them by
     default) are saved too, for the one-handoff figure (its state is chosen by a rule in
     :func:`~rfd_torchrl.pipeline.results.assemble_results`).
+
+    Under ``torchrun`` every rank runs a share of the samplers (the VLA's two banks and the
+    methods' proposers, :func:`~rfd_torchrl.eval.alignment.support_alignment`'s
+    ``distributed``), on states all ranks share (rank 0 plays the rollouts); the result is
+    one process's.
     """
     keep_samples = num_states if keep_samples is None else keep_samples
     if split not in ("demo", "rollout"):
@@ -373,18 +378,25 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
         if split == "demo":
             states = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon,
                                           num_states=num_states, seed=seed)
-        else:
-            states = rollout_states(functools.partial(task.eval_env, seed=seed), vla, delay=delay, s=s, horizon=horizon,
-                                    num_states=num_states, seed=seed, num_envs=min(64, task.max_envs or 64),
-                                    num_steps=num_steps)
+        else:  # rank 0 plays the rollouts; under torchrun the other ranks get its states
+            states = None
+            if is_main():
+                states = rollout_states(functools.partial(task.eval_env, seed=seed), vla, delay=delay, s=s,
+                                        horizon=horizon, num_states=num_states, seed=seed,
+                                        num_envs=min(64, task.max_envs or 64), num_steps=num_steps)
+            if sharded:
+                states = rank0_value(None if states is None else states.cpu()).to(vla.action_loc.device)
         # One generator per method: a method's proposals do not depend on which others are listed.
         proposers = {m: make_proposer(m, policies, num_samples=num_samples, s=s, num_steps=num_steps,
                                       generator=_generator(vla, seed, stage_name, m)) for m in methods}
         out = support_alignment(proposers, vla, states, s=s, num_vla_samples=num_samples, k=k, seed=seed,
-                                progress=progress, keep_samples=keep_samples, num_steps=num_steps)
-        samples = out.pop("_samples", {})
+                                progress=progress, keep_samples=keep_samples, num_steps=num_steps,
+                                distributed=sharded)
+        samples, ran_on = out.pop("_samples", {}), out.pop("_ran_on", None)
         per_state = {m: {name: out[m][name].clone() for name in out[m].keys()} for m in methods}
-        atomic_save(path / "alignment.pt", {"per_state": per_state, "samples": samples})
+        if is_main():  # under torchrun also which rank ran each sampler
+            atomic_save(path / "alignment.pt", {"per_state": per_state, "samples": samples,
+                                                **({"ran_on": ran_on} if ran_on else {})})
         summary = {}
         for m in methods:
             summary[m] = {name: {key: float(v) for key, v in stats.items()} for name, stats in summarize_support(out[m]).items()}
@@ -394,7 +406,8 @@ def stage_alignment(store: StageStore, task: Task, policies: Mapping[str, FlowPo
                 "seed": seed, "delay": delay, "s": s, "keep_samples": keep_samples, "num_steps": num_steps}
     if split == "rollout" and task.max_envs is not None:  # fewer rollout envs: other states
         settings["max_envs"] = task.max_envs
-    return store.run(stage_name, settings, run, deps=list(deps))
+    sharded = world().distributed  # the samplers shared out among the ranks (support_alignment)
+    return store.run(stage_name, settings, run, deps=list(deps), collective=sharded)
 
 
 # (7) ---------------------------------------------------------------------------------
