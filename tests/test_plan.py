@@ -48,7 +48,8 @@ def test_every_stage_is_priced_by_hand():
         "student_ttrtc": (80 * c.update_s, 2),
         "student_rfd": (80 * c.rfd_update_s, 2),
         "resolver": (6 * c.resolve_s, 2),
-        "alignment_demo_d3": (2 * 4 * p(8), None),
+        # 4 samplers (2 VLA banks, 2 methods): 2 per rank on 2 ranks; the rollouts stay on rank 0
+        "alignment_demo_d3": (2 * 4 * p(8), 2),
         "alignment_rollout_d3": (3 * 4 * p(8) + 3 * (5 * c.sim_step_s + p(1)), None),
         "latency": (4 * (p(1) + p(32) + c.resolve_s), None),
     }
@@ -61,7 +62,9 @@ def test_every_stage_is_priced_by_hand():
     assert set(stages) == set(expected)
     for name, (one, split) in expected.items():
         assert math.isclose(stages[name].seconds[1], one, rel_tol=1e-12), name
-        assert math.isclose(stages[name].seconds[2], one / (split or 1), rel_tol=1e-12), name
+        if name != "alignment_rollout_d3":
+            assert math.isclose(stages[name].seconds[2], one / (split or 1), rel_tol=1e-12), name
+    assert math.isclose(stages["alignment_rollout_d3"].seconds[2], 3 * 2 * p(8) + 3 * (5 * c.sim_step_s + p(1)))
     loop = stages["closed_loop_rfd_d3_K32"].units
     assert loop == {"episodes": 6, "steps": 120, "handoffs": 24.0, "waves": 2}
     # 3 waves on 2 ranks: the busier rank plays 2 of them

@@ -19,7 +19,8 @@ the envs of a wave):
 * teacher banks: one ``rfd_samples`` sampling per demonstration frame and one
   ``resolver_samples`` sampling per resolver observation, split over the ranks;
 * alignment: per state, the VLA's support and query banks and each method's proposals,
-  ``samples`` chunks each (rollout states also play their rollouts), on rank 0;
+  ``samples`` chunks each, the samplers shared out among the ranks (the busiest runs
+  ``ceil(samplers / ranks)``); rollout states also play their rollouts, on rank 0;
 * closed loop: ``episodes x max_steps`` control steps (split over ``eval_workers``
   simulator processes), one reset per episode, a handoff every ``s`` steps costing a
   ``K``-proposal sampling plus a resolution when ``K > 1``; the waves of ``max_envs``
@@ -280,9 +281,11 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
             rollout = split == "rollout"
             text = (f"{_n(states)} states x ({n_methods} methods + 2 VLA banks) x {al['samples']} samples"
                     + (f", from rollouts ({_n(states * s)} steps)" if rollout else ""))
-            add(f"alignment_{split}_d{d}", text, "rank 0",
-                lambda c, r, calls=calls, states=states, rollout=rollout: calls * c.propose(int(al["samples"])) + (
-                    states * (s * c.sim_step_s + c.propose(1)) if rollout else 0.0), samplings=calls)
+            samplers = 2 + n_methods  # sampler i on rank i mod r: the busiest rank runs ceil(samplers / r)
+            add(f"alignment_{split}_d{d}", text, "samplers over ranks",
+                lambda c, r, states=states, rollout=rollout, samplers=samplers: (
+                    states * math.ceil(samplers / r) * c.propose(int(al["samples"]))
+                    + (states * (s * c.sim_step_s + c.propose(1)) if rollout else 0.0)), samplings=calls)
     loop = cfg["closed_loop"]
     E = int(loop["episodes"])
     waves = 1 if work.max_envs is None else math.ceil(E / int(work.max_envs))

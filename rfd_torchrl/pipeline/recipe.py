@@ -154,8 +154,8 @@ def run_recipe(tier: Tier, cfg) -> dict:
     Returns ``{task name: results dict}`` (``results.json`` of each task) on the main
     process, ``{}`` on the other ranks of a ``torchrun`` job. Under ``torchrun`` the
     training stages and teacher banks are data-parallel, the closed-loop stages share
-    their waves of episodes among the ranks, the other stages run on rank 0, and rank 0
-    writes the reports (``docs/scale.md``).
+    their waves of episodes and the alignment stages their samplers among the ranks, the
+    other stages run on rank 0, and rank 0 writes the reports (``docs/scale.md``).
 
     Example: ``recipes/rfd_pr.py`` is ``recipe_main(EMBEDDED, CONFIG, "rfd_pr")`` with
     ``EMBEDDED = Tier("embedded", "recipes/rfd_pr.py", {...}, plan)``.

@@ -11,9 +11,10 @@ The training stages (2, 4, 5) train with TorchRL's trainer and checkpoint into t
 folder's ``checkpoints/`` every ``checkpoint_every`` steps: a stage killed midway
 resumes from its last checkpoint to the weights of an uninterrupted run. Under
 ``torchrun`` they are data-parallel (every rank trains, rank 0 writes; see
-:mod:`rfd_torchrl.utils.distributed`), the closed-loop stages (7) run their waves of
-episodes on every rank (:func:`stage_closed_loop`), and the other stages run on rank 0
-while the others wait (:meth:`StageStore.run`).
+:mod:`rfd_torchrl.utils.distributed`), the closed-loop stages (7) share their waves of
+episodes (:func:`stage_closed_loop`) and the alignment stages (6) their samplers
+(:func:`stage_alignment`) among the ranks, and the other stages run on rank 0 while the
+others wait (:meth:`StageStore.run`).
 
 A stage's outputs are a function of its settings and inputs only: the store runs each
 stage with the global torch generators seeded from the stage's own key
