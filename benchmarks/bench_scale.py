@@ -12,7 +12,9 @@
    same episodes, no pipes, no waiting for the slower slice); its ratio bounds what a
    2-process evaluation can reach here. And the same evaluation sharded over 2
    ``torchrun`` ranks (``evaluate(..., distributed=True)``: wave 0 on rank 0, wave 1 on
-   rank 1, one env process each, gathered on every rank), as a share of that ceiling.
+   rank 1, one env process each, gathered on every rank), as a share of that ceiling, once
+   under ``torchrun`` and once launched directly (``RANK`` / ``WORLD_SIZE`` / ``MASTER_*`` set
+   here, no elastic agent), which tells the launcher's cost from the sharding's.
 2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
    flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
    batches 256 (the recipes') and 1024, in one process (one thread) and under
@@ -118,9 +120,19 @@ def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside")
         script = ROOT / "outputs" / "_bench_scale_eval.py"
         script.write_text(EVAL)
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script)]
+    elif mode == "ranks_direct":  # the same 2 ranks launched here, with torchrun's variables but not its agent
+        port = str(29500 + os.getpid() % 1000)
+        procs = [subprocess.Popen([sys.executable, "-c", EVAL, *args[:5], "ranks"], cwd=ROOT,
+                                  env={**os.environ, "RANK": str(r), "LOCAL_RANK": str(r), "WORLD_SIZE": "2",
+                                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port},
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for r in range(2)]
+        if any(p.wait() != 0 for p in procs):
+            raise RuntimeError("a directly launched rank failed")
+        cmd = None
     else:
         cmd = [sys.executable, "-c", EVAL]
-    subprocess.run(cmd + args, cwd=ROOT, capture_output=True, text=True, check=True)
+    if cmd is not None:
+        subprocess.run(cmd + args, cwd=ROOT, capture_output=True, text=True, check=True)
     got = torch.load(out, weights_only=True)
     out.unlink()
     return got["seconds"], got["per_episode"]
@@ -180,8 +192,9 @@ def main() -> None:
               f"{ev['speedup_2_workers_delay_outside']:.2f}x); 2 torchrun ranks {sps['2_ranks']:.1f} steps/s, "
               f"{ev['speedup_2_ranks']:.2f}x; its two waves as two independent processes: "
               f"{ev['ceiling_2_processes']:.2f}x (this machine's ceiling), so 2 ranks reach "
-              f"{100 * ev['ranks_share_of_ceiling']:.0f}% and 2 workers {100 * ev['workers_share_of_ceiling']:.0f}% "
-              f"of it; same outcomes: {ev['same_outcomes']}")
+              f"{100 * ev['ranks_share_of_ceiling']:.0f}% of it under torchrun and "
+              f"{100 * ev['ranks_direct_share_of_ceiling']:.0f}% launched without its agent, 2 workers "
+              f"{100 * ev['workers_share_of_ceiling']:.0f}%; same outcomes: {ev['same_outcomes']}")
     for b, t in result.get("training", {}).get("by_global_batch", {}).items():
         ups = t["updates_per_second"]
         print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")
@@ -192,7 +205,8 @@ def _evaluation(args) -> dict:
     """The evaluation half: 1 process, 2 workers (delay transform inside / outside), 2 ranks, the ceiling."""
     # 1 process; 2 workers running the delay transform (the default); 2 workers stepped control step by control
     # step from this process's delay transform (shared buffers); 2 torchrun ranks of one env process each
-    runs = {"1": (1, "inside"), "2": (2, "inside"), "2_outside": (2, "outside"), "2_ranks": (1, "ranks")}
+    runs = {"1": (1, "inside"), "2": (2, "inside"), "2_outside": (2, "outside"), "2_ranks": (1, "ranks"),
+            "2_ranks_direct": (1, "ranks_direct")}
     eval_s: dict[str, list[float]] = {k: [] for k in runs}
     side_s: list[float] = []
     outcomes = {}
@@ -215,6 +229,7 @@ def _evaluation(args) -> dict:
             "speedup_2_ranks": best["1"] / best["2_ranks"],
             "side_by_side_seconds": side_s, "ceiling_2_processes": ceiling,
             "ranks_share_of_ceiling": best["1"] / best["2_ranks"] / ceiling,
+            "ranks_direct_share_of_ceiling": best["1"] / best["2_ranks_direct"] / ceiling,
             "workers_share_of_ceiling": best["1"] / best["2"] / ceiling}
 
 
