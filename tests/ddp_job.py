@@ -74,13 +74,12 @@ def run(out: Path, kill_at: int | str | None = None) -> dict:
     trained = {"demos": demos, "base": vla, "banks": banks, "rfd": rfd, "resolver": resolver}
     if kill_at == "wave" and where.rank == 1:
         _kill_after_first_wave()
-    return {**trained, **closed_loops(store, trained), **alignments(store, trained)}
+    return {**trained, **evaluations(store, trained)}
 
 
-def alignments(store: StageStore, trained: dict) -> dict:
+def alignments(store: StageStore, trained: dict, policies: dict) -> dict:
     """The alignment stages at d = 3 on demonstration and rollout states (samplers shared out among the ranks)."""
     vla, rfd, resolver = trained["base"], trained["rfd"], trained["resolver"]
-    policies = {"vla": load_policy(TASK, vla), "rfd": load_policy(TASK, rfd)}
     demos = trained["demos"]
     return {f"alignment_{split}": stage_alignment(store, TASK, policies, [vla, rfd, resolver], demos, split=split,
                                                   delay=3, methods=["naive", "rtc", "rfd"], num_states=20,
@@ -89,10 +88,20 @@ def alignments(store: StageStore, trained: dict) -> dict:
             for split in ("demo", "rollout")}
 
 
-def closed_loops(store: StageStore, trained: dict) -> dict:
+def load_models(trained: dict) -> dict:
+    """The VLA and the RFD student of the trained stages (loaded once for every evaluation stage)."""
+    return {"vla": load_policy(TASK, trained["base"]), "rfd": load_policy(TASK, trained["rfd"])}
+
+
+def evaluations(store: StageStore, trained: dict) -> dict:
+    """The closed-loop and alignment stages with the trained stages' models."""
+    policies = load_models(trained)
+    return {**closed_loops(store, trained, policies), **alignments(store, trained, policies)}
+
+
+def closed_loops(store: StageStore, trained: dict, policies: dict) -> dict:
     """The closed-loop stages (sharded over the ranks, if any) with the trained stages' models."""
     vla, rfd, resolver = trained["base"], trained["rfd"], trained["resolver"]
-    policies = {"vla": load_policy(TASK, vla), "rfd": load_policy(TASK, rfd)}
     resolver_model = load_resolver(TASK, resolver, policies["vla"], s=5, hidden=RESOLVER["hidden"])
     return {f"{method}_K{K}": stage_closed_loop(store, WAVES_TASK, policies, resolver_model, [vla, rfd, resolver],
                                                 method=method, delay=3, num_samples=K, progress=False, **CLOSED_LOOP)

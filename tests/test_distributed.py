@@ -70,7 +70,7 @@ def runs(tmp_path_factory):
         store = StageStore(root / f"one_process_{name}", log=lambda msg: None)
         models = {k: dataclasses.replace(reference[k], path=root / name / "stages" / reference[k].path.name)
                   for k in trained}
-        one_process[name] = {**ddp_job.closed_loops(store, models), **ddp_job.alignments(store, models)}
+        one_process[name] = ddp_job.evaluations(store, models)
     return {"straight": straight, "killed": killed, "reference": reference, "after_kill": after_kill,
             "log": again.stdout, "after_wave_kill": after_wave_kill, "one_process": one_process}
 

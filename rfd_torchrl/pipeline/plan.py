@@ -220,9 +220,9 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
     from rfd_torchrl.pipeline.job import baselines, closed_loop_conditions, trained_students
 
     cfg, costs = work.cfg, costs if costs is not None else work.costs
-    ranks = [int(r) for r in ranks]
-    if not ranks or any(r < 1 for r in ranks):
-        raise ValueError(f"plan_ranks must be rank counts >= 1, got {ranks!r}")
+    ranks = list(ranks)
+    if not ranks or not all(isinstance(r, int) and not isinstance(r, bool) and r >= 1 for r in ranks):
+        raise ValueError(f"plan_ranks must be a list of rank counts >= 1, got {ranks!r}")
     s = int(cfg["chunk"]["s"])
     out: list[PlannedStage] = []
 

@@ -222,9 +222,7 @@ def plan_report(tier: Tier, plain: dict) -> str:
     from rfd_torchrl.pipeline.plan import CallCosts, format_plan, plan_stages
 
     ranks = plain.get("plan_ranks") or [1]
-    ranks = [ranks] if isinstance(ranks, int) else list(ranks)
-    if not ranks or not all(isinstance(r, int) and not isinstance(r, bool) and r >= 1 for r in ranks):
-        raise ValueError(f"plan_ranks must be a list of rank counts >= 1, got {plain.get('plan_ranks')!r}")
+    ranks = [ranks] if isinstance(ranks, int) else list(ranks)  # checked by plan_stages
     plan = tier.plan(plain)
     parts = [f"# Plan of {tier.recipe} (nothing was run)", "",
              f"eval_workers = {plain['eval_workers']}; ranks: {', '.join(map(str, ranks))} (torchrun)."]
