@@ -15,7 +15,8 @@ Then two closed-loop stages sharded over the ranks (the VLA at ``K = 1`` and RFD
 ``KILL_AT = wave``, rank 1 kills itself right after writing its first wave of the first
 closed-loop stage; a second run resumes that stage from the waves on disk. Last, two alignment
 stages (demonstration and rollout states, 20 states in blocks of 16), their five samplers
-shared out among the ranks.
+shared out among the ranks. Then spread lanes: three one-wave closed loops at d = 2, each
+run by one rank alone (claimed), and the latency stage, its three measurements shared out.
 """
 from __future__ import annotations
 
@@ -29,9 +30,10 @@ from pathlib import Path
 import torch
 
 from rfd_torchrl.eval import closed_loop as closed_loop_module
+from rfd_torchrl.pipeline.lanes import StageLanes
 from rfd_torchrl.pipeline.stages import (load_demonstrations, load_policy, load_resolver, stage_alignment,
                                          stage_banks, stage_base_policy, stage_closed_loop, stage_demonstrations,
-                                         stage_resolver, stage_student)
+                                         stage_latency, stage_resolver, stage_student)
 from rfd_torchrl.pipeline.store import StageStore
 from rfd_torchrl.tasks.embedded import embedded_task
 from rfd_torchrl.training.fit import TrainSettings, fit_base_policy
@@ -94,9 +96,25 @@ def load_models(trained: dict) -> dict:
 
 
 def evaluations(store: StageStore, trained: dict) -> dict:
-    """The closed-loop and alignment stages with the trained stages' models."""
+    """The closed-loop, alignment and spread stages with the trained stages' models."""
     policies = load_models(trained)
-    return {**closed_loops(store, trained, policies), **alignments(store, trained, policies)}
+    return {**closed_loops(store, trained, policies), **alignments(store, trained, policies),
+            **spread_stages(store, trained, policies)}
+
+
+def spread_stages(store: StageStore, trained: dict, policies: dict) -> dict:
+    """Three one-wave closed loops at d = 2 (spread lanes: each on one rank) and latency (3 measurements, sharded)."""
+    vla, rfd, resolver = trained["base"], trained["rfd"], trained["resolver"]
+    resolver_model = load_resolver(TASK, resolver, policies["vla"], s=5, hidden=RESOLVER["hidden"])
+    lanes = StageLanes(1, log_dir=store.root / "lanes", spread=True, log=print if world().main else (lambda msg: None))
+    loops = {f"one_wave_{method}_K{K}": lanes.submit(
+        f"closed_loop_{method}_d2_K{K}", lambda method=method, K=K: stage_closed_loop(
+            store, TASK, policies, resolver_model, [vla, rfd, resolver], method=method, delay=2, num_samples=K,
+            progress=False, **CLOSED_LOOP), units=1) for method, K in (("rtc", 1), ("rfd", 1), ("naive", 2))}
+    latency = lanes.submit("latency", lambda: stage_latency(
+        store, TASK, policies, resolver_model, [vla, rfd, resolver], trained["demos"], method="rfd", ks=[1, 2],
+        delay=3, s=5, horizon=10, num_steps=2, repeats=2, warmup=0, seed=0), after=list(loops.values()), units=3)
+    return {**{name: f.result() for name, f in loops.items()}, "latency": latency.result()}
 
 
 def closed_loops(store: StageStore, trained: dict, policies: dict) -> dict:

@@ -162,6 +162,36 @@ def test_sharded_alignment_matches_one_process(runs, split):
     assert "ran_on" not in single
 
 
+@pytest.mark.parametrize("run", ["straight", "killed"])
+def test_spread_stages_run_on_one_rank_each_with_one_process_outcomes(runs, run):
+    """One-wave stages beside each other on the two ranks: each on one rank, one process's episodes; both ranks used."""
+    ran_on = []
+    for loop in ("rtc_K1", "rfd_K1", "naive_K2"):
+        one = runs["one_process"][run][f"one_wave_{loop}"]
+        ddp_dir = runs[run] / "stages" / one.path.name
+        spread, single = (torch.load(p / "per_episode.pt", weights_only=True) for p in (ddp_dir, one.path))
+        assert_same_outcomes(spread, single)
+        record = json.loads((ddp_dir / "stage.json").read_text())
+        assert len(record["ranks"]) == 1 and "world_size" not in record["summary"]  # alone: not sharded
+        assert "ranks" not in json.loads((one.path / "stage.json").read_text())
+        ran_on += record["ranks"]
+    assert sorted(set(ran_on)) == [0, 1]
+    assert not any((runs[run] / "stages" / "lanes" / "claims").iterdir())  # each level's claims removed
+
+
+def test_latency_measurements_are_shared_out_among_the_ranks(runs):
+    """Proposals at K = 1, 2 and the resolution: measurement i on rank i mod 2, each saying where it ran."""
+    one = runs["one_process"]["straight"]["latency"]
+    record = json.loads((runs["straight"] / "stages" / one.path.name / "stage.json").read_text())
+    assert record["ranks"] == [0, 1]
+    assert record["summary"]["measured_on"] == {"propose K=1": {"rank": 0, "device": "cpu"},
+                                                "propose K=2": {"rank": 1, "device": "cpu"},
+                                                "resolve": {"rank": 0, "device": "cpu"}}
+    assert sorted(record["summary"]["propose"]) == sorted(one.summary["propose"]) == ["1", "2"]
+    assert record["summary"]["resolve"]["repeats"] == one.summary["resolve"]["repeats"] == 2
+    assert "measured_on" not in one.summary
+
+
 def test_killed_rank_resumes_a_sharded_stage_from_its_waves(runs):
     """Rank 1 killed after its first wave: no stage.json, its wave on disk, reloaded (not rerun) by the rerun."""
     assert runs["after_wave_kill"] == {"stage_json": False, "rank1_wave": True, "rank1_wave_reloaded": True}
@@ -205,7 +235,7 @@ def test_shard_and_presample_single_process():
 
 
 def test_main_job_recipe_under_torchrun(tmp_path):
-    """The recipe a user launches: training stages on 2 ranks, the rest on rank 0, one report."""
+    """The recipe a user launches: training stages on 2 ranks, evaluation shared or spread, one report."""
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            str(ROOT / "recipes" / "rfd_pr.py"), "size=smoke", f"out_root={tmp_path}", "progress=false", "threads=1"]
     run = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -217,6 +247,12 @@ def test_main_job_recipe_under_torchrun(tmp_path):
     assert len(trained) == 5 and all(summaries[k]["world_size"] == 2 for k in trained)
     assert "world_size" not in summaries["demonstrations"]  # rank 0 alone
     assert run.stdout.count("report: ") == 1  # one writer
+    # one-wave closed loops spread over the two ranks (each alone on one); the alignments sharded
+    records = {p.parent.name.split("-")[0]: json.loads(p.read_text()) for p in out.glob("stages/*/stage.json")}
+    loops = [r["ranks"] for k, r in records.items() if k.startswith("closed_loop_")]
+    assert len(loops) > 2 and all(len(ranks) == 1 for ranks in loops) and {r for (r,) in loops} == {0, 1}
+    assert all(r["ranks"] == [0, 1] for k, r in records.items() if k.startswith("alignment_"))
+    assert "[spread]" in run.stdout
 
 
 def test_the_reduction_under_data_parallelism_is_a_context_the_trainer_enters():

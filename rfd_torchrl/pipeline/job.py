@@ -178,12 +178,17 @@ GROUPS = ("demonstrations", "base_policy", "teacher_banks", "students", "resolve
 
 
 def _submitter(lanes: StageLanes, prefix: str, here: tuple[str, ...]) -> Callable[..., StageFuture]:
-    """``submit(name, thunk, after, priority, group)``: into the lanes, or here for the groups of ``here``."""
+    """``submit(name, thunk, after, priority, group, units)``: into the lanes, or here for the groups of ``here``.
 
-    def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0, group: str = "") -> StageFuture:
-        if (group or name) in here:
+    ``units`` (the ranks sharding the stage keeps busy) lets spread lanes (``torchrun``)
+    run the stage on one rank beside others (:class:`~.lanes.StageLanes`).
+    """
+
+    def submit(name: str, thunk: Callable[[], Any], after=(), priority: float = 0.0, group: str = "",
+               units: int | None = None) -> StageFuture:
+        if (group or name) in here and not (lanes.spread and units is not None):
             return lanes.run_here(prefix + name, thunk, after=after)
-        return lanes.submit(prefix + name, thunk, after=after, priority=priority)
+        return lanes.submit(prefix + name, thunk, after=after, priority=priority, units=units)
 
     return submit
 
@@ -308,7 +313,8 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 num_states=align["states"] if split == "demo" else align["rollout_states"],
                 num_samples=align["samples"], k=align["k"], s=s, horizon=H, num_steps=N, seed=seed,
                 progress=progress),
-                after=[demos, *trained_f], priority=simulation_priority, group="evaluation")
+                after=[demos, *trained_f], priority=simulation_priority, group="evaluation",
+                units=2 + len(cfg["methods"]["alignment"]))  # the VLA's two banks and each method's proposals
     # 7. Closed-loop success versus delay: each method with K = 1 and with K proposals + PR,
     #    and the baselines (docs/baselines.md) where RFD+PR runs; A2C2's needing its head, trained first.
     loop = cfg["closed_loop"]
@@ -328,6 +334,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
             head["head"] = load_a2c2(job.a2c2.result(), hidden=a2c2_cfg["hidden"])
         return head["head"], [job.a2c2.result()]
 
+    waves = 1 if task.max_envs is None else -(-loop["episodes"] // task.max_envs)  # the episodes' waves
     for method, d, K in closed_loop_conditions(cfg):
         uses_head = method in BASELINES and BASELINES[method][1] == "a2c2"
         job.closed_loop[(method, d, K)] = submit(
@@ -337,13 +344,15 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
                 episodes=loop["episodes"], s=s, horizon=H, num_steps=N, seed=seed, progress=progress,
                 correction=correction(method)[0], correction_key=a2c2_cfg.get("observation_key") if uses_head else None,
                 bid={"decay": cfg["bid"]["decay"]} if method in ("bid", "bid_rfd") else None),
-            after=trained_f + ([job.a2c2] if uses_head else []), priority=simulation_priority, group="evaluation")
+            after=trained_f + ([job.a2c2] if uses_head else []), priority=simulation_priority, group="evaluation",
+            units=waves)
     # 8. Latency of proposal (K = 1 .. 32) and of resolution (after everything else: a quiet machine).
     lat = cfg["latency"]
     job.latency = submit("latency", lambda: stage_latency(
         store, task, models()["policies"], models()["resolver"], models()["trained"], demos.result(),
         method=cfg["methods"]["latency"], ks=lat["ks"], delay=max(loop["delays"]), s=s, horizon=H, num_steps=N,
         repeats=lat["repeats"], warmup=lat["warmup"], seed=seed),
-        after=[demos, *trained_f, *job.alignment.values(), *job.closed_loop.values()], priority=-10.0)
+        after=[demos, *trained_f, *job.alignment.values(), *job.closed_loop.values()], priority=-10.0,
+        units=len(lat["ks"]) + 1)  # a proposal at each K and the resolution
     return job
 

@@ -19,6 +19,19 @@ after the parent has used GNU OpenMP (PyTorch's CPU wheels) and then running
 multi-threaded kernels in the child hangs (reproduced here; the same reason PyTorch's
 ``DataLoader`` workers run with one thread).
 
+Under ``torchrun`` (``spread=True``; the lanes have no workers) every rank runs the same
+stages in the same order, and a stage submitted with ``units`` (the ranks sharding it
+could keep busy: a closed loop's waves, an alignment's samplers) is deferred until
+something needs it. Then the deferred stages whose inputs are finished run as a
+*level*: those with ``units >= world size`` one after another, each sharded over every
+rank, and the others *spread*: each rank claims the next unclaimed one (a file created
+exclusively on the shared filesystem), runs it alone on its own device
+(:func:`~rfd_torchrl.utils.distributed.alone`: it writes that stage itself) and claims
+again until none is left, so independent stages that would leave ranks idle when
+sharded keep every rank busy. Their outcomes are those of one process either way (a
+stage's outputs depend on its settings and inputs only); ``stage.json`` records the
+ranks each stage ran on.
+
 What a worker prints (progress bars included) goes to ``log_dir/<name>.log``; a
 failing worker's traceback is printed in its log and raised in the main process with the log's tail. The
 memory of the main process and its live workers is sampled while they run (the sum of
@@ -30,10 +43,12 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import shutil
 import signal
 import sys
 import time
 import traceback
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -41,6 +56,7 @@ from typing import Any, Callable, Sequence
 import torch
 
 from rfd_torchrl.utils.checks import check_int
+from rfd_torchrl.utils.distributed import alone, gather_objects, group_rank, rank0_value, world
 
 __all__ = ["StageLanes", "StageFuture"]
 
@@ -64,6 +80,7 @@ class StageFuture:
     priority: float
     order: int
     lanes: "StageLanes" = field(repr=False)
+    units: int | None = None
     state: str = _PENDING
     process: Any = field(default=None, repr=False)
     started: float = 0.0
@@ -84,7 +101,8 @@ class StageFuture:
         """
         if not self._has_value:
             self.lanes._run_until(self)
-            self._value, self._has_value = self.thunk(), True
+            if not self._has_value:  # a spread stage's level has already taken its value
+                self._value, self._has_value = self.thunk(), True
             self.state = _DONE
         return self._value
 
@@ -107,6 +125,9 @@ class StageLanes:
         log_dir: folder of the workers' logs (``<name>.log``).
         log: where the start/finish lines go.
         poll: seconds between checks of the workers (and memory samples).
+        spread: under ``torchrun`` (``workers=1``), run the stages submitted with ``units``
+            level by level, spread over the ranks where sharding them would leave ranks
+            idle (module doc; needs ``log_dir`` on the shared filesystem for the claims).
 
     Example:
         >>> import tempfile
@@ -122,7 +143,7 @@ class StageLanes:
     """
 
     def __init__(self, workers: int = 1, *, store=None, log_dir: str | Path | None = None,
-                 log: Callable[[str], None] = print, poll: float = 0.1):
+                 log: Callable[[str], None] = print, poll: float = 0.1, spread: bool = False):
         if not isinstance(workers, int):
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
         check_int("workers", workers, 1)
@@ -130,7 +151,12 @@ class StageLanes:
             raise ValueError(f"workers={workers} needs os.fork (POSIX); use workers=1 on this platform")
         if workers > 1 and log_dir is None:
             raise ValueError("workers > 1 needs a log_dir for the workers' output")
+        if spread and workers > 1:
+            raise ValueError(f"spread=True shares stages among torchrun's ranks, which run no workers; got workers={workers}")
+        if spread and log_dir is None:
+            raise ValueError("spread=True needs a log_dir on the ranks' shared filesystem (its stage claims)")
         self.workers = workers
+        self.spread = bool(spread) and world().distributed
         self.store = store
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.log = log
@@ -148,17 +174,25 @@ class StageLanes:
 
     # -- public API -------------------------------------------------------------------
     def submit(self, name: str, thunk: Callable[[], Any], *, after: Sequence[StageFuture] = (),
-               priority: float = 0.0) -> StageFuture:
-        """Registers ``thunk`` (one cached stage call) to run once every future in ``after`` is done."""
+               priority: float = 0.0, units: int | None = None) -> StageFuture:
+        """Registers ``thunk`` (one cached stage call) to run once every future in ``after`` is done.
+
+        ``units``: how many ranks sharding the stage keeps busy (its waves, its samplers);
+        given, spread lanes defer the stage to its level (class doc), other lanes ignore it.
+        """
         if not callable(thunk):
             raise TypeError(f"thunk of stage {name!r} must be callable, got {type(thunk).__name__}")
         after = tuple(after)
         for dep in after:
             if not isinstance(dep, StageFuture) or dep.lanes is not self:
                 raise ValueError(f"after= of stage {name!r} must hold futures of these lanes, got {dep!r}")
+        if units is not None:
+            check_int(f"units of stage {name!r}", units, 1)
         fut = StageFuture(name=name, thunk=thunk, after=after, priority=float(priority), order=len(self.futures),
-                          lanes=self)
+                          lanes=self, units=units)
         self.futures.append(fut)
+        if self._deferred(fut):
+            return fut  # runs with its level (_run_levels), when something needs it
         if self.workers == 1:
             fut.result()  # sequential: its dependencies were submitted, and ran, before it
         return fut
@@ -211,9 +245,12 @@ class StageLanes:
             raise RuntimeError(f"stage {target.name!r} is not finished in this worker: a stage that needs it "
                                f"must list it in after= (waiting on: {missing or 'nothing'})")
         if self.workers == 1:
+            if self.spread and (self._deferred(target) or any(self._deferred(d) for d in target.after)):
+                self._run_levels()
+                missing = [d.name for d in target.after if not d.done]
             if missing:
                 raise RuntimeError(f"stage {target.name!r} needs {missing} first")
-            return  # result() runs the thunk here
+            return  # result() runs the thunk here (a spread stage's level has taken its value)
         try:
             while not target.done:
                 self._start_ready()
@@ -226,6 +263,47 @@ class StageLanes:
         except BaseException:
             self.close()
             raise
+
+    # -- spread over torchrun's ranks ------------------------------------------------------
+    def _deferred(self, fut: StageFuture) -> bool:
+        return self.spread and fut.units is not None and not fut.done
+
+    def _run_levels(self) -> None:
+        """Runs every deferred stage, level by level (a level: the deferred stages whose inputs are finished)."""
+        while True:
+            pending = [f for f in self.futures if self._deferred(f)]
+            if not pending:
+                return
+            level = [f for f in pending if all(d.done for d in f.after)]
+            if not level:
+                raise RuntimeError(f"stages {[f.name for f in pending]} can never start: "
+                                   + "; ".join(f"{f.name} waits on {self._blocked(f)}" for f in pending))
+            self._run_level(sorted(level, key=lambda f: (-f.priority, f.order)))
+
+    def _run_level(self, level: list[StageFuture]) -> None:
+        """Sharded stages together on every rank, then the others spread: claimed one at a time (class doc)."""
+        ranks = world().size
+        for fut in [f for f in level if f.units >= ranks]:  # every rank busy: one after another, sharded
+            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
+        spread = [f for f in level if f.units < ranks]
+        if not spread:
+            return
+        claims = self.log_dir / "claims" / rank0_value(uuid.uuid4().hex)  # this level's, on every rank
+        claims.mkdir(parents=True, exist_ok=True)
+        mine = []
+        for fut in spread:
+            if _claim(claims / fut.name):
+                self.log(f"[{fut.name}] on rank {group_rank()[0]} alone")
+                with alone():
+                    fut.thunk()
+                mine.append(fut.name)
+        ran = gather_objects(mine)  # every rank has finished its stages
+        if world().main:
+            shutil.rmtree(claims, ignore_errors=True)
+            self.log(f"[spread] {len(spread)} stages over {ranks} ranks: "
+                     + "; ".join(f"rank {r} ran {len(names)}" for r, names in enumerate(ran)))
+        for fut in spread:  # finished on some rank: a cache hit here, one decision for all ranks
+            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
 
     def _running(self) -> list[StageFuture]:
         return [f for f in self.futures if f.state == _RUNNING]
@@ -316,6 +394,17 @@ class StageLanes:
         pids = [os.getpid()] + [f.process.pid for f in self._running()]
         total = sum(_rss_mb(pid) or 0.0 for pid in pids)
         self.peak_rss_mb = max(self.peak_rss_mb, total)
+
+
+def _claim(path: Path) -> bool:
+    """Whether this rank is the first to claim ``path`` (created exclusively; it holds the claiming rank)."""
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+    except FileExistsError:
+        return False
+    os.write(fd, f"{group_rank()[0]}\n".encode())
+    os.close(fd)
+    return True
 
 
 def _die_with_parent(parent: int) -> None:

@@ -266,7 +266,11 @@ def _latency(res: Results) -> list[str]:
     rows = [[K, f"{p.mean_ms:.1f} / {p.p99_ms:.1f}",
              f"{r.mean_ms:.1f} / {r.p99_ms:.1f}" if K > 1 else "— (nothing to resolve)",
              f"{p.mean_ms + (r.mean_ms if K > 1 else 0.0):.1f}"] for K, p in sorted(lat.propose.items())]
-    return out + [f"Method: {method_label(lat.method)}; device: {lat.device}. Mean / p99 of {r.repeats} calls after "
+    where = f"device: {lat.device}"
+    if lat.measured_on:  # under torchrun: the measurements shared out among the ranks, at the same time
+        where = "measured at the same time on " + ", ".join(
+            f"{name} on rank {m.rank} ({m.device})" for name, m in lat.measured_on.items())
+    return out + [f"Method: {method_label(lat.method)}; {where}. Mean / p99 of {r.repeats} calls after "
                   f"{r.warmup} warm-up calls.", "",
                   table(["K", "propose mean / p99", "resolve mean / p99", "total mean"], rows), ""]
 

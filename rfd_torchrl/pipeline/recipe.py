@@ -154,8 +154,10 @@ def run_recipe(tier: Tier, cfg) -> dict:
     Returns ``{task name: results dict}`` (``results.json`` of each task) on the main
     process, ``{}`` on the other ranks of a ``torchrun`` job. Under ``torchrun`` the
     training stages and teacher banks are data-parallel, the closed-loop stages share
-    their waves of episodes and the alignment stages their samplers among the ranks, the
-    other stages run on rank 0, and rank 0 writes the reports (``docs/scale.md``).
+    their waves of episodes and the alignment stages their samplers among the ranks, or
+    run side by side on different ranks where they have fewer waves or samplers than
+    ranks (:class:`~.lanes.StageLanes`' spread stages), the other stages run on rank 0,
+    and rank 0 writes the reports (``docs/scale.md``).
 
     Example: ``recipes/rfd_pr.py`` is ``recipe_main(EMBEDDED, CONFIG, "rfd_pr")`` with
     ``EMBEDDED = Tier("embedded", "recipes/rfd_pr.py", {...}, plan)``.
@@ -179,7 +181,7 @@ def run_recipe(tier: Tier, cfg) -> dict:
     log = print if where.main else _silent
     stores = [StageStore(run.out_dir / "stages", log=log) for run in plan.tasks]
     lanes = StageLanes(1 if where.distributed else plain["workers"], store=stores[0] if len(stores) == 1 else stores,
-                       log_dir=plan.root / "logs" / "stages")
+                       log_dir=plan.root / "logs" / "stages", spread=where.distributed)
     jobs = []
     for i, (run, store) in enumerate(zip(plan.tasks, stores)):
         task, task_cfg = run.build(store, lanes)

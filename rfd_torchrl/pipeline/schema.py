@@ -45,6 +45,7 @@ __all__ = [
     "MethodAlignment",
     "ClosedLoopRecord",
     "Timing",
+    "MeasuredOn",
     "Latency",
     "DemoSummary",
     "DEFAULT_SIZE",
@@ -250,8 +251,24 @@ class Timing(_Record):
 
 
 @dataclass(frozen=True)
+class MeasuredOn(_Record):
+    """Where one latency measurement ran under ``torchrun``: the rank and its device.
+
+    Example:
+        >>> MeasuredOn(rank=1, device="cuda:1").to_dict()
+        {'rank': 1, 'device': 'cuda:1'}
+    """
+
+    rank: int = _f(INTEGER)
+    device: str = _f(STRING)
+
+
+@dataclass(frozen=True)
 class Latency(_Record):
     """The latency stage: one proposal per ``K`` and one resolution, on ``device`` for ``method`` (docs/method.md "Latency").
+
+    ``measured_on`` (under ``torchrun``): the rank and device of each measurement
+    (``"propose K=<K>"``, ``"resolve"``), which the ranks share out.
 
     Example:
         >>> t = {"repeats": 30, "warmup": 3}
@@ -265,6 +282,7 @@ class Latency(_Record):
     resolve: Timing = _f(_record(Timing))
     device: str = _f(STRING)
     method: str = _f(_choice(METHODS))
+    measured_on: dict[str, MeasuredOn] | None = _f(_optional(_mapping(STRING, _record(MeasuredOn))), default=None)
 
 
 @dataclass(frozen=True)

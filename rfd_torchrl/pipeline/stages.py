@@ -12,9 +12,11 @@ folder's ``checkpoints/`` every ``checkpoint_every`` steps: a stage killed midwa
 resumes from its last checkpoint to the weights of an uninterrupted run. Under
 ``torchrun`` they are data-parallel (every rank trains, rank 0 writes; see
 :mod:`rfd_torchrl.utils.distributed`), the closed-loop stages (7) share their waves of
-episodes (:func:`stage_closed_loop`) and the alignment stages (6) their samplers
-(:func:`stage_alignment`) among the ranks, and the other stages run on rank 0 while the
-others wait (:meth:`StageStore.run`).
+episodes (:func:`stage_closed_loop`), the alignment stages (6) their samplers
+(:func:`stage_alignment`) and the latency stage (8) its measurements among the ranks
+(or a stage runs on one rank beside others: the recipes' spread stages,
+:class:`~rfd_torchrl.pipeline.lanes.StageLanes`), and the other stages run on rank 0
+while the others wait (:meth:`StageStore.run`).
 
 A stage's outputs are a function of its settings and inputs only: the store runs each
 stage with the global torch generators seeded from the stage's own key
@@ -44,7 +46,7 @@ from rfd_torchrl.eval.closed_loop import evaluate
 from rfd_torchrl.eval.latency import measure_latency
 from rfd_torchrl.models.interface import FlowPolicy
 from rfd_torchrl.modules import CorrectionHead, Resolver
-from rfd_torchrl.utils.distributed import is_main, rank0_value, world
+from rfd_torchrl.utils.distributed import gather_objects, is_main, rank0_value, world
 from rfd_torchrl.utils.io import atomic_save
 from rfd_torchrl.pipeline.methods import BASELINES, make_actor, make_method_actor, make_proposer
 from rfd_torchrl.pipeline.store import Stage, StageStore, derive_seed
@@ -486,24 +488,43 @@ def stage_latency(store: StageStore, task: Task, policies: Mapping[str, FlowPoli
     preprocessing) and ends with a host read of the result (the proposals, or the
     resolved chunk), on the policies' device. Proposals integrate with ``num_steps`` Euler
     steps (``chunk.N``).
+
+    Under ``torchrun`` the measurements (one per ``K``, then the resolution) are shared out
+    among the ranks, measurement ``i`` on rank ``i mod W`` with that rank's device, at the
+    same time; ``measured_on`` names the rank and device of each (ranks sharing CPU
+    cores slow each other: time CPU latency in one process).
     """
+    sharded = world().distributed
 
     def run(path: Path) -> dict:
         vla = policies["vla"]
         state = demonstration_states(load_demonstrations(demos), delay=delay, horizon=horizon, num_states=1, seed=seed)
-        out: dict = {"propose": {}, "device": str(vla.action_loc.device), "method": method}
+        where = world()
+        mine = {}
         with torch.no_grad():
-            for K in ks:
-                proposer = make_proposer(method, policies, num_samples=K, s=s, num_steps=num_steps,
-                                         generator=_generator(vla, seed, "latency", K))
-                out["propose"][str(K)] = measure_latency(lambda: proposer(state.copy()).get(keys.PROPOSALS),
-                                                         repeats=repeats, warmup=warmup).as_dict()
-            actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver, num_steps=num_steps,
-                               generator=_generator(vla, seed, "latency", "resolve"))
-            proposed = actor.proposer(state.copy())
-            out["resolve"] = measure_latency(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK),
-                                             repeats=repeats, warmup=warmup).as_dict()
+            for i, K in enumerate([*ks, None]):  # None: the resolution of max(ks) proposals
+                if i % where.size != where.rank:
+                    continue
+                if K is not None:
+                    proposer = make_proposer(method, policies, num_samples=K, s=s, num_steps=num_steps,
+                                             generator=_generator(vla, seed, "latency", K))
+                    stats = measure_latency(lambda: proposer(state.copy()).get(keys.PROPOSALS),
+                                            repeats=repeats, warmup=warmup)
+                else:
+                    actor = make_actor(method, policies, num_samples=max(ks), s=s, resolver=resolver,
+                                       num_steps=num_steps, generator=_generator(vla, seed, "latency", "resolve"))
+                    proposed = actor.proposer(state.copy())
+                    stats = measure_latency(lambda: actor.resolve(proposed.copy()).get(keys.ACTION_CHUNK),
+                                            repeats=repeats, warmup=warmup)
+                mine["resolve" if K is None else f"propose K={K}"] = (stats.as_dict(), where.rank,
+                                                                      str(vla.action_loc.device))
+        measured = {name: m for part in gather_objects(mine) for name, m in part.items()}
+        out: dict = {"propose": {str(K): measured[f"propose K={K}"][0] for K in ks},
+                     "resolve": measured["resolve"][0], "device": str(vla.action_loc.device), "method": method}
+        if sharded:
+            out["measured_on"] = {name: {"rank": r, "device": dev} for name, (_, r, dev) in measured.items()}
         return out
 
     return store.run("latency", {"method": method, "ks": list(ks), "delay": delay, "repeats": repeats,
-                                 "warmup": warmup, "seed": seed, "num_steps": num_steps}, run, deps=list(deps))
+                                 "warmup": warmup, "seed": seed, "num_steps": num_steps}, run, deps=list(deps),
+                     collective=sharded)

@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import torch
 
-from rfd_torchrl.utils.distributed import barrier, rank0_value, world
+from rfd_torchrl.utils.distributed import barrier, group_rank, rank0_value, world
 from rfd_torchrl.utils.io import atomic_write_json
 
 __all__ = ["Stage", "StageStore", "NotCached", "derive_seed", "seeded", "CACHE_VERSION"]
@@ -147,6 +147,16 @@ class Stage:
         return json.loads((self.path / "stage.json").read_text())["seconds"]
 
 
+def _ranks(collective: bool) -> dict:
+    """``{"ranks": [...]}``: the ranks of the process group that ran a stage (nothing outside one)."""
+    rank, size = group_rank()
+    if size == 1:
+        return {}
+    if not world().distributed:  # alone (a spread stage, StageLanes)
+        return {"ranks": [rank]}
+    return {"ranks": list(range(size)) if collective else [0]}
+
+
 class StageStore:
     """Runs named stages under ``root``, skipping those already finished with the same inputs.
 
@@ -240,6 +250,7 @@ class StageStore:
             atomic_write_json(stage.path / "stage.json", {
                 "name": name, "config": stage.config, "deps": stage.deps, "summary": _canonical(summary or {}),
                 "seconds": seconds, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                **_ranks(collective),
             })
             self.log(f"[{name}] done in {seconds:.1f} s")
         barrier()  # the other ranks return once rank 0 has written stage.json

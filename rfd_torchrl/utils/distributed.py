@@ -33,6 +33,7 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 from datetime import timedelta
@@ -44,7 +45,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 __all__ = ["World", "world", "is_main", "init_distributed", "barrier", "shard", "presample_flow_randomness",
-           "LossForwarder", "wrap_ddp", "all_reduce_mean", "rank0_value", "gather_objects"]
+           "LossForwarder", "wrap_ddp", "all_reduce_mean", "rank0_value", "gather_objects", "alone", "group_rank"]
 
 #: Environment variables ``torchrun`` sets for every rank.
 TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT")
@@ -74,17 +75,59 @@ class World:
         return self.size > 1
 
 
+#: Set by :func:`alone`: the world this process acts in while it runs a stage by itself.
+_ALONE: World | None = None
+
+
 def world() -> World:
-    """The initialised process group's rank and size (``World()`` without one).
+    """The initialised process group's rank and size (``World()`` without one; one rank inside :func:`alone`).
 
     Example:
         >>> world().size
         1
     """
+    if _ALONE is not None:
+        return _ALONE
     if not (dist.is_available() and dist.is_initialized()):
         return World()
     return World(rank=dist.get_rank(), size=dist.get_world_size(),
                  local_rank=int(os.environ.get("LOCAL_RANK", dist.get_rank())))
+
+
+def group_rank() -> tuple[int, int]:
+    """``(rank, world size)`` of this process in the process group, also inside :func:`alone` (``(0, 1)`` without one).
+
+    Example:
+        >>> group_rank()
+        (0, 1)
+    """
+    if not (dist.is_available() and dist.is_initialized()):
+        return 0, 1
+    return dist.get_rank(), dist.get_world_size()
+
+
+@contextlib.contextmanager
+def alone():
+    """Within the block this rank acts as a process of its own: :func:`world` is one rank (rank 0, this ``local_rank``).
+
+    For a stage one rank runs by itself while the others run other stages
+    (:class:`~rfd_torchrl.pipeline.lanes.StageLanes`' spread stages): it writes its own
+    outputs (:func:`is_main` is true), takes no collective decision
+    (:func:`rank0_value`, :func:`barrier` and :func:`gather_objects` are local) and shards
+    nothing; its devices stay this rank's. :func:`group_rank` still names the rank.
+
+    Example:
+        >>> with alone():
+        ...     world(), is_main()
+        (World(rank=0, size=1, local_rank=0), True)
+    """
+    global _ALONE
+    previous = _ALONE
+    _ALONE = World(rank=0, size=1, local_rank=world().local_rank)
+    try:
+        yield
+    finally:
+        _ALONE = previous
 
 
 def is_main() -> bool:
