@@ -15,14 +15,21 @@
    rank 1, one env process each, gathered on every rank), as a share of that ceiling, once
    under ``torchrun`` and once launched directly (``RANK`` / ``WORLD_SIZE`` / ``MASTER_*`` set
    here, no elastic agent), which tells the launcher's cost from the sharding's.
-2. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
+2. **Stages side by side**: ``--stages`` independent one-wave Lift evaluations (the same
+   policy, ``--episodes / 2`` episodes each, seeds 0, 1, ...) as cached stages of spread
+   lanes (:class:`~rfd_torchrl.pipeline.lanes.StageLanes`): one after another in one
+   process, and on 2 ranks (each rank claims the next stage and runs it alone), launched
+   directly and under ``torchrun``, beside the ceiling: two independent processes, each
+   running half of the stages.
+3. **Training**: the robomimic recipe's backbone (``MixerFlowPolicy`` w64 d3 p5, H = 50,
    flow matching through the library's TorchRL trainer) for ``--steps`` updates at global
    batches 256 (the recipes') and 1024, in one process (one thread) and under
    ``torchrun --nproc_per_node 2`` (gloo, one thread per rank, half the rows each);
    throughput in updates per second.
 
-    python benchmarks/bench_scale.py                 # about 13 minutes here (11 with --batches 256)
+    python benchmarks/bench_scale.py                 # about 18 minutes here (16 with --batches 256)
     python benchmarks/bench_scale.py --parts evaluation   # the evaluation half only (about 5 minutes)
+    python benchmarks/bench_scale.py --parts stages       # stages side by side (about 5 minutes)
     python benchmarks/bench_scale.py --rounds 3 --steps 300   # episodes: two waves of 16 (the ceiling splits them)
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
@@ -138,6 +145,107 @@ def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside")
     return got["seconds"], got["per_episode"]
 
 
+STAGES = r"""
+import os, sys, time, torch
+torch.set_num_threads(1)
+sys.path.insert(0, os.path.join(os.getcwd(), "tests"))  # the fixed policy is a test helper (tests/envs.py)
+from envs import lift_servo
+from rfd_torchrl.eval.closed_loop import evaluate
+from rfd_torchrl.pipeline.lanes import StageLanes
+from rfd_torchrl.pipeline.store import StageStore
+from rfd_torchrl.tasks.robomimic import robosuite_task
+from rfd_torchrl.utils.distributed import init_distributed
+from rfd_torchrl.utils.io import atomic_save
+root, episodes, max_steps, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+seeds = [int(x) for x in sys.argv[5].split(",")]
+where = init_distributed("gloo")
+task = robosuite_task("Lift", {"events": True}, {"width": 8, "depth": 1, "patch": 5}, horizon=10,
+                      max_steps=max_steps, miss_width=0.03)
+store = StageStore(root + "/stages", log=lambda msg: None)
+lanes = StageLanes(1, log_dir=root + "/logs", spread=True, log=lambda msg: None)
+def stage(seed):
+    def run(path):
+        result = evaluate(lambda n: task.eval_env(n, seed), lift_servo, episodes=episodes, delay=2, s=5, H=10,
+                          seed=seed, progress=False)
+        atomic_save(path / "per_episode.pt", result.per_episode)
+        return {"success_rate": result.success_rate}
+    return lambda: store.run(f"lift_seed{seed}", {"episodes": episodes, "seed": seed, "max_steps": max_steps}, run)
+t0 = time.perf_counter()
+futures = [lanes.submit(f"lift_seed{seed}", stage(seed), units=1) for seed in seeds]
+stages = [f.result() for f in futures]
+seconds = time.perf_counter() - t0
+if where.main:
+    torch.save({"seconds": seconds, "per_episode": [torch.load(st.path / "per_episode.pt") for st in stages],
+                "ranks": [__import__("json").loads((st.path / "stage.json").read_text()).get("ranks") for st in stages]},
+               out)
+"""
+
+
+def _stage_runs(mode: str, stages: int, episodes: int, max_steps: int) -> tuple[float, list, list]:
+    """``stages`` one-wave Lift stages: ``"one"`` process, 2 ranks ``"direct"`` / ``"torchrun"``, or ``"ceiling"``.
+
+    Returns the seconds (the ceiling: its slower process), the per-episode outcomes of each
+    stage in seed order and the ranks each ran on.
+    """
+    import shutil
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scale_stages_"))
+    seeds = list(range(stages))
+    base = [str(tmp), str(episodes), str(max_steps)]
+    try:
+        if mode == "one":
+            subprocess.run([sys.executable, "-c", STAGES, *base, str(tmp / "out.pt"), ",".join(map(str, seeds))],
+                           cwd=ROOT, check=True, capture_output=True)
+            got = [torch.load(tmp / "out.pt", weights_only=True)]
+        elif mode == "torchrun":
+            script = tmp / "stages.py"
+            script.write_text(STAGES)
+            subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                            str(script), *base, str(tmp / "out.pt"), ",".join(map(str, seeds))],
+                           cwd=ROOT, check=True, capture_output=True)
+            got = [torch.load(tmp / "out.pt", weights_only=True)]
+        else:  # "direct": 2 ranks with torchrun's variables, no agent; "ceiling": 2 processes, half the stages each
+            port = str(29500 + os.getpid() % 1000)
+            halves = [seeds] * 2 if mode == "direct" else [seeds[: stages // 2], seeds[stages // 2:]]
+            procs = []
+            for r, part in enumerate(halves):
+                env = dict(os.environ)
+                root = str(tmp) if mode == "direct" else str(tmp / f"p{r}")
+                if mode == "direct":
+                    env.update(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
+                procs.append(subprocess.Popen([sys.executable, "-c", STAGES, root, *base[1:], str(tmp / f"out{r}.pt"),
+                                               ",".join(map(str, part))], cwd=ROOT, env=env,
+                                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+            if any(p.wait() != 0 for p in procs):
+                raise RuntimeError(f"a process of the {mode!r} stages run failed")
+            got = [torch.load(tmp / f"out{r}.pt", weights_only=True) for r in range(2 if mode == "ceiling" else 1)]
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return (max(g["seconds"] for g in got), [pe for g in got for pe in g["per_episode"]],
+            [r for g in got for r in g["ranks"]])
+
+
+def _stages(args) -> dict:
+    """Stages side by side: one process, 2 spread ranks (direct, torchrun), and the 2-process ceiling."""
+    modes = ("one", "direct", "torchrun", "ceiling")
+    secs: dict[str, list[float]] = {m: [] for m in modes}
+    outcomes, ranks = {}, {}
+    for _ in range(args.rounds):
+        for m in modes:
+            seconds, outcomes[m], ranks[m] = _stage_runs(m, args.stages, args.episodes // 2, args.max_steps)
+            secs[m].append(seconds)
+    same = all(torch.equal(a[k], b[k]) for m in modes for a, b in zip(outcomes["one"], outcomes[m]) for k in a)
+    best = {m: min(v) for m, v in secs.items()}
+    ceiling = best["one"] / best["ceiling"]
+    return {"task": "Lift", "stages": args.stages, "episodes_per_stage": args.episodes // 2,
+            "max_steps": args.max_steps, "seconds": secs, "same_outcomes": same, "ranks": ranks,
+            "ceiling_2_processes": ceiling, "speedup_2_ranks_direct": best["one"] / best["direct"],
+            "speedup_2_ranks_torchrun": best["one"] / best["torchrun"],
+            "direct_share_of_ceiling": best["one"] / best["direct"] / ceiling,
+            "torchrun_share_of_ceiling": best["one"] / best["torchrun"] / ceiling}
+
+
 def _evaluate_side_by_side(episodes: int, max_steps: int, wave: int) -> tuple[float, dict]:
     """The machine's ceiling: the evaluation's two waves as two independent one-process evaluations, at once.
 
@@ -170,7 +278,9 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=150)
     parser.add_argument("--steps", type=int, default=100, help="training updates per measurement")
     parser.add_argument("--batches", type=int, nargs="+", default=[256, 1024], help="global batch sizes")
-    parser.add_argument("--parts", nargs="+", choices=["evaluation", "training"], default=["evaluation", "training"])
+    parser.add_argument("--stages", type=int, default=4, help="independent stages of the stages part (even)")
+    parser.add_argument("--parts", nargs="+", choices=["evaluation", "stages", "training"],
+                        default=["evaluation", "stages", "training"])
     args = parser.parse_args()
     torch.set_num_threads(1)
     from rfd_torchrl.utils.io import atomic_write_json
@@ -179,6 +289,10 @@ def main() -> None:
     result: dict = {"cpus": os.cpu_count(), "versions": library_versions()}
     if "evaluation" in args.parts:
         result["evaluation"] = _evaluation(args)
+    if "stages" in args.parts:
+        if args.stages < 2 or args.stages % 2:
+            raise SystemExit(f"--stages must be even and >= 2 (the ceiling runs half on each process), got {args.stages}")
+        result["stages"] = _stages(args)
     if "training" in args.parts:
         result["training"] = _training(args)
     out = ROOT / "outputs" / "bench_scale.json"
@@ -195,6 +309,14 @@ def main() -> None:
               f"{100 * ev['ranks_share_of_ceiling']:.0f}% of it under torchrun and "
               f"{100 * ev['ranks_direct_share_of_ceiling']:.0f}% launched without its agent, 2 workers "
               f"{100 * ev['workers_share_of_ceiling']:.0f}%; same outcomes: {ev['same_outcomes']}")
+    if "stages" in result:
+        st = result["stages"]
+        print(f"stages side by side ({st['stages']} one-wave Lift stages of {st['episodes_per_stage']} episodes): "
+              f"2 spread ranks {st['speedup_2_ranks_direct']:.2f}x launched directly, "
+              f"{st['speedup_2_ranks_torchrun']:.2f}x under torchrun; ceiling (2 processes, half the stages each) "
+              f"{st['ceiling_2_processes']:.2f}x, so {100 * st['direct_share_of_ceiling']:.0f}% / "
+              f"{100 * st['torchrun_share_of_ceiling']:.0f}% of it; ranks {st['ranks']['direct']}; "
+              f"same outcomes: {st['same_outcomes']}")
     for b, t in result.get("training", {}).get("by_global_batch", {}).items():
         ups = t["updates_per_second"]
         print(f"training, global batch {b}: {ups[1]:.1f} -> {ups[2]:.1f} updates/s, {t['speedup_2_ranks']:.2f}x with 2 ranks")

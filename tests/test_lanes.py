@@ -129,6 +129,25 @@ def test_workers_need_a_log_dir():
         StageLanes(2)
 
 
+def test_spread_lanes_in_one_process_run_at_submission(tmp_path):
+    """Outside torchrun a stage's ``units`` change nothing: it runs at submission, alone writes nothing else."""
+    store = StageStore(tmp_path / "s", log=lambda msg: None)
+    lanes = StageLanes(1, log_dir=tmp_path / "logs", spread=True)
+    assert not lanes.spread  # one process: nothing to spread
+    fut = lanes.submit("a", lambda: _noise_stage(store, "a"), units=1)
+    assert fut.done and "ranks" not in json.loads((fut.result().path / "stage.json").read_text())
+    assert not (tmp_path / "logs").exists()  # no claims
+    with pytest.raises(ValueError, match="units of stage 'b'.*0"):
+        lanes.submit("b", lambda: None, units=0)
+
+
+def test_spread_lanes_need_one_process_per_rank_and_a_log_dir(tmp_path):
+    with pytest.raises(ValueError, match="workers=2"):
+        StageLanes(2, log_dir=tmp_path, spread=True)
+    with pytest.raises(ValueError, match="log_dir"):
+        StageLanes(1, spread=True)
+
+
 def _running(pid: int) -> bool:
     """Whether ``pid`` is a live process (a zombie waiting to be reaped does not count)."""
     try:
