@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from rfd_torchrl.pipeline.plan import LIBERO_SMOLVLA_CPU, CallCosts, TaskWork, format_plan, plan_stages
+from rfd_torchrl.pipeline.plan import (LIBERO_SMOLVLA_CPU, TOTAL, CallCosts, PlannedStage, TaskWork, format_plan,
+                                       plan_stages, total_seconds)
 
 ROOT = Path(__file__).resolve().parents[1]
 COSTS = CallCosts(propose_s={1: 0.01, 8: 0.03, 32: 0.09}, resolve_s=0.004, update_s=0.001, rfd_update_s=0.003,
@@ -51,7 +52,7 @@ def test_every_stage_is_priced_by_hand():
         # 4 samplers (2 VLA banks, 2 methods): 2 per rank on 2 ranks; the rollouts stay on rank 0
         "alignment_demo_d3": (2 * 4 * p(8), 2),
         "alignment_rollout_d3": (3 * 4 * p(8) + 3 * (5 * c.sim_step_s + p(1)), None),
-        "latency": (4 * (p(1) + p(32) + c.resolve_s), None),
+        "latency": (4 * (p(1) + p(32) + c.resolve_s), None),  # on 2 ranks: K=1 and the resolution, K=32
     }
     # closed loop: 6 episodes in 2 waves of <= 4, 120 steps, 24 handoffs, the simulation over 2 workers;
     # on 2 ranks each rank plays one wave: half the (upper-bound) time
@@ -62,8 +63,9 @@ def test_every_stage_is_priced_by_hand():
     assert set(stages) == set(expected)
     for name, (one, split) in expected.items():
         assert math.isclose(stages[name].seconds[1], one, rel_tol=1e-12), name
-        if name != "alignment_rollout_d3":
+        if name not in ("alignment_rollout_d3", "latency"):
             assert math.isclose(stages[name].seconds[2], one / (split or 1), rel_tol=1e-12), name
+    assert math.isclose(stages["latency"].seconds[2], 4 * max(p(1) + c.resolve_s, p(32)))
     assert math.isclose(stages["alignment_rollout_d3"].seconds[2], 3 * 2 * p(8) + 3 * (5 * c.sim_step_s + p(1)))
     loop = stages["closed_loop_rfd_d3_K32"].units
     assert loop == {"episodes": 6, "steps": 120, "handoffs": 24.0, "waves": 2}
@@ -74,11 +76,29 @@ def test_every_stage_is_priced_by_hand():
     assert math.isclose(next(s for s in three if s.name == "closed_loop_sync_d0_K1").seconds[2], whole * 2 / 3)
 
 
+def test_stages_with_fewer_shards_than_ranks_are_spread_and_their_total_is_a_level():
+    """On 4 ranks the 2-wave closed loops run whole on one rank each, side by side; 4 samplers still shard."""
+    work = TaskWork(CFG, max_steps=20, max_envs=4, frames=50)
+    one = {s.name: s for s in plan_stages(work, ranks=[1], costs=COSTS)}
+    four = {s.name: s for s in plan_stages(work, ranks=[4], costs=COSTS)}
+    loops = [n for n in four if n.startswith("closed_loop_")]
+    assert len(loops) == 3 and all(four[n].spread(4) and not four[n].spread(2) for n in loops)
+    assert all(four[n].seconds[4] == one[n].seconds[1] for n in loops)  # whole, on one rank
+    assert not four["alignment_demo_d3"].spread(4)  # 2 VLA banks + 2 methods = 4 samplers: one per rank
+    assert math.isclose(four["alignment_demo_d3"].seconds[4], one["alignment_demo_d3"].seconds[1] / 4)
+    by_hand = sum(st.seconds[4] for n, st in four.items() if n not in loops)
+    by_hand += max(sum(one[n].seconds[1] for n in loops) / 4, max(one[n].seconds[1] for n in loops))
+    assert math.isclose(total_seconds(list(four.values()), 4), by_hand)
+    assert total_seconds([PlannedStage("a", "", "", {1: None})], 1) is None
+    # the latency's 3 measurements (K = 1, K = 32, the resolution) on 4 ranks: the longest one
+    assert math.isclose(four["latency"].seconds[4], 4 * max(COSTS.propose(1), COSTS.propose(32), COSTS.resolve_s))
+
+
 def test_without_costs_the_work_is_listed_and_the_times_are_not_invented():
     stages = plan_stages(TaskWork(CFG, max_steps=20, max_envs=None, frames=None), ranks=[1])
     assert all(s.seconds[1] is None for s in stages)
     text = format_plan("toy", stages, ranks=[1], costs=None)
-    assert "| **total** (one after another) | | | **-** |" in text and "plan_costs=" in text
+    assert f"| **{TOTAL}** | | | **-** |" in text and "plan_costs=" in text
     assert "frames unknown before loading" in text
 
 
@@ -128,7 +148,7 @@ def _rows(text: str) -> dict[str, list[str]]:
     rows = {}
     for line in text.splitlines():
         cells = [c.strip() for c in line.strip("|").split("|")]
-        if line.startswith("| ") and cells[0] not in ("stage", "**total** (one after another)"):
+        if line.startswith("| ") and cells[0] not in ("stage", f"**{TOTAL}**"):
             rows[cells[0]] = cells
     return rows
 

@@ -23,8 +23,8 @@ Under ``torchrun`` (``spread=True``; the lanes have no workers) every rank runs 
 stages in the same order, and a stage submitted with ``units`` (the ranks sharding it
 could keep busy: a closed loop's waves, an alignment's samplers) is deferred until
 something needs it. Then the deferred stages whose inputs are finished run as a
-*level*: those with ``units >= world size`` one after another, each sharded over every
-rank, and the others *spread*: each rank claims the next unclaimed one (a file created
+*level*: those with ``units >= world size`` (and a lone other one) one after another,
+each sharded over every rank, and the others *spread*: each rank claims the next unclaimed one (a file created
 exclusively on the shared filesystem), runs it alone on its own device
 (:func:`~rfd_torchrl.utils.distributed.alone`: it writes that stage itself) and claims
 again until none is left, so independent stages that would leave ranks idle when
@@ -283,9 +283,11 @@ class StageLanes:
     def _run_level(self, level: list[StageFuture]) -> None:
         """Sharded stages together on every rank, then the others spread: claimed one at a time (class doc)."""
         ranks = world().size
-        for fut in [f for f in level if f.units >= ranks]:  # every rank busy: one after another, sharded
-            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
         spread = [f for f in level if f.units < ranks]
+        if len(spread) < 2:  # a stage alone gains nothing from running alone: sharded, it keeps `units` ranks busy
+            spread = []
+        for fut in [f for f in level if f not in spread]:  # one after another, each sharded over every rank
+            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
         if not spread:
             return
         claims = self.log_dir / "claims" / rank0_value(uuid.uuid4().hex)  # this level's, on every rank

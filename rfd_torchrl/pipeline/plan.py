@@ -25,9 +25,14 @@ the envs of a wave):
   simulator processes), one reset per episode, a handoff every ``s`` steps costing a
   ``K``-proposal sampling plus a resolution when ``K > 1``; the waves of ``max_envs``
   episodes are sharded over the ranks, so a rank's share is ``ceil(waves / ranks) / waves``;
-* latency: ``warmup + repeats`` proposals at each ``K`` and as many resolutions, on rank 0.
+* an alignment or closed-loop stage with fewer samplers or waves than ranks is *spread*
+  instead (:class:`~rfd_torchrl.pipeline.lanes.StageLanes`): it runs whole on one rank,
+  beside the other spread stages;
+* latency: ``warmup + repeats`` proposals at each ``K`` and as many resolutions, the
+  measurements shared out among the ranks (measurement ``i`` on rank ``i mod ranks``).
 
-The total adds the stages one after another (``workers`` lanes may overlap some of them).
+The total adds the stages one after another, except the spread evaluation stages, which
+take ``max(sum / ranks, longest)`` together (``workers`` lanes may overlap more).
 
 Example:
     >>> costs = CallCosts(propose_s={1: 0.01, 32: 0.1}, resolve_s=0.005, update_s=0.001, rfd_update_s=0.002,
@@ -45,7 +50,11 @@ from typing import Mapping, Sequence
 
 from rfd_torchrl.pipeline.methods import BASELINES
 
-__all__ = ["CallCosts", "TaskWork", "PlannedStage", "plan_stages", "format_plan", "LIBERO_SMOLVLA_CPU"]
+__all__ = ["CallCosts", "TaskWork", "PlannedStage", "plan_stages", "total_seconds", "format_plan",
+           "LIBERO_SMOLVLA_CPU", "TOTAL"]
+
+#: The label of a plan's total row.
+TOTAL = "total (one after another; spread stages side by side)"
 
 
 @dataclass(frozen=True)
@@ -179,7 +188,9 @@ class TaskWork:
 class PlannedStage:
     """One stage of a plan: its name, its work in words and numbers, where it runs, its seconds per rank count.
 
-    ``seconds`` maps a number of ranks to the estimate (``None``: no cost measured for it).
+    ``seconds`` maps a number of ranks to the estimate (``None``: no cost measured for it);
+    ``shards`` is how many ranks sharding the stage keeps busy (its waves or samplers), given
+    for the evaluation stages that more ranks than that run whole, side by side (spread).
 
     Example:
         >>> PlannedStage("latency", "2 K x 23 calls", "rank 0", {1: 3.0}).seconds[1]
@@ -191,6 +202,11 @@ class PlannedStage:
     where: str
     seconds: dict[int, float | None] = field(default_factory=dict)
     units: dict[str, float] = field(default_factory=dict)
+    shards: int | None = None
+
+    def spread(self, ranks: int) -> bool:
+        """Whether on ``ranks`` ranks the stage runs whole on one rank, beside others (fewer shards than ranks)."""
+        return self.shards is not None and self.shards < ranks
 
 
 def _n(x: float) -> str:
@@ -226,9 +242,12 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
     s = int(cfg["chunk"]["s"])
     out: list[PlannedStage] = []
 
-    def add(name, text, where, seconds_fn, **units):
-        secs = {r: (None if costs is None or seconds_fn is None else float(seconds_fn(costs, r))) for r in ranks}
-        out.append(PlannedStage(name, text, where, secs, units))
+    def add(name, text, where, seconds_fn, shards=None, **units):
+        def secs(r):  # a spread stage (fewer shards than ranks) runs whole on one rank
+            return float(seconds_fn(costs, 1 if shards is not None and shards < r else r))
+
+        out.append(PlannedStage(name, text, where, {r: (None if costs is None or seconds_fn is None else secs(r))
+                                                    for r in ranks}, units, shards))
 
     if work.simulated_demos:
         eps = int(cfg["demos"]["episodes"])
@@ -282,10 +301,11 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
             text = (f"{_n(states)} states x ({n_methods} methods + 2 VLA banks) x {al['samples']} samples"
                     + (f", from rollouts ({_n(states * s)} steps)" if rollout else ""))
             samplers = 2 + n_methods  # sampler i on rank i mod r: the busiest rank runs ceil(samplers / r)
-            add(f"alignment_{split}_d{d}", text, "samplers over ranks",
+            add(f"alignment_{split}_d{d}", text, "samplers over ranks (or spread)",
                 lambda c, r, states=states, rollout=rollout, samplers=samplers: (
                     states * math.ceil(samplers / r) * c.propose(int(al["samples"]))
-                    + (states * (s * c.sim_step_s + c.propose(1)) if rollout else 0.0)), samplings=calls)
+                    + (states * (s * c.sim_step_s + c.propose(1)) if rollout else 0.0)), shards=samplers,
+                samplings=calls)
     loop = cfg["closed_loop"]
     E = int(loop["episodes"])
     waves = 1 if work.max_envs is None else math.ceil(E / int(work.max_envs))
@@ -302,12 +322,35 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
 
         add(f"closed_loop_{method}_d{d}_K{K}",
             f"{_n(E)} episodes in {waves} wave{'s' * (waves > 1)}, <= {_n(steps)} steps, ~{_n(handoffs)} handoffs",
-            "waves over ranks", secs, episodes=E, steps=steps, handoffs=handoffs, waves=waves)
+            "waves over ranks (or spread)", secs, shards=waves, episodes=E, steps=steps, handoffs=handoffs,
+            waves=waves)
     lat = cfg["latency"]
     calls = int(lat["repeats"]) + int(lat["warmup"])
-    add("latency", f"{calls} calls at K = {', '.join(map(str, lat['ks']))} and {calls} resolutions", "rank 0",
-        lambda c, r: calls * (sum(c.propose(int(k)) for k in lat["ks"]) + c.resolve_s))
+    def latency(c, r):  # measurement i on rank i mod r: the busiest rank's share
+        measured = [calls * c.propose(int(k)) for k in lat["ks"]] + [calls * c.resolve_s]
+        return max(sum(measured[i::r]) for i in range(min(r, len(measured))))
+
+    add("latency", f"{calls} calls at K = {', '.join(map(str, lat['ks']))} and {calls} resolutions",
+        "measurements over ranks", latency)
     return out
+
+
+def total_seconds(stages: Sequence[PlannedStage], ranks: int) -> float | None:
+    """A plan's total on ``ranks`` ranks: the stages one after another, the spread ones side by side (module doc).
+
+    ``None`` when no stage has a time; stages without one are left out (the total is then a lower bound).
+
+    Example:
+        >>> loops = [PlannedStage(f"loop{i}", "", "", {2: 10.0}, shards=1) for i in range(3)]
+        >>> total_seconds([PlannedStage("train", "", "", {2: 5.0})] + loops, 2)   # 5 + max(30 / 2, 10)
+        20.0
+    """
+    known = [st for st in stages if st.seconds.get(ranks) is not None]
+    if not known:
+        return None
+    spread = [st.seconds[ranks] for st in known if st.spread(ranks)]
+    rest = sum(st.seconds[ranks] for st in known if not st.spread(ranks))
+    return rest + (max(sum(spread) / ranks, max(spread)) if spread else 0.0)
 
 
 def _duration(seconds: float | None) -> str:
@@ -331,7 +374,7 @@ def format_plan(name: str, stages: Sequence[PlannedStage], *, ranks: Sequence[in
         | stage | work | runs | 1 rank |
         |---|---|---|---|
         | latency | 3 calls | rank 0 | 4 s |
-        | **total** (one after another) | | | **4 s** |
+        | **total (one after another; spread stages side by side)** | | | **4 s** |
         <BLANKLINE>
         No per-call costs: ...
     """
@@ -341,13 +384,13 @@ def format_plan(name: str, stages: Sequence[PlannedStage], *, ranks: Sequence[in
              f"| stage | work | runs | {head} |", "|---|---|---|" + "---|" * len(ranks)]
     for st in stages:
         lines.append(f"| {st.name} | {st.work} | {st.where} | "
-                     + " | ".join(_duration(st.seconds.get(r)) for r in ranks) + " |")
+                     + " | ".join(_duration(st.seconds.get(r)) + " spread" * st.spread(r) for r in ranks) + " |")
     totals = []
     for r in ranks:
-        known = [st.seconds.get(r) for st in stages if st.seconds.get(r) is not None]
-        partial = len(known) < len(stages)
-        totals.append(("-" if not known else ("> " if partial else "") + _duration(sum(known))))
-    lines.append("| **total** (one after another) | | | " + " | ".join(f"**{t}**" for t in totals) + " |")
+        total = total_seconds(stages, r)
+        partial = any(st.seconds.get(r) is None for st in stages)
+        totals.append("-" if total is None else ("> " if partial else "") + _duration(total))
+    lines.append(f"| **{TOTAL}** | | | " + " | ".join(f"**{t}**" for t in totals) + " |")
     lines.append("")
     if costs is None:
         lines.append("No per-call costs: give `plan_costs=<file>` (a JSON of `CallCosts` fields, or the output of "
