@@ -41,7 +41,7 @@ toy: setup
 	$(PY) recipes/toy_flow.py
 
 test: setup
-	$(PY) -m pytest -q --durations=30
+	$(PY) -m pytest -q -n auto --maxprocesses 4 --dist loadfile --durations=30
 
 bench: setup
 	$(PY) benchmarks/bench_sampling.py
