@@ -27,9 +27,9 @@
    ``torchrun --nproc_per_node 2`` (gloo, one thread per rank, half the rows each);
    throughput in updates per second.
 
-    python benchmarks/bench_scale.py                 # about 18 minutes here (16 with --batches 256)
-    python benchmarks/bench_scale.py --parts evaluation   # the evaluation half only (about 5 minutes)
-    python benchmarks/bench_scale.py --parts stages       # stages side by side (about 5 minutes)
+    python benchmarks/bench_scale.py                 # about 24 minutes here (22 with --batches 256)
+    python benchmarks/bench_scale.py --parts evaluation   # the sharded evaluation only (about 8 minutes)
+    python benchmarks/bench_scale.py --parts stages       # stages side by side only (about 8 minutes)
     python benchmarks/bench_scale.py --rounds 3 --steps 300   # episodes: two waves of 16 (the ceiling splits them)
 
 Writes ``outputs/bench_scale.json`` (with the library versions) and prints the ratios.
