@@ -129,6 +129,20 @@ def test_workers_need_a_log_dir():
         StageLanes(2)
 
 
+def test_run_here_runs_in_this_process_while_workers_go_on(tmp_path):
+    """``run_here`` with workers: the thunk runs in the main process (its threads), after its dependency."""
+    import os
+
+    store = StageStore(tmp_path / "s", log=lambda msg: None)
+    with StageLanes(workers=2, store=store, log_dir=tmp_path / "logs", log=lambda msg: None) as lanes:
+        a = lanes.submit("a", lambda: store.run("a", {}, lambda path: {"pid": os.getpid()}))
+        here = lanes.run_here("b", lambda: store.run("b", {}, lambda path: {
+            "pid": os.getpid(), "a": a.result().summary["pid"]}), after=[a])
+        assert here.done
+    assert here.result().summary["pid"] == os.getpid() != here.result().summary["a"]  # a ran in a worker
+    assert not (tmp_path / "logs" / "b.log").exists()
+
+
 def test_spread_lanes_in_one_process_run_at_submission(tmp_path):
     """Outside torchrun a stage's ``units`` change nothing: it runs at submission, alone writes nothing else."""
     store = StageStore(tmp_path / "s", log=lambda msg: None)

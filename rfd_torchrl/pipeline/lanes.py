@@ -208,8 +208,9 @@ class StageLanes:
             dep.result()
         fut = StageFuture(name=name, thunk=thunk, after=tuple(after), priority=0.0, order=len(self.futures),
                           lanes=self)
+        # Finished before the scheduler sees it: a pending future would be forked into a worker.
+        fut._value, fut._has_value, fut.state = thunk(), True, _DONE
         self.futures.append(fut)
-        fut.result()
         return fut
 
     def wait(self) -> None:
