@@ -113,6 +113,12 @@ if where.main:
 """
 
 
+def _direct_rank_env(rank: int, port: str) -> dict:
+    """This process's environment plus torchrun's variables for ``rank`` of 2 (a rank launched without the agent)."""
+    return {**os.environ, "RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": "2",
+            "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port}
+
+
 def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside") -> tuple[float, dict]:
     """One evaluation in a fresh process (each robosuite simulator keeps ~1.4 GB of address space mapped).
 
@@ -130,9 +136,8 @@ def _evaluate(workers: int, episodes: int, max_steps: int, mode: str = "inside")
     elif mode == "ranks_direct":  # the same 2 ranks launched here, with torchrun's variables but not its agent
         port = str(29500 + os.getpid() % 1000)
         procs = [subprocess.Popen([sys.executable, "-c", EVAL, *args[:5], "ranks"], cwd=ROOT,
-                                  env={**os.environ, "RANK": str(r), "LOCAL_RANK": str(r), "WORLD_SIZE": "2",
-                                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port},
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for r in range(2)]
+                                  env=_direct_rank_env(r, port), stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL) for r in range(2)]
         if any(p.wait() != 0 for p in procs):
             raise RuntimeError("a directly launched rank failed")
         cmd = None
@@ -210,10 +215,8 @@ def _stage_runs(mode: str, stages: int, episodes: int, max_steps: int) -> tuple[
             halves = [seeds] * 2 if mode == "direct" else [seeds[: stages // 2], seeds[stages // 2:]]
             procs = []
             for r, part in enumerate(halves):
-                env = dict(os.environ)
+                env = _direct_rank_env(r, port) if mode == "direct" else dict(os.environ)
                 root = str(tmp) if mode == "direct" else str(tmp / f"p{r}")
-                if mode == "direct":
-                    env.update(RANK=str(r), LOCAL_RANK=str(r), WORLD_SIZE="2", MASTER_ADDR="127.0.0.1", MASTER_PORT=port)
                 procs.append(subprocess.Popen([sys.executable, "-c", STAGES, root, *base[1:], str(tmp / f"out{r}.pt"),
                                                ",".join(map(str, part))], cwd=ROOT, env=env,
                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))

@@ -17,7 +17,17 @@ from torchrl.envs import EnvBase
 
 from rfd_torchrl.utils.checks import check_int
 
-__all__ = ["episode_waves", "wave_seed", "WaveSeeds"]
+__all__ = ["episode_waves", "wave_count", "wave_seed", "WaveSeeds"]
+
+
+def wave_count(episodes: int, batch_size: int | None = None) -> int:
+    """How many waves :func:`episode_waves` makes of ``episodes`` at ``batch_size`` envs (one without a size).
+
+    Example:
+        >>> wave_count(5, 2), wave_count(5), wave_count(4, 2)
+        (3, 1, 2)
+    """
+    return 1 if batch_size is None else -(-int(episodes) // check_int("batch_size", batch_size))
 
 
 def episode_waves(env, episodes: int, *, batch_size: int | None = None, index_waves: bool = False

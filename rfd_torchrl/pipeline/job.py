@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
+from rfd_torchrl.eval.waves import wave_count
 from rfd_torchrl.pipeline.lanes import StageFuture, StageLanes
 from rfd_torchrl.pipeline.methods import BASELINES
 from rfd_torchrl.pipeline.stages import (
@@ -334,7 +335,7 @@ def submit_job(lanes: StageLanes, store: StageStore, task: Task, cfg: Mapping, *
             head["head"] = load_a2c2(job.a2c2.result(), hidden=a2c2_cfg["hidden"])
         return head["head"], [job.a2c2.result()]
 
-    waves = 1 if task.max_envs is None else -(-loop["episodes"] // task.max_envs)  # the episodes' waves
+    waves = wave_count(loop["episodes"], task.max_envs)
     for method, d, K in closed_loop_conditions(cfg):
         uses_head = method in BASELINES and BASELINES[method][1] == "a2c2"
         job.closed_loop[(method, d, K)] = submit(

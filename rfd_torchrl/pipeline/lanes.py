@@ -93,6 +93,10 @@ class StageFuture:
         """Whether the stage has finished (in a worker or here)."""
         return self.state == _DONE
 
+    def _finish(self, value: Any) -> None:
+        """Marks the stage finished with ``value`` (what its thunk returned in this process)."""
+        self._value, self._has_value, self.state = value, True, _DONE
+
     def result(self) -> Any:
         """Waits for the stage (running ready stages meanwhile) and returns its thunk's value, computed here.
 
@@ -208,8 +212,7 @@ class StageLanes:
             dep.result()
         fut = StageFuture(name=name, thunk=thunk, after=tuple(after), priority=0.0, order=len(self.futures),
                           lanes=self)
-        # Finished before the scheduler sees it: a pending future would be forked into a worker.
-        fut._value, fut._has_value, fut.state = thunk(), True, _DONE
+        fut._finish(thunk())  # finished before the scheduler sees it: a pending future would be forked into a worker
         self.futures.append(fut)
         return fut
 
@@ -288,7 +291,7 @@ class StageLanes:
         if len(spread) < 2:  # a stage alone gains nothing from running alone: sharded, it keeps `units` ranks busy
             spread = []
         for fut in [f for f in level if f not in spread]:  # one after another, each sharded over every rank
-            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
+            fut._finish(fut.thunk())
         if not spread:
             return
         claims = self.log_dir / "claims" / rank0_value(uuid.uuid4().hex)  # this level's, on every rank
@@ -306,7 +309,7 @@ class StageLanes:
             self.log(f"[spread] {len(spread)} stages over {ranks} ranks: "
                      + "; ".join(f"rank {r} ran {len(names)}" for r, names in enumerate(ran)))
         for fut in spread:  # finished on some rank: a cache hit here, one decision for all ranks
-            fut._value, fut._has_value, fut.state = fut.thunk(), True, _DONE
+            fut._finish(fut.thunk())
 
     def _running(self) -> list[StageFuture]:
         return [f for f in self.futures if f.state == _RUNNING]

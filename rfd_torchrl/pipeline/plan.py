@@ -233,6 +233,7 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
         ['demonstrations', 'base_policy', 'teacher_banks', 'student_rfd', 'resolver', 'alignment_demo_d3',
          'alignment_rollout_d3', 'closed_loop_sync_d0_K1', 'closed_loop_rfd_d3_K1', 'closed_loop_rfd_d3_K2', 'latency']
     """
+    from rfd_torchrl.eval.waves import wave_count
     from rfd_torchrl.pipeline.job import baselines, closed_loop_conditions, trained_students
 
     cfg, costs = work.cfg, costs if costs is not None else work.costs
@@ -308,7 +309,7 @@ def plan_stages(work: TaskWork, *, ranks: Sequence[int] = (1,), eval_workers: in
                 samplings=calls)
     loop = cfg["closed_loop"]
     E = int(loop["episodes"])
-    waves = 1 if work.max_envs is None else math.ceil(E / int(work.max_envs))
+    waves = wave_count(E, work.max_envs)
     steps = E * work.max_steps
     handoffs = steps / s
     workers = max(1, int(eval_workers))
